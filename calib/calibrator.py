@@ -1,0 +1,383 @@
+"""The calibration loop: ask -> dispatch -> score -> store.
+
+One coordinator process drives every moisture content of a study. It is the
+only writer of the store; workers (see :mod:`calib.executors`) only compute.
+
+Per moisture content:
+
+1. one sample is deposited once (common random numbers: every candidate and
+   every normal load of that moisture starts from the same packing), kept in
+   the store;
+2. the optimiser proposes a candidate (see :mod:`calib.optimizer` for the
+   batch rule that keeps proposals independent of the number of workers);
+3. the trial is stored RUNNING *before* any job is dispatched, then its
+   normal loads go out as separate jobs; a run of the exact same test that
+   already finished is reused, never recomputed;
+4. when every load is back the trial is scored on Eq. 25 and stored COMPLETE,
+   or FAILED with the reason (a backend error, a timeout, a non-finite result).
+
+Interrupted at any moment (SIGKILL included), the study resumes from the
+store: RUNNING trials keep their number and parameters, their finished runs
+are reused and only the missing loads are run again.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import socket
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from calib import jobs
+from calib.backends.base import Packing, ShearResult, ShearTest
+from calib.envelope import fit_envelope, objective, relative_errors_pct
+from calib.errors import CalibError, ExecutorError, StoreError
+from calib.optimizer import CandidateOptimizer, Observation
+from calib.store import TrialStore
+from calib.study import MoistureCase, Study
+
+log = logging.getLogger(__name__)
+
+FINISHED = ("COMPLETE", "FAILED", "PRUNED")
+HEARTBEAT_S = 5.0
+
+
+class Interrupted(CalibError):
+    """The run was stopped by the user (SIGINT); the study can be resumed."""
+
+
+@dataclass
+class _InFlight:
+    kind: str  # "run" | "deposit"
+    moisture_pct: float
+    started: float
+    trial_id: int | None = None
+    normal_stress_kpa: float | None = None
+    test_key: str | None = None
+
+
+@dataclass
+class _Case:
+    case: MoistureCase
+    optimizer: CandidateOptimizer
+    trials: list = field(default_factory=list)  # TrialRecord, by number
+    sample: Packing | None = None
+    sample_key: str = ""
+    sample_error: str | None = None
+    depositing: bool = False
+
+    def history(self) -> list[Observation]:
+        return [
+            Observation(dict(t.params), t.objective if t.state == "COMPLETE" else None, t.state in FINISHED)
+            for t in self.trials
+        ]
+
+
+@dataclass(frozen=True)
+class MoistureSummary:
+    moisture_pct: float
+    complete: int
+    failed: int
+    running: int
+    budget: int
+    best_objective: float | None
+    best_params: dict[str, float] | None
+    best_trial: int | None
+    sample_error: str | None = None
+
+
+def summarize(moisture_pct: float, trials, budget: int, sample_error: str | None = None) -> MoistureSummary:
+    """Counts and best trial of one moisture content."""
+    done = [t for t in trials if t.state == "COMPLETE" and t.objective is not None]
+    best = min(done, key=lambda t: (t.objective, t.number)) if done else None
+    return MoistureSummary(
+        moisture_pct,
+        complete=len(done),
+        failed=sum(t.state == "FAILED" for t in trials),
+        running=sum(t.state == "RUNNING" for t in trials),
+        budget=budget,
+        best_objective=None if best is None else best.objective,
+        best_params=None if best is None else dict(best.params),
+        best_trial=None if best is None else best.number,
+        sample_error=sample_error,
+    )
+
+
+def owner_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def deposit_test(study: Study, case: MoistureCase) -> ShearTest:
+    """The test whose deposition gives the shared sample of ``case``.
+
+    Deposition does not depend on the candidate (bonds are set after it and the
+    engine deposits with a fixed rolling resistance), so cohesion and eta are
+    zeroed: the key, hence the sample, is the same for every candidate.
+    """
+    values = {d.name: d.low for d in study.parameters.dimensions}
+    test = study.shear_test(case, case.points[0].normal_stress_kpa, values)
+    particle = test.particle.__class__(
+        **{**test.particle.__dict__, "cohesion_normal_pa": 0.0, "cohesion_shear_pa": 0.0, "eta_roll": 0.0, "eta_twist": 0.0}
+    )
+    return test.replace(particle=particle)
+
+
+def score(study: Study, case: MoistureCase, tau_sim_kpa: dict[float, float]) -> tuple[float, dict[str, Any]]:
+    """Objective (Eq. 25 errors reduced by the study's objective) and the details kept with the trial."""
+    loads = [p.normal_stress_kpa for p in case.points]
+    tau_lab = np.array([p.tau_kpa for p in case.points])
+    tau_sim = np.array([tau_sim_kpa[load] for load in loads])
+    errors = relative_errors_pct(tau_sim, tau_lab)
+    value = objective(errors, study.objective)
+    env = fit_envelope(np.array(loads), tau_sim)
+    details = {
+        "normal_stress_kpa": loads,
+        "tau_lab_kpa": tau_lab.tolist(),
+        "tau_sim_kpa": tau_sim.tolist(),
+        "rel_error_pct": errors.tolist(),
+        "friction_angle_deg": env.friction_angle_deg,
+        "cohesion_kpa": env.cohesion_kpa,
+    }
+    return value, details
+
+
+class Calibrator:
+    """Runs (or resumes) one study against one store with one executor.
+
+    Args:
+        study: the validated study.
+        store: the trial store (the calibrator writes; nobody else does).
+        executor: where jobs run; the calibrator does not close it.
+        budget: trials per moisture content (default: the study's).
+        on_trial: called with (moisture_pct, TrialRecord) after each finished trial.
+        require_existing: refuse to create the study (``calib resume``).
+    """
+
+    def __init__(self, study: Study, store: TrialStore, executor, *, budget: int | None = None,
+                 on_trial: Callable[[float, Any], None] | None = None, require_existing: bool = False) -> None:
+        self.study = study
+        self.store = store
+        self.executor = executor
+        self.budget = int(budget if budget is not None else study.optimizer.budget)
+        self.on_trial = on_trial
+        self.owner = owner_id()
+        if require_existing and store.find_study(study.name) is None:
+            raise StoreError(
+                f"study '{study.name}' is not in {study.storage_url}; start it with `calib run {study.path or 'STUDY.yaml'}`"
+            )
+        self.study_id = store.get_or_create_study(study.name, study.spec(), study.spec_hash())
+        self.inflight: dict[Any, _InFlight] = {}
+        self.cases: list[_Case] = []
+        self._last_beat = 0.0
+
+    # ------------------------------------------------------------------ setup
+    def _load_cases(self) -> None:
+        self.cases = []
+        for case in self.study.moistures:
+            c = _Case(case, CandidateOptimizer(self.study.parameters, self.study.optimizer, case.moisture_pct))
+            c.trials = self.store.trials(self.study_id, case.moisture_pct)
+            c.sample_key = deposit_test(self.study, case).key()
+            c.sample = self.store.load_sample(c.sample_key)
+            self.cases.append(c)
+
+    def summary(self) -> list[MoistureSummary]:
+        return [summarize(c.case.moisture_pct, c.trials, self.budget, c.sample_error) for c in self.cases]
+
+    # ------------------------------------------------------------------ dispatch
+    def _submit(self, key: str, fn, *args, info: _InFlight) -> None:
+        job = self.executor.submit(key, fn, *args)
+        self.inflight[job] = info
+
+    def _backend_args(self) -> tuple[str, dict[str, Any], float]:
+        b = self.study.backend
+        return b.name, dict(b.options), float(b.timeout_s)
+
+    def _submit_deposit(self, c: _Case) -> None:
+        name, options, timeout_s = self._backend_args()
+        test = deposit_test(self.study, c.case)
+        c.depositing = True
+        self._submit(f"deposit:{c.case.moisture_pct}", jobs.deposit, name, options, test.to_dict(), timeout_s,
+                     info=_InFlight("deposit", c.case.moisture_pct, time.monotonic()))
+
+    def _dispatch_trial(self, c: _Case, trial) -> None:
+        """Send every load of ``trial`` that has no run yet (reusing identical finished runs)."""
+        name, options, timeout_s = self._backend_args()
+        have = {round(r.normal_stress_kpa, 6) for r in self.store.runs(trial_id=trial.id)}
+        busy = {round(i.normal_stress_kpa, 6) for i in self.inflight.values() if i.trial_id == trial.id}
+        for point in c.case.points:
+            load = point.normal_stress_kpa
+            if round(load, 6) in have or round(load, 6) in busy:
+                continue
+            test = self.study.shear_test(c.case, load, dict(trial.params), packing=c.sample)
+            key = test.key()
+            previous = self.store.find_run(key)
+            if previous is not None:  # the exact same test finished before: reuse it
+                self.store.add_run(trial.id, load, previous.backend, key, "COMPLETE", result=previous.result(),
+                                   wall_s=previous.wall_s)
+                continue
+            self._submit(f"run:{c.case.moisture_pct}:{trial.number}:{load}", jobs.run_shear, name, options,
+                         test.to_dict(), timeout_s,
+                         info=_InFlight("run", c.case.moisture_pct, time.monotonic(), trial.id, load, key))
+        self._maybe_finish(c, trial)
+
+    def _propose(self, c: _Case) -> bool:
+        """Create and dispatch the next trial of ``c`` if the budget and batch rule allow."""
+        if c.sample is None or len(c.trials) >= self.budget:
+            return False
+        history = c.history()
+        if not c.optimizer.ready(history):
+            return False
+        values = c.optimizer.propose(history)
+        trial = self.store.create_trial(self.study_id, c.case.moisture_pct, values, number=len(c.trials))
+        c.trials.append(trial)
+        self._dispatch_trial(c, trial)
+        return True
+
+    # ------------------------------------------------------------------ results
+    def _case(self, moisture_pct: float) -> _Case:
+        return next(c for c in self.cases if c.case.moisture_pct == moisture_pct)
+
+    def _maybe_finish(self, c: _Case, trial) -> None:
+        runs = self.store.runs(trial_id=trial.id)
+        if len({round(r.normal_stress_kpa, 6) for r in runs}) < len(c.case.points):
+            return
+        failed = [r for r in runs if r.status != "COMPLETE"]
+        if failed:
+            reason = "; ".join(f"{r.normal_stress_kpa:g} kPa: {r.error}" for r in failed)
+            self.store.finish_trial(trial.id, "FAILED", error=reason)
+        else:
+            value, details = score(self.study, c.case, {r.normal_stress_kpa: r.tau_max_kpa for r in runs})
+            if math.isfinite(value):
+                self.store.finish_trial(trial.id, "COMPLETE", objective=value, details=details)
+            else:
+                self.store.finish_trial(trial.id, "FAILED", error=f"objective is not finite ({value})", details=details)
+        c.trials = self.store.trials(self.study_id, c.case.moisture_pct)
+        done = next(t for t in c.trials if t.id == trial.id)
+        if self.on_trial is not None:
+            self.on_trial(c.case.moisture_pct, done)
+
+    def _record(self, job, info: _InFlight, payload: dict[str, Any] | None, error: str | None) -> None:
+        c = self._case(info.moisture_pct)
+        if info.kind == "deposit":
+            c.depositing = False
+            if payload is not None and payload.get("ok"):
+                c.sample = Packing.from_dict(payload["packing"])
+                self.store.save_sample(c.sample_key, self.study_id, c.case.moisture_pct, c.sample)
+                c.sample_error = None
+            else:
+                c.sample_error = error or payload.get("error", "deposition failed")
+                log.error("moisture %g: deposition failed: %s", c.case.moisture_pct, c.sample_error)
+            return
+        name = self.study.backend.name
+        trial = next(t for t in c.trials if t.id == info.trial_id)
+        if payload is not None and payload.get("ok"):
+            result = ShearResult.from_dict(payload["result"])
+            self.store.add_run(trial.id, info.normal_stress_kpa, result.backend or name, info.test_key, "COMPLETE",
+                               result=result, wall_s=payload.get("wall_s"))
+        else:
+            reason = error or payload.get("error", "unknown failure")
+            self.store.add_run(trial.id, info.normal_stress_kpa, name, info.test_key, "FAILED", error=reason,
+                               wall_s=None if payload is None else payload.get("wall_s"))
+        self._maybe_finish(c, trial)
+
+    def _collect(self, timeout: float) -> None:
+        done, _ = self.executor.wait(list(self.inflight), timeout=timeout)
+        for job in done:
+            info = self.inflight.pop(job)
+            try:
+                payload, error = self.executor.result(job), None
+            except ExecutorError as exc:
+                payload, error = None, f"ExecutorError: {exc}"
+            self._record(job, info, payload, error)
+        self._enforce_timeouts()
+
+    def _enforce_timeouts(self) -> None:
+        """Fail jobs the workers could not stop themselves (e.g. Dask threads)."""
+        limit = float(self.study.backend.timeout_s) * 1.5 + 30.0
+        now = time.monotonic()
+        for job, info in list(self.inflight.items()):
+            if now - info.started > limit:
+                del self.inflight[job]
+                self._record(job, info, None, f"BackendTimeout: no result after {now - info.started:.0f} s "
+                                              f"(backend.timeout_s = {self.study.backend.timeout_s:g})")
+
+    def _beat(self) -> None:
+        now = time.monotonic()
+        if now - self._last_beat < HEARTBEAT_S:
+            return
+        self._last_beat = now
+        self.store.refresh_lock(self.study_id, "*", self.owner)
+        running = [t.id for c in self.cases for t in c.trials if t.state == "RUNNING"]
+        if running:
+            self.store.heartbeat(running)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> list[MoistureSummary]:
+        """Run until every moisture content has used its budget.
+
+        Raises:
+            Interrupted: on SIGINT (KeyboardInterrupt); the store stays consistent.
+            StudyConflict: another coordinator holds this study.
+        """
+        self.store.acquire_lock(self.study_id, "*", self.owner)
+        try:
+            self._load_cases()
+            while True:  # _fill also finishes what an earlier coordinator left RUNNING
+                self._fill()
+                if not self.inflight:
+                    break
+                self._collect(timeout=HEARTBEAT_S)
+                self._beat()
+        except KeyboardInterrupt:
+            raise Interrupted(
+                f"interrupted; finished trials are kept. Continue with `calib resume {self.study.path or 'STUDY.yaml'}`"
+            ) from None
+        finally:
+            self.store.release_lock(self.study_id, "*", self.owner)
+        return self.summary()
+
+    def _fill(self) -> None:
+        for c in self.cases:
+            if c.sample is None and not c.depositing and c.sample_error is None:
+                self._submit_deposit(c)
+            elif c.sample is not None:
+                for t in c.trials:  # a sample that just arrived: dispatch trials waiting for it
+                    if t.state == "RUNNING" and not any(i.trial_id == t.id for i in self.inflight.values()):
+                        self._dispatch_trial(c, t)
+        progressed = True
+        while progressed and self._jobs_running() < self.executor.slots:
+            progressed = False
+            for c in self.cases:  # round-robin over moistures, in order
+                if self._jobs_running() >= self.executor.slots:
+                    break
+                progressed |= self._propose(c)
+
+    def _jobs_running(self) -> int:
+        return len(self.inflight)
+
+
+def run_study(study: Study, *, executor=None, store: TrialStore | None = None, budget: int | None = None,
+              on_trial=None, require_existing: bool = False) -> list[MoistureSummary]:
+    """Create or continue ``study`` and run it to its budget; see :class:`Calibrator`."""
+    from calib.executors import make_executor
+
+    own_store = store is None
+    own_executor = executor is None
+    store = store or TrialStore(study.storage_url)
+    try:
+        if executor is None:
+            spec = study.executor
+            executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
+        cal = Calibrator(study, store, executor, budget=budget, on_trial=on_trial, require_existing=require_existing)
+        return cal.run()
+    finally:
+        if own_executor and executor is not None:
+            executor.close()
+        if own_store:
+            store.close()
