@@ -1,0 +1,105 @@
+"""Test doubles (tests only): a closed-form backend and an inline executor.
+
+`AnalyticBackend` stands in for a shear-box simulation where a test needs the
+calibration loop, not the physics: its peak shear stress follows a
+Mohr–Coulomb line whose intercept grows with bond strength and whose slope
+grows with rolling resistance, like the paper's Fig. 6 observations. It can
+be told to fail (raise, return NaN) at given cohesions to exercise the failure
+paths. `InlineExecutor` runs jobs synchronously in this process, so a test can
+register doubles in the backend registry.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.backends.base import BACKENDS, Backend, ShearResult, ShearTest
+from calib.errors import BackendError
+
+CALLS: list[str] = []
+
+
+def analytic_tau_kpa(normal_stress_kpa: float, cohesion_pa: float, eta: float) -> float:
+    """tau = c(cohesion) + sigma * tan(phi(eta)): intercept from bonds, slope from rolling resistance."""
+    c_kpa = 4.0 * math.log10(max(cohesion_pa, 1.0)) - 8.0
+    phi = math.radians(22.0 + 60.0 * eta)
+    return c_kpa + normal_stress_kpa * math.tan(phi)
+
+
+class AnalyticBackend(Backend):
+    name = "analytic"
+    supported_effects = frozenset()
+
+    def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
+        p = test.particle
+        CALLS.append(test.key())
+        fail_above = self.options.get("fail_above_pa")
+        if fail_above is not None and p.cohesion_normal_pa > fail_above:
+            raise BackendError(f"bond strength {p.cohesion_normal_pa:.3g} Pa blew the packing apart (test double)")
+        nan_above = self.options.get("nan_above_pa")
+        tau = analytic_tau_kpa(test.normal_stress_kpa, p.cohesion_normal_pa, p.eta_roll)
+        if self.options.get("sleep_s"):
+            time.sleep(float(self.options["sleep_s"]))
+        x = np.linspace(0.0, 3.0, 31)
+        curve = tau * np.sin(np.clip(x / 2.0, 0, 1) * math.pi / 2)
+        if nan_above is not None and p.cohesion_normal_pa > nan_above:
+            curve[5] = math.nan
+        tau_max, at = ShearResult.peak(x, np.nan_to_num(curve))
+        return ShearResult(
+            displacement_mm=x,
+            shear_force_n=curve * 3.6,
+            shear_stress_kpa=curve,
+            plate_z_mm=np.full_like(x, 30.0),
+            normal_stress_kpa=np.full_like(x, test.normal_stress_kpa),
+            tau_max_kpa=tau_max,
+            displacement_at_peak_mm=at,
+            counts={"spheres": 0},
+        )
+
+    def deposit(self, test: ShearTest):
+        from calib.backends.base import Packing
+
+        rng = np.random.default_rng(test.seed)
+        return Packing(rng.uniform(0, 10, (4, 3)), np.full(4, 0.9), {"unbalanced_force": 0.0, "coordination": 0.0})
+
+
+class _InlineJob:
+    def __init__(self, key: str, value: Any = None, error: BaseException | None = None) -> None:
+        self.key, self.value, self.error, self.attempts = key, value, error, 1
+
+
+class InlineExecutor:
+    """Runs each job at submit time in this process (slots: how many the calibrator may keep in flight)."""
+
+    def __init__(self, slots: int = 1) -> None:
+        self.slots = slots
+        self.submitted: list[str] = []
+
+    def submit(self, key, fn, /, *args, **kwargs):
+        self.submitted.append(key)
+        try:
+            return _InlineJob(key, fn(*args, **kwargs))
+        except BaseException as exc:  # noqa: BLE001 - re-raised by result()
+            return _InlineJob(key, error=exc)
+
+    def wait(self, jobs, timeout=None):
+        return list(jobs), []
+
+    def result(self, job):
+        if job.error is not None:
+            raise job.error
+        return job.value
+
+    def close(self) -> None:
+        pass
+
+
+def register_analytic():
+    """Put AnalyticBackend in the registry; returns an undo callable."""
+    BACKENDS["analytic"] = lambda: AnalyticBackend
+    return lambda: BACKENDS.pop("analytic", None)
