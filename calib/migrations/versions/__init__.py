@@ -1,0 +1,1 @@
+"""Frozen Alembic revisions: each declares its tables as they were then."""

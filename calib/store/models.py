@@ -1,0 +1,128 @@
+"""SQLAlchemy 2 ORM models of the trial store (the live schema, at head).
+
+The tables are created and changed only by the Alembic revisions in
+``calib/migrations/versions/``; those revisions declare the tables as they
+were and never import this module. ``tests/store`` checks that a database
+upgraded to head matches this metadata.
+
+Conventions:
+
+* Timestamps are UTC (``DateTime(timezone=True)``); SQLite gives them back
+  naive and the store re-attaches UTC.
+* ``moisture_pct`` is rounded to 3 decimals and ``normal_stress_kpa`` to 4
+  before they are written or compared, so that equal loads compare equal on
+  every database.
+* JSON columns hold plain JSON: non-finite floats are written as the strings
+  ``"NaN"``, ``"Infinity"`` and ``"-Infinity"`` (``float()`` reads them back).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+#: Trial states. RUNNING until the coordinator finishes it.
+TRIAL_STATES = ("RUNNING", "COMPLETE", "FAILED", "PRUNED")
+#: Run states: a run row is written only once the backend call has ended.
+RUN_STATES = ("COMPLETE", "FAILED")
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class StudyRow(Base):
+    __tablename__ = "studies"
+    __table_args__ = (UniqueConstraint("name", name="uq_studies_name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(255), nullable=False)
+    spec_json: Mapped[dict[str, Any]] = mapped_column(JSON, nullable=False)
+    spec_hash: Mapped[str] = mapped_column(String(64), nullable=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+    calib_version: Mapped[str] = mapped_column(String(32), nullable=False)
+
+    trials: Mapped[list["TrialRow"]] = relationship(back_populates="study")
+
+
+class TrialRow(Base):
+    __tablename__ = "trials"
+    __table_args__ = (UniqueConstraint("study_id", "moisture_pct", "number", name="uq_trials_study_moisture_number"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", name="fk_trials_study"), nullable=False, index=True)
+    moisture_pct: Mapped[float] = mapped_column(Float, nullable=False)
+    number: Mapped[int] = mapped_column(Integer, nullable=False)
+    params_json: Mapped[dict[str, Any]] = mapped_column(JSON, nullable=False)
+    state: Mapped[str] = mapped_column(String(16), nullable=False)
+    objective: Mapped[float | None] = mapped_column(Float, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    details_json: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+    study: Mapped[StudyRow] = relationship(back_populates="trials")
+    runs: Mapped[list["RunRow"]] = relationship(back_populates="trial")
+
+
+class RunRow(Base):
+    __tablename__ = "runs"
+    __table_args__ = (UniqueConstraint("trial_id", "normal_stress_kpa", name="uq_runs_trial_load"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", name="fk_runs_trial"), nullable=False, index=True)
+    normal_stress_kpa: Mapped[float] = mapped_column(Float, nullable=False)
+    backend: Mapped[str] = mapped_column(String(64), nullable=False)
+    test_key: Mapped[str] = mapped_column(String(64), nullable=False, index=True)
+    status: Mapped[str] = mapped_column(String(16), nullable=False)
+    tau_max_kpa: Mapped[float | None] = mapped_column(Float, nullable=True)
+    displacement_at_peak_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    result_json: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    wall_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+
+    trial: Mapped[TrialRow] = relationship(back_populates="runs")
+
+
+class SampleRow(Base):
+    """A deposited sample (Packing), shared by every candidate of one moisture."""
+
+    __tablename__ = "samples"
+
+    key: Mapped[str] = mapped_column(String(128), primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", name="fk_samples_study"), nullable=False, index=True)
+    moisture_pct: Mapped[float] = mapped_column(Float, nullable=False)
+    digest: Mapped[str] = mapped_column(String(64), nullable=False)
+    count: Mapped[int] = mapped_column(Integer, nullable=False)
+    packing: Mapped[bytes] = mapped_column(LargeBinary, nullable=False)  # np.savez_compressed bytes
+    meta_json: Mapped[dict[str, Any]] = mapped_column(JSON, nullable=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+
+
+class LockRow(Base):
+    """A coordinator's lease on a study scope (a moisture, or "*" for all)."""
+
+    __tablename__ = "locks"
+    __table_args__ = (UniqueConstraint("study_id", "scope", name="uq_locks_study_scope"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", name="fk_locks_study"), nullable=False)
+    scope: Mapped[str] = mapped_column(String(64), nullable=False)
+    owner: Mapped[str] = mapped_column(String(255), nullable=False)
+    acquired_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+    heartbeat_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
