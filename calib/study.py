@@ -542,7 +542,8 @@ def _choice(ctx: _Ctx, value: Any, path: str, choices: Iterable[str]) -> str:
     if not isinstance(value, str):
         raise ctx.fail(path, f"must be one of {', '.join(choices)}, got {_type_name(value)}")
     if value not in choices:
-        close = difflib.get_close_matches(value, choices, n=1, cutoff=0.6)
+        same_case = [c for c in choices if c.lower() == value.lower()]
+        close = same_case or difflib.get_close_matches(value, choices, n=1, cutoff=0.6)
         hint = f"; did you mean '{close[0]}'?" if close else ""
         raise ctx.fail(path, f"must be one of {', '.join(choices)}, got '{value}'{hint}")
     return value
@@ -776,7 +777,7 @@ def _parse_lab(ctx: _Ctx, node: Any, base_dir: Path) -> tuple[MoistureCase, ...]
         for k in ("materials", "shear_strength"):
             if lab.get(k) is None:
                 raise StudyError(f"{ctx.label}: {p}.{k} is required but missing (a CSV path relative to the study file)")
-        cases = _parse_csvs(ctx, lab, base_dir)
+        cases = _parse_csvs(ctx, lab, base_dir, subset=lab.get("moisture_pct") is not None)
     if lab.get("moisture_pct") is not None:
         cases = _select(ctx, cases, lab["moisture_pct"], f"{p}.moisture_pct")
     else:
@@ -838,7 +839,13 @@ def _csv_path(ctx: _Ctx, value: Any, path: str, base_dir: Path) -> Path:
     return p if p.is_absolute() else base_dir / p
 
 
-def _parse_csvs(ctx: _Ctx, lab: Mapping[str, Any], base_dir: Path) -> list[MoistureCase]:
+def _parse_csvs(ctx: _Ctx, lab: Mapping[str, Any], base_dir: Path, subset: bool) -> list[MoistureCase]:
+    """Cases from the two CSV files.
+
+    Shear-strength rows of a moisture absent from the materials file are an
+    error unless ``lab.moisture_pct`` picks a subset (then only the picked
+    moistures must be complete).
+    """
     mat_path = _csv_path(ctx, lab["materials"], "lab.materials", base_dir)
     shear_path = _csv_path(ctx, lab["shear_strength"], "lab.shear_strength", base_dir)
     mat_where = ctx.at(f"lab.materials ({lab['materials']})")
@@ -856,7 +863,7 @@ def _parse_csvs(ctx: _Ctx, lab: Mapping[str, Any], base_dir: Path) -> list[Moist
         labels.append(f"moisture {x:g}")
     _check_duplicates(ctx, cases, f"lab.materials ({lab['materials']})", labels)
     orphans = [m for m, _ in groups if not any(same_moisture(m, c.moisture_pct) for c in cases)]
-    if orphans:
+    if orphans and not subset:
         raise StudyError(
             f"{shear_where}: moisture_pct {', '.join(f'{m:g}' for m in orphans)} has shear-strength rows but no row "
             f"in lab.materials ({lab['materials']}); add its density, friction angle and time step there"
