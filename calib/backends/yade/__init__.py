@@ -1,0 +1,126 @@
+"""The Yade backend: the paper's procedure run by real Yade 2023.02a.
+
+Yade runs in its own process with its own Python (Debian's ``yade`` package,
+``apt-get install -y yade``); :mod:`calib.backends.yade.driver` starts it on
+:mod:`script.py <calib.backends.yade.script>` with the test as JSON and reads
+the result back. Nothing here imports Yade.
+
+Usage::
+
+    from calib.backends.yade import YadeBackend
+    result = YadeBackend(timeout_s=600).run(test)      # a ShearResult
+    packing = YadeBackend().deposit(test)              # steps 1-2 only
+
+Options: ``yade_executable`` (default ``"yade"``; the environment variable
+``CALIB_YADE`` overrides it), ``timeout_s`` (wall-clock limit of one Yade
+process, default 6 h; None for none).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, ClassVar
+
+from calib.backends.base import Backend, Packing, ShearResult, ShearTest
+from calib.backends.yade import driver
+from calib.errors import BackendCrashed, BackendError
+
+DEFAULT_TIMEOUT_S = 6 * 3600.0
+
+
+class YadeBackend(Backend):
+    """Runs one ShearTest in a Yade child process (see the module docstring).
+
+    Capabilities: bond re-formation (``setCohesionOnNewContacts``) and the
+    wall friction angle are native to Yade; the rolling-stiffness and
+    twist-limit bases are fixed by Yade's CohFrictMat law (Eqs. 15 and 20)
+    and consolidation cohesion does not exist there, so tests that switch
+    those on are refused by :meth:`Backend.validate`.
+    """
+
+    name: ClassVar[str] = "yade"
+    supported_effects: ClassVar[frozenset[str]] = frozenset({"bond_reformation", "wall_friction_deg"})
+    accepts_packing: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        keep_workdir: bool = False,
+        workdir_root: str | Path | None = None,
+        yade_executable: str | None = None,
+        timeout_s: float | None = DEFAULT_TIMEOUT_S,
+        **options: Any,
+    ) -> None:
+        super().__init__(keep_workdir=keep_workdir, workdir_root=workdir_root, **options)
+        if timeout_s is not None and not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
+            raise BackendError(f"yade option timeout_s must be a positive number of seconds or None, got {timeout_s!r}")
+        self.yade_executable = yade_executable
+        self.timeout_s = None if timeout_s is None else float(timeout_s)
+
+    # ------------------------------------------------------------------ helpers
+    def executable(self) -> str:
+        """The resolved Yade launcher (raises BackendUnavailable if absent)."""
+        return driver.resolve_executable(self.yade_executable)
+
+    def version(self) -> str:
+        exe = self.executable()
+        return "Yade " + driver.yade_version(exe)
+
+    def validate(self, test: ShearTest) -> None:
+        super().validate(test)
+        if test.packing is not None and test.packing.count == 0:
+            raise BackendError("packing has no spheres; deposit one first or leave packing unset")
+        if test.fidelity.deposit_max_steps < 1 and test.packing is None:
+            raise BackendError(
+                f"fidelity.deposit_max_steps must be >= 1 to deposit in Yade, got {test.fidelity.deposit_max_steps}"
+            )
+
+    # ------------------------------------------------------------------ contract
+    def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
+        run = self._run_child("shear", test, workdir)
+        try:
+            result = ShearResult.from_dict(run.result)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BackendCrashed(
+                f"Yade's result.json lacks or garbles field {exc}. Last lines of its log:\n{driver.log_tail(run.log_path)}"
+            ) from exc
+        result.backend = self.name
+        result.backend_version = run.result.get("yade_version") or result.backend_version
+        return result
+
+    def deposit(self, test: ShearTest) -> Packing:
+        """Steps 1-2 in Yade: generate and settle under gravity.
+
+        Yade's gravity deposition stalls at an unbalanced force of 0.1-0.3, so
+        it stops at ``fidelity.deposit_unbalanced`` or after
+        ``fidelity.deposit_max_steps`` steps, whichever comes first;
+        ``meta['converged']`` says which.
+
+        Raises:
+            BackendError: Yade is missing, crashed, or timed out.
+        """
+        self.validate(test.replace(packing=None))
+        root = None if self.workdir_root is None else str(self.workdir_root)
+        if root is not None:
+            Path(root).mkdir(parents=True, exist_ok=True)
+        workdir = Path(tempfile.mkdtemp(prefix=f"calib-{self.name}-deposit-", dir=root))
+        try:
+            run = self._run_child("deposit", test.replace(packing=None), workdir)
+        finally:
+            if not self.keep_workdir:
+                shutil.rmtree(workdir, ignore_errors=True)
+        data = run.result.get("packing")
+        if not isinstance(data, dict):
+            raise BackendCrashed("Yade's deposit result has no packing")
+        packing = Packing.from_dict(data)
+        if not math.isfinite(float(packing.meta.get("unbalanced_force", math.nan))):
+            raise BackendCrashed("Yade's deposit reported a non-finite unbalanced force")
+        return packing
+
+    def _run_child(self, job: str, test: ShearTest, workdir: Path) -> driver.YadeRun:
+        exe = self.executable()
+        version = driver.yade_version(exe)
+        config = {"job": job, "test": test.to_dict(), "calib_expects_yade": version}
+        return driver.run_yade(config, Path(workdir), exe, self.timeout_s, threads=test.threads)
