@@ -1,0 +1,703 @@
+"""Executors: where the coordinator's jobs run (local processes or Dask).
+
+Contract of every :class:`Executor`:
+
+* **Workers only compute.** A job is a plain picklable callable plus its
+  arguments (a top-level function of an importable module, picklable
+  arguments). Its return value comes back to the coordinator, which is the
+  only writer of the trial store; a worker never opens the store.
+* **Results are values.** Return values and exceptions travel pickled over the
+  executor's own channel; a job printing to stdout or stderr cannot corrupt
+  them. Local workers send their stdout to stderr, so that the coordinator's
+  stdout carries only what the coordinator writes.
+* **Faults.** A worker process that dies while running a job (killed by a
+  signal, by the out-of-memory killer, by ``os._exit`` or by a segfault inside
+  the job) loses only that job: it is resubmitted transparently and results
+  that already came back stay available. A job that is lost more than
+  ``max_retries`` times (so it was started ``max_retries + 1`` times) ends in
+  :class:`~calib.errors.ExecutorError` whose message names the job's key and
+  the reason. An exception raised by the job function itself is not a fault:
+  :meth:`Executor.result` re-raises it unchanged (with the worker's traceback
+  as its ``__cause__`` locally).
+* **Threads.** ``submit``, ``wait`` and ``result`` may be called from any one
+  coordinator thread; they do not block each other's progress (jobs run and
+  results are collected in the background).
+* **Order.** Jobs start in submission order (a resubmitted job goes first);
+  they finish in whatever order they finish. Which candidate runs on which
+  worker is not recorded in results, so results do not depend on the number of
+  workers.
+
+Names resolve through :data:`EXECUTORS`; :func:`make_executor` builds one
+from a study's ``executor:`` mapping.
+"""
+
+from __future__ import annotations
+
+import abc
+import collections
+import concurrent.futures as cf
+import difflib
+import logging
+import multiprocessing
+import multiprocessing.connection as mpc
+import os
+import pickle
+import signal
+import sys
+import threading
+import traceback
+from typing import Any, Callable, Iterable
+
+from calib.errors import ExecutorError
+
+__all__ = ["Job", "Executor", "LocalExecutor", "DaskExecutor", "EXECUTORS", "make_executor"]
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- job handle
+
+
+class Job:
+    """Handle of one submitted job (opaque apart from ``key`` and ``attempts``).
+
+    Attributes:
+        key: the caller's label (e.g. ``"trial-12/load-2"``); it appears in
+            every error about this job.
+        attempts: how many times the job has been started on a worker so far
+            (1 for a job that ran once; more after its worker was lost).
+    """
+
+    __slots__ = ("key", "attempts", "_owner", "_payload", "_future", "_reasons")
+
+    def __init__(self, key: str, owner: "Executor", payload: bytes) -> None:
+        self.key = key
+        self.attempts = 0
+        self._owner = owner
+        self._payload = payload
+        self._future: Any = None
+        self._reasons: list[str] = []
+
+    def done(self) -> bool:
+        """Whether the job has finished (with a value or an error)."""
+        return self._future is not None and self._future.done()
+
+    def __repr__(self) -> str:
+        state = "done" if self.done() else "pending"
+        return f"<Job {self.key!r} {state} attempts={self.attempts}>"
+
+
+def _run_payload(payload: bytes) -> Any:
+    """Worker side: unpickle ``(fn, args, kwargs)`` and call it."""
+    fn, args, kwargs = pickle.loads(payload)
+    return fn(*args, **kwargs)
+
+
+class _RemoteTraceback(Exception):
+    """Carries a worker's formatted traceback as the ``__cause__`` of its exception."""
+
+    def __init__(self, tb: str) -> None:
+        super().__init__(tb)
+        self.tb = tb
+
+    def __str__(self) -> str:
+        return self.tb
+
+
+# --------------------------------------------------------------------------- base
+
+
+class Executor(abc.ABC):
+    """Runs jobs on workers and hands their results back to the coordinator.
+
+    See the module docstring for the contract (workers only compute, results
+    are values, fault semantics). Use as a context manager or call
+    :meth:`close`.
+    """
+
+    name: str = "base"
+
+    def __init__(self, max_retries: int = 2) -> None:
+        if not isinstance(max_retries, int) or isinstance(max_retries, bool) or max_retries < 0:
+            raise ExecutorError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+        self.max_retries = max_retries
+        self._closed = False
+
+    # ------------------------------------------------------------------ interface
+    @property
+    @abc.abstractmethod
+    def slots(self) -> int:
+        """How many jobs run at once (one per worker process)."""
+
+    def submit(self, key: str, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Job:
+        """Queue ``fn(*args, **kwargs)`` to run on a worker.
+
+        Args:
+            key: a label for the job, used in error messages (need not be unique).
+            fn: a picklable callable (a top-level function of an importable module).
+            *args, **kwargs: picklable arguments.
+        Returns:
+            The job's handle.
+        Raises:
+            ExecutorError: the executor is closed, or ``fn``/arguments cannot be pickled.
+        """
+        if self._closed:
+            raise ExecutorError(f"cannot submit job {key!r}: the {self.name} executor is closed")
+        if not isinstance(key, str):
+            raise ExecutorError(f"job key must be a str, got {type(key).__name__}")
+        try:
+            payload = pickle.dumps((fn, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:
+            raise ExecutorError(
+                f"job {key!r} cannot be sent to a worker ({type(exc).__name__}: {exc}); job functions must be "
+                f"top-level functions of an importable module and their arguments picklable"
+            ) from exc
+        job = Job(key, self, payload)
+        self._submit(job)
+        return job
+
+    def wait(self, jobs: Iterable[Job], timeout: float | None = None) -> tuple[list[Job], list[Job]]:
+        """Block until at least one of ``jobs`` is done, or ``timeout`` seconds pass.
+
+        Args:
+            jobs: handles from this executor's :meth:`submit`.
+            timeout: seconds; ``None`` waits as long as it takes.
+        Returns:
+            ``(done, pending)``, each in the order given. ``done`` is empty only
+            after a timeout (or when ``jobs`` is empty). A job that failed is done.
+        Raises:
+            ExecutorError: a handle belongs to another executor.
+        """
+        jobs = list(jobs)
+        for job in jobs:
+            if not isinstance(job, Job) or job._owner is not self:
+                raise ExecutorError(f"wait() got {job!r}, which was not submitted to this executor")
+        if jobs and not any(job.done() for job in jobs):
+            self._wait_any(jobs, timeout)
+        done = [job for job in jobs if job.done()]
+        pending = [job for job in jobs if not job.done()]
+        return done, pending
+
+    def result(self, job: Job) -> Any:
+        """The job's return value, waiting for it if need be.
+
+        Returns:
+            What the job function returned.
+        Raises:
+            ExecutorError: the job's worker was lost more than ``max_retries``
+                times (the message names the key and the reason), or the
+                executor was closed before the job finished.
+            Exception: whatever the job function itself raised, re-raised.
+        """
+        if not isinstance(job, Job) or job._owner is not self:
+            raise ExecutorError(f"result() got {job!r}, which was not submitted to this executor")
+        return self._result(job)
+
+    def close(self) -> None:
+        """Stop the workers and release everything; idempotent.
+
+        Jobs still queued or running end with ExecutorError; results already
+        finished stay readable through :meth:`result`.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        self._close()
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ to implement
+    @abc.abstractmethod
+    def _submit(self, job: Job) -> None:
+        """Start ``job`` (its pickled ``(fn, args, kwargs)`` is ``job._payload``)."""
+
+    @abc.abstractmethod
+    def _wait_any(self, jobs: list[Job], timeout: float | None) -> None:
+        """Return when one of ``jobs`` is done or ``timeout`` passed."""
+
+    @abc.abstractmethod
+    def _result(self, job: Job) -> Any:
+        """Return the value of ``job`` or raise as :meth:`result` documents."""
+
+    @abc.abstractmethod
+    def _close(self) -> None:
+        """Release the workers (called once)."""
+
+
+def _describe_exit(exitcode: int | None) -> str:
+    """'killed by SIGKILL' / 'exited with code 3' for a worker's exit code."""
+    if exitcode is None:
+        return "worker stopped answering"
+    if exitcode < 0:
+        try:
+            return f"worker killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"worker killed by signal {-exitcode}"
+    return f"worker exited with code {exitcode}"
+
+
+# --------------------------------------------------------------------------- local processes
+
+# messages from a worker: (status, data)
+_OK, _RAISED, _UNPICKLABLE_EXC, _UNPICKLABLE_RESULT, _ABORTED, _READY = range(6)
+
+
+def _worker_main(conn: mpc.Connection) -> None:
+    """Entry point of a local worker process: run payloads until told to stop.
+
+    An empty message, or the coordinator's end of the pipe closing, stops it.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
+    try:
+        sys.stdout.flush()
+        os.dup2(2, 1)  # keep the coordinator's stdout for the coordinator
+    except OSError:
+        pass
+    try:
+        conn.send((_READY, os.getpid()))
+    except (OSError, ValueError):
+        return
+    while True:
+        try:
+            payload = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        if not payload:
+            return
+        try:
+            value = _run_payload(payload)
+        except Exception as exc:
+            tb = "".join(traceback.format_exception(exc))
+            try:
+                blob = pickle.dumps(exc, protocol=pickle.HIGHEST_PROTOCOL)
+                pickle.loads(blob)  # some exceptions pickle but cannot be rebuilt
+                msg = (_RAISED, (blob, tb))
+            except Exception:
+                msg = (_UNPICKLABLE_EXC, (f"{type(exc).__name__}: {exc}", tb))
+        except BaseException as exc:  # SystemExit, KeyboardInterrupt raised inside the job
+            msg = (_ABORTED, f"{type(exc).__name__}: {exc}")
+        else:
+            try:
+                msg = (_OK, pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+            except Exception as exc:
+                msg = (_UNPICKLABLE_RESULT, f"{type(exc).__name__}: {exc}")
+        try:
+            conn.send(msg)
+        except (OSError, ValueError):
+            return
+
+
+class _Slot:
+    """One worker process, its pipe and the job it runs (manager thread only)."""
+
+    __slots__ = ("process", "conn", "job", "ready")
+
+    def __init__(self, ctx: Any) -> None:
+        parent, child = ctx.Pipe(duplex=True)
+        self.process = ctx.Process(target=_worker_main, args=(child,), name="calib-worker", daemon=True)
+        self.process.start()
+        child.close()
+        self.conn = parent
+        self.job: Job | None = None
+        self.ready = False  # the worker said it is up; only then does it get jobs
+
+
+class LocalExecutor(Executor):
+    """A pool of worker processes on this machine, one job per process at a time.
+
+    Workers are started with the ``spawn`` method: the coordinator holds
+    threads (this executor's manager, Numba's and BLAS's thread pools, a Dask
+    client, the store's connection pool), and ``fork`` copies a process whose
+    other threads may hold locks, which can deadlock the child. ``forkserver``
+    avoids that too but leaves a server process behind for the life of the
+    coordinator. ``spawn`` costs one interpreter start and the imports per
+    worker (about a second), paid once per worker: workers live until
+    :meth:`close` (or until they die, when one replacement is started). It is
+    also what Dask's nanny uses, so job functions behave the same on both
+    executors.
+
+    Fault handling: each worker runs one job at a time, so the executor knows
+    which job a dead worker was running. That job, and only that one, is
+    charged an attempt and put back at the head of the queue; the worker is
+    replaced. Jobs waiting in the queue and jobs on other workers are not
+    touched. A job started ``max_retries + 1`` times that lost its worker each
+    time fails with ExecutorError.
+
+    Args:
+        workers: number of worker processes; default ``os.cpu_count()``.
+        max_retries: resubmissions allowed for a job whose worker died.
+    """
+
+    name = "local"
+
+    #: workers dying before they ever ran a job, in a row, before the executor gives up
+    STARTUP_DEATHS_LIMIT = 5
+
+    def __init__(self, workers: int | None = None, max_retries: int = 2) -> None:
+        super().__init__(max_retries)
+        if workers is None:
+            workers = os.cpu_count() or 1
+        if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+            raise ExecutorError(f"workers must be an integer >= 1, got {workers!r}")
+        self._workers = workers
+        self._ctx = multiprocessing.get_context("spawn")
+        self._lock = threading.Lock()
+        self._queue: collections.deque[Job] = collections.deque()
+        self._stopping = False
+        self._fatal: str | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        self._slots = [_Slot(self._ctx) for _ in range(workers)]
+        self._manager = threading.Thread(target=self._manage, name="calib-local-executor", daemon=True)
+        self._manager.start()
+
+    @property
+    def slots(self) -> int:
+        return self._workers
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the current workers (for diagnostics)."""
+        return [s.process.pid for s in list(self._slots) if s.process.pid is not None]
+
+    # ------------------------------------------------------------------ caller side
+    def _submit(self, job: Job) -> None:
+        job._future = cf.Future()
+        with self._lock:
+            if self._fatal is not None:
+                job._future.set_exception(ExecutorError(f"job {job.key!r} not run: {self._fatal}"))
+                return
+            self._queue.append(job)
+        self._wake()
+
+    def _wait_any(self, jobs: list[Job], timeout: float | None) -> None:
+        cf.wait([job._future for job in jobs], timeout=timeout, return_when=cf.FIRST_COMPLETED)
+
+    def _result(self, job: Job) -> Any:
+        status, data = job._future.result()
+        if status == _OK:
+            return pickle.loads(data)
+        if status == _RAISED:
+            blob, tb = data
+            exc = pickle.loads(blob)  # a fresh object each call, so tracebacks do not pile up
+            exc.__cause__ = _RemoteTraceback(tb)
+            raise exc
+        if status == _UNPICKLABLE_EXC:
+            text, tb = data
+            raise ExecutorError(f"job {job.key!r} raised {text} (the exception could not be pickled)") from (
+                _RemoteTraceback(tb)
+            )
+        if status == _UNPICKLABLE_RESULT:
+            raise ExecutorError(f"job {job.key!r} returned a value that cannot be pickled ({data}); return plain data")
+        raise ExecutorError(f"job {job.key!r} tried to stop its worker ({data}); raise an exception instead")
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:  # closed, or the pipe is full (then the manager wakes anyway)
+            pass
+
+    def _close(self) -> None:
+        with self._lock:
+            self._stopping = True
+        self._wake()
+        self._manager.join()
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    # ------------------------------------------------------------------ manager thread
+    def _manage(self) -> None:
+        startup_deaths = 0
+        try:
+            while True:
+                with self._lock:
+                    if self._stopping:
+                        break
+                self._dispatch()
+                listening = [s.conn for s in self._slots if s.job is not None or not s.ready]
+                ready = mpc.wait([self._wake_r] + listening + [s.process.sentinel for s in self._slots])
+                if self._wake_r in ready:
+                    try:
+                        while os.read(self._wake_r, 4096):
+                            pass
+                    except BlockingIOError:
+                        pass
+                for i, slot in enumerate(self._slots):
+                    if slot.conn in ready or slot.process.sentinel in ready:
+                        was_ready = slot.ready
+                        alive = self._service(i)
+                        if not alive and not was_ready:
+                            startup_deaths += 1
+                        elif alive and not was_ready and self._slots[i].ready:
+                            startup_deaths = 0
+                if startup_deaths >= self.STARTUP_DEATHS_LIMIT:
+                    raise ExecutorError(
+                        f"local worker processes keep dying at start-up ({startup_deaths} in a row); "
+                        f"see their messages on stderr"
+                    )
+        except BaseException as exc:  # never leave callers waiting on a dead manager
+            reason = str(exc) if isinstance(exc, ExecutorError) else f"the local executor failed: {exc!r}"
+            log.error("%s", reason)
+            with self._lock:
+                self._fatal = reason
+        finally:
+            self._stop_workers()
+
+    def _dispatch(self) -> None:
+        """Hand queued jobs to idle, live workers."""
+        for slot in self._slots:
+            if slot.job is not None or not slot.ready:
+                continue
+            with self._lock:
+                if not self._queue:
+                    return
+                job = self._queue.popleft()
+            job.attempts += 1
+            slot.job = job
+            try:
+                slot.conn.send_bytes(job._payload)
+            except OSError:  # the worker died before taking it: not the job's fault
+                job.attempts -= 1
+                slot.job = None
+                with self._lock:
+                    self._queue.appendleft(job)
+
+    def _service(self, i: int) -> bool:
+        """Collect a result from worker ``i`` or handle its death; False if it died."""
+        slot = self._slots[i]
+        if (slot.job is not None or not slot.ready) and slot.conn.poll():
+            try:
+                msg = slot.conn.recv()
+            except (EOFError, OSError):
+                msg = None
+            except Exception as exc:  # a result that cannot be rebuilt here
+                msg = (_UNPICKLABLE_RESULT, f"{type(exc).__name__}: {exc}")
+            if msg is not None and msg[0] == _READY:
+                slot.ready = True
+                return True
+            if msg is not None and slot.job is not None:
+                job, slot.job = slot.job, None
+                job._future.set_result(msg)
+                return True
+        elif slot.process.is_alive():
+            return True
+        # the worker is gone (or going): reap it, charge its job, start another
+        slot.process.join(timeout=5)
+        if slot.process.is_alive():
+            slot.process.kill()
+            slot.process.join()
+        reason = _describe_exit(slot.process.exitcode)
+        slot.conn.close()
+        job = slot.job
+        slot.job = None
+        self._slots[i] = _Slot(self._ctx)
+        if job is not None:
+            job._reasons.append(reason)
+            if job.attempts > self.max_retries:
+                job._future.set_exception(
+                    ExecutorError(
+                        f"job {job.key!r} failed: {reason} each of the {job.attempts} times it ran "
+                        f"({'; '.join(job._reasons)}); gave up after max_retries={self.max_retries} resubmissions"
+                    )
+                )
+            else:
+                log.warning("job %r lost (%s); resubmitting (attempt %d)", job.key, reason, job.attempts + 1)
+                with self._lock:
+                    self._queue.appendleft(job)
+        return False
+
+    def _stop_workers(self) -> None:
+        """Stop every worker and fail what is still queued or running."""
+        for slot in self._slots:
+            try:
+                if slot.job is None:
+                    slot.conn.send_bytes(b"")  # polite stop
+                else:
+                    slot.process.terminate()
+            except OSError:
+                pass
+        for slot in self._slots:
+            slot.process.join(timeout=5)
+            if slot.process.is_alive():
+                slot.process.kill()
+                slot.process.join()
+            slot.conn.close()
+            slot.process.close()
+        with self._lock:
+            reason = self._fatal or "the executor was closed before it finished"
+            stranded = list(self._queue) + [s.job for s in self._slots if s.job is not None]
+            self._queue.clear()
+        for job in stranded:
+            if not job._future.done():
+                job._future.set_exception(ExecutorError(f"job {job.key!r} did not finish: {reason}"))
+        for slot in self._slots:
+            slot.job = None
+
+
+# --------------------------------------------------------------------------- dask
+
+
+class DaskExecutor(Executor):
+    """Jobs on a Dask ``distributed`` cluster.
+
+    With ``address`` it connects to a running scheduler (``tcp://host:8786``);
+    that cluster's own ``distributed.scheduler.allowed-failures`` then decides
+    how often a job may lose its worker, and ``max_retries`` is only reported.
+    Without it, it starts and owns a :class:`distributed.LocalCluster` of
+    ``workers`` single-threaded worker processes (each under a nanny that
+    restarts it if it dies) whose scheduler has ``allowed-failures =
+    max_retries`` and ``worker-saturation = 1.0``, so that a worker holds only
+    the job it runs and a dying worker costs no other job an attempt. A job
+    that kept killing workers arrives as Dask's ``KilledWorker``, mapped to
+    ExecutorError.
+
+    Args:
+        address: scheduler address of an existing cluster, or None.
+        workers: worker processes of the LocalCluster; default ``os.cpu_count()``.
+        max_retries: resubmissions allowed for a job whose worker died.
+    """
+
+    name = "dask"
+
+    def __init__(self, address: str | None = None, workers: int | None = None, max_retries: int = 2) -> None:
+        super().__init__(max_retries)
+        try:
+            import dask
+            import distributed
+        except ImportError as exc:  # pragma: no cover - dask is a dependency
+            raise ExecutorError(f"the dask executor needs dask[distributed] ({exc}); pip install 'dask[distributed]'") from exc
+        self._distributed = distributed
+        self._cluster: Any = None
+        self._client: Any = None
+        if address is not None:
+            if workers is not None:
+                raise ExecutorError(
+                    f"executor.workers applies to a LocalCluster only; the cluster at {address} has its own workers "
+                    f"(drop workers or drop address)"
+                )
+            try:
+                self._client = distributed.Client(address, timeout="10s", set_as_default=False)
+            except (OSError, TimeoutError) as exc:
+                raise ExecutorError(f"cannot reach the Dask scheduler at {address}: {exc}; is it running?") from exc
+            return
+        if workers is None:
+            workers = os.cpu_count() or 1
+        if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+            raise ExecutorError(f"workers must be an integer >= 1, got {workers!r}")
+        config = {
+            "distributed.scheduler.allowed-failures": max_retries,
+            "distributed.scheduler.worker-saturation": 1.0,
+        }
+        try:
+            with dask.config.set(config):
+                self._cluster = distributed.LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                )
+            self._client = distributed.Client(self._cluster, set_as_default=False)
+            self._client.wait_for_workers(workers, timeout=120)
+        except Exception as exc:
+            self._close()
+            raise ExecutorError(f"could not start a Dask LocalCluster of {workers} workers: {exc}") from exc
+
+    @property
+    def slots(self) -> int:
+        if self._closed:
+            return 0
+        return max(1, sum(self._client.nthreads().values()))
+
+    @property
+    def client(self) -> Any:
+        """The ``distributed.Client`` (for diagnostics)."""
+        return self._client
+
+    def _submit(self, job: Job) -> None:
+        job._future = self._client.submit(_run_payload, job._payload, key=f"{job.key}-{os.urandom(6).hex()}", pure=False)
+        job.attempts = 1
+
+    def _wait_any(self, jobs: list[Job], timeout: float | None) -> None:
+        try:
+            self._distributed.wait([job._future for job in jobs], timeout=timeout, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            pass
+
+    def _refresh_attempts(self, job: Job) -> None:
+        """Ask the scheduler how many workers died running ``job`` (best effort)."""
+        key = job._future.key
+
+        def suspicious(dask_scheduler: Any) -> int:  # runs on the scheduler; nested so it pickles by value
+            ts = dask_scheduler.tasks.get(key)
+            return 0 if ts is None else int(ts.suspicious)
+
+        try:
+            job.attempts = 1 + self._client.run_on_scheduler(suspicious)
+        except Exception:  # diagnostics only
+            pass
+
+    def _result(self, job: Job) -> Any:
+        from distributed.scheduler import KilledWorker
+
+        try:
+            value = job._future.result()
+        except KilledWorker as exc:
+            job.attempts = exc.allowed_failures + 1
+            raise ExecutorError(
+                f"job {job.key!r} failed: worker killed each of the {job.attempts} times it ran (KilledWorker); "
+                f"gave up after allowed-failures={exc.allowed_failures} resubmissions"
+            ) from exc
+        except cf.CancelledError as exc:
+            raise ExecutorError(f"job {job.key!r} did not finish: it was cancelled (executor closed?)") from exc
+        self._refresh_attempts(job)
+        return value
+
+    def _close(self) -> None:
+        if self._client is not None:
+            try:
+                self._client.close()
+            except Exception as exc:  # pragma: no cover - best effort on shutdown
+                log.warning("closing the Dask client failed: %s", exc)
+        if self._cluster is not None:
+            try:
+                self._cluster.close()
+            except Exception as exc:  # pragma: no cover
+                log.warning("closing the Dask LocalCluster failed: %s", exc)
+
+
+# --------------------------------------------------------------------------- registry
+
+#: Executor names resolve through this table (the study's ``executor.kind``).
+EXECUTORS: dict[str, type[Executor]] = {"local": LocalExecutor, "dask": DaskExecutor}
+
+
+def make_executor(kind: str, workers: int | None = None, address: str | None = None, **kw: Any) -> Executor:
+    """Build the executor named ``kind`` ("local" or "dask").
+
+    Args:
+        kind: a key of :data:`EXECUTORS`.
+        workers: worker processes (local pool or LocalCluster).
+        address: scheduler address, Dask only.
+        **kw: further constructor arguments (``max_retries``).
+    Raises:
+        ExecutorError: unknown kind, or an option the kind does not take.
+    """
+    try:
+        cls = EXECUTORS[kind]
+    except (KeyError, TypeError):
+        close = difflib.get_close_matches(str(kind), sorted(EXECUTORS), n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise ExecutorError(f"executor.kind: unknown executor {kind!r}; expected one of {', '.join(sorted(EXECUTORS))}{hint}") from None
+    unknown = sorted(set(kw) - {"max_retries"})
+    if unknown:
+        raise ExecutorError(f"executor: unknown option(s) {', '.join(unknown)}; expected workers, address, max_retries")
+    if cls is DaskExecutor:
+        return DaskExecutor(address=address, workers=workers, **kw)
+    if address is not None:
+        raise ExecutorError(f"executor.address applies to kind 'dask' only, got kind {kind!r} with address {address!r}")
+    return cls(workers=workers, **kw)
