@@ -420,7 +420,7 @@ def load_study(path: str | Path, *, storage_url: str | None = None, budget: int 
     except (OSError, UnicodeDecodeError) as exc:
         raise StudyError(f"{label}: cannot read the study file: {exc}") from exc
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise StudyError(f"{label}: not valid YAML: {_yaml_problem(exc)}") from exc
     study = _build(data, base_dir=p.resolve().parent, label=label, path=p.resolve())
@@ -430,6 +430,25 @@ def load_study(path: str | Path, *, storage_url: str | None = None, budget: int 
 def study_from_dict(data: dict, *, base_dir: Path, source: str = "<dict>") -> Study:
     """Validate an already parsed study; CSV and SQLite paths resolve against ``base_dir``."""
     return _build(data, base_dir=Path(base_dir).resolve(), label=source, path=None)
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a key given twice in one mapping (PyYAML keeps the last silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                duplicate = key in seen
+            except TypeError:
+                continue  # unhashable key: the base class reports it
+            if duplicate:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key '{key}' is given twice in one mapping", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def _yaml_problem(exc: yaml.YAMLError) -> str:

@@ -449,6 +449,27 @@ def test_not_a_study_file(tmp_path: Path, text: str, fragment: str) -> None:
     assert tree(tmp_path) == before
 
 
+def test_duplicate_key_is_refused(workdir: Path) -> None:
+    text = (STUDIES / "quick.yaml").read_text().replace("  budget: 10\n", "  budget: 10\n  budget: 20\n")
+    path = write(workdir, text)
+    with pytest.raises(StudyError) as err:
+        load_study(path)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith(f"{path}: not valid YAML: key 'budget' is given twice"), msg
+    assert "line" in msg
+
+
+def test_yaml_numbers_without_a_dot_and_fidelity_overrides(workdir: Path) -> None:
+    # PyYAML reads 1e6 (no dot) as a string; the loader takes it as the number it means
+    text = (STUDIES / "quick.yaml").read_text()
+    text = text.replace("{low: 1.0e3, high: 1.0e6, scale: log}", "{low: 1e3, high: 1e6, scale: log}")
+    text = text.replace("fidelity: quick", "fidelity: {preset: quick, box_scale: 0.4}")
+    study = load_study(write(workdir, text))
+    dim = study.parameters.dimension("cohesion_pa")
+    assert (dim.low, dim.high) == (1e3, 1e6)
+    assert study.backend.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", box_scale=0.4)
+
+
 def test_missing_study_file(tmp_path: Path) -> None:
     with pytest.raises(StudyError, match="study file not found"):
         load_study(tmp_path / "nope.yaml")
