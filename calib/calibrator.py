@@ -297,6 +297,14 @@ class Calibrator:
             self._record(job, info, payload, error)
         self._enforce_timeouts()
 
+    def _drain(self) -> None:
+        """On a clean stop, keep every result that has already arrived."""
+        try:
+            if self.inflight:
+                self._collect(timeout=0)
+        except (KeyboardInterrupt, CalibError) as exc:  # a second Ctrl-C, or a broken executor: just stop
+            log.warning("stopped without collecting finished jobs: %s", type(exc).__name__)
+
     def _enforce_timeouts(self) -> None:
         """Fail jobs the workers could not stop themselves (e.g. Dask threads)."""
         limit = float(self.study.backend.timeout_s) * 1.5 + 30.0
@@ -335,6 +343,7 @@ class Calibrator:
                 self._collect(timeout=HEARTBEAT_S)
                 self._beat()
         except KeyboardInterrupt:
+            self._drain()
             raise Interrupted(
                 f"interrupted; finished trials are kept. Continue with `calib resume {self.study.path or 'STUDY.yaml'}`"
             ) from None

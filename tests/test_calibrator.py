@@ -1,0 +1,176 @@
+"""The calibration loop against a closed-form backend double (tests/fakes.py).
+
+The double makes these tests about the service: what is stored, resumed,
+reused and failed. The physics of the real engine is tested beside it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from calib.calibrator import Calibrator, Interrupted, deposit_test, run_study
+from calib.errors import StudyConflict
+from calib.export import calibration, render
+from calib.store import TrialStore
+from calib.study import study_from_dict
+from tests import fakes
+
+
+@pytest.fixture(autouse=True)
+def analytic_backend():
+    undo = fakes.register_analytic()
+    fakes.CALLS.clear()
+    yield
+    undo()
+
+
+def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict | None = None, moistures=(11.2, 18.7),
+               objective: str = "mean"):
+    cases = {
+        11.2: (1379, 42.2, 4.7, [(11.96, 14.42), (19.61, 17.42), (29.42, 25.47)]),
+        18.7: (1393, 41.6, 4.8, [(11.96, 12.58), (19.61, 17.78), (29.42, 25.06)]),
+        28.2: (1410, 37.5, 5.0, [(11.96, 10.31), (19.61, 15.19), (29.42, 21.97)]),
+    }
+    data = {
+        "name": "unit",
+        "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2},
+        "lab": {"moistures": [
+            {"moisture_pct": m, "particle_density_kg_m3": cases[m][0], "particle_friction_angle_deg": cases[m][1],
+             "timestep_us": cases[m][2], "points": [{"normal_stress_kpa": s, "tau_kpa": t} for s, t in cases[m][3]]}
+            for m in moistures]},
+        "parameters": {"cohesion_pa": {"low": 1e3, "high": 1e6, "scale": "log"}, "eta": {"low": 0.0, "high": 0.3}},
+        "objective": objective,
+        "optimizer": {"initial_points": 3, "budget": budget, "seed": 7, "batch_size": batch},
+        "backend": {"name": "analytic", "fidelity": "smoke", "options": options or {}},
+        "storage": "sqlite:///unit.db",
+    }
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    return study_from_dict(data, base_dir=tmp_path, source="unit.yaml")
+
+
+def trial_table(url: str, name: str = "unit"):
+    with TrialStore(url, create=False) as store:
+        sid = store.find_study(name).id
+        return [(t.moisture_pct, t.number, t.state, tuple(sorted(t.params.items())), t.objective)
+                for t in store.trials(sid)], store.runs(study_id=sid)
+
+
+def test_calibrates_every_moisture_and_stores_each_run_once(tmp_path):
+    study = make_study(tmp_path, budget=8)
+    summaries = run_study(study, executor=fakes.InlineExecutor(slots=2))
+    assert [s.complete for s in summaries] == [8, 8]
+    trials, runs = trial_table(study.storage_url)
+    assert len(trials) == 16 and all(t[2] == "COMPLETE" for t in trials)
+    assert len(runs) == 16 * 3
+    assert len({(r.trial_id, r.normal_stress_kpa) for r in runs}) == len(runs)
+    # the Bayesian phase improves on the initial design for the closed-form response
+    for m in (11.2, 18.7):
+        objs = [t[4] for t in trials if t[0] == m]
+        assert min(objs) <= min(objs[:3])
+    # the whole curve is kept
+    assert len(runs[0].result().shear_stress_kpa) == 31
+
+
+def test_budget_extension_continues_the_same_sequence(tmp_path):
+    a = make_study(tmp_path / "a", budget=6)
+    run_study(a, executor=fakes.InlineExecutor())
+    b = make_study(tmp_path / "b", budget=6)
+    run_study(b, executor=fakes.InlineExecutor(), budget=3)
+    run_study(b, executor=fakes.InlineExecutor(), budget=6)
+    assert trial_table(a.storage_url)[0] == trial_table(b.storage_url)[0]
+
+
+class _Interrupting(fakes.InlineExecutor):
+    """Raises KeyboardInterrupt (as SIGINT would) at the n-th submission, before running it."""
+
+    def __init__(self, after: int, slots: int = 1) -> None:
+        super().__init__(slots)
+        self.after = after
+
+    def submit(self, key, fn, /, *args, **kwargs):
+        if len(self.submitted) == self.after:
+            raise KeyboardInterrupt
+        return super().submit(key, fn, *args, **kwargs)
+
+
+@pytest.mark.parametrize("after", [1, 4, 8])
+def test_interrupt_then_resume_equals_uninterrupted(tmp_path, after):
+    ref = make_study(tmp_path / "ref", budget=5)
+    run_study(ref, executor=fakes.InlineExecutor())
+    expected = trial_table(ref.storage_url)[0]
+    fakes.CALLS.clear()
+
+    study = make_study(tmp_path / "cut", budget=5)
+    with pytest.raises(Interrupted, match="calib resume"):
+        run_study(study, executor=_Interrupting(after))
+    partial, _ = trial_table(study.storage_url)
+    assert any(t[2] == "RUNNING" for t in partial) or after == 1
+    run_study(study, executor=fakes.InlineExecutor(), require_existing=True)
+    got, runs = trial_table(study.storage_url)
+    assert got == expected
+    assert len(fakes.CALLS) == len(set(fakes.CALLS)), "a finished run was recomputed"
+    assert len(runs) == len({(r.trial_id, r.normal_stress_kpa) for r in runs}) == 2 * 5 * 3
+
+
+def test_backend_failures_are_recorded_and_the_study_goes_on(tmp_path):
+    study = make_study(tmp_path, budget=6, options={"fail_above_pa": 2e5, "nan_above_pa": 5e4})
+    summaries = run_study(study, executor=fakes.InlineExecutor())
+    trials, runs = trial_table(study.storage_url)
+    assert len(trials) == 12
+    failed = [t for t in trials if t[2] == "FAILED"]
+    assert failed, "the design samples cohesions above both limits"
+    with TrialStore(study.storage_url, create=False) as store:
+        sid = store.find_study("unit").id
+        errors = [t.error for t in store.trials(sid) if t.state == "FAILED"]
+    assert all(("blew the packing apart" in e) or ("not finite" in e) for e in errors)
+    assert any(r.status == "FAILED" for r in runs)
+    assert sum(s.complete + s.failed for s in summaries) == 12
+
+
+def test_changed_spec_is_refused_naming_the_change(tmp_path):
+    run_study(make_study(tmp_path, budget=2), executor=fakes.InlineExecutor())
+    changed = make_study(tmp_path, budget=2, objective="max")
+    with pytest.raises(StudyConflict, match="objective"):
+        run_study(changed, executor=fakes.InlineExecutor())
+
+
+def test_a_second_coordinator_is_refused(tmp_path):
+    study = make_study(tmp_path, budget=2)
+    with TrialStore(study.storage_url) as store:
+        sid = store.get_or_create_study(study.name, study.spec(), study.spec_hash())
+        store.acquire_lock(sid, "*", "otherhost:1:abcd")
+        with pytest.raises(StudyConflict, match="otherhost"):
+            Calibrator(study, store, fakes.InlineExecutor()).run()
+
+
+def test_one_sample_per_moisture_shared_by_all_candidates(tmp_path):
+    study = make_study(tmp_path, budget=3)
+    run_study(study, executor=fakes.InlineExecutor())
+    case = study.moistures[0]
+    key = deposit_test(study, case).key()
+    with TrialStore(study.storage_url, create=False) as store:
+        packing = store.load_sample(key)
+    assert packing is not None and packing.count == 4
+    # every test of that moisture carried the very same packing
+    values = {"cohesion_pa": 1e4, "eta": 0.1}
+    t1 = study.shear_test(case, 11.96, values, packing=packing)
+    t2 = study.shear_test(case, 11.96, {"cohesion_pa": 2e4, "eta": 0.1}, packing=packing)
+    assert t1.packing.digest() == t2.packing.digest() and t1.key() != t2.key()
+
+
+def test_export_table_and_fits(tmp_path):
+    study = make_study(tmp_path, budget=4, moistures=(11.2, 18.7, 28.2))
+    run_study(study, executor=fakes.InlineExecutor())
+    with TrialStore(study.storage_url, create=False) as store:
+        cal = calibration(study, store, store.find_study("unit").id)
+    t = cal.table
+    assert list(t["moisture_pct"]) == [11.2, 18.7, 28.2]
+    assert (t["cohesion_normal_pa"] == t["cohesion_shear_pa"]).all() and (t["eta_roll"] == t["eta_twist"]).all()
+    for load in (11.96, 19.61, 29.42):
+        assert f"rel_error_{load:g}kpa_pct" in t
+    assert (t["mean_error_pct"] <= t["max_error_pct"]).all()
+    assert cal.fits["cohesion_normal_pa"]["degree"] == 2
+    csv = render(study, cal, "csv")
+    assert csv.count("\n# fit ") == 4
