@@ -399,7 +399,9 @@ class Study:
 # --------------------------------------------------------------------------- loading
 
 
-def load_study(path: str | Path, *, storage_url: str | None = None, budget: int | None = None) -> Study:
+def load_study(
+    path: str | Path, *, storage_url: str | None = None, budget: int | None = None, **overrides: Any
+) -> Study:
     """Read and validate a study file.
 
     Args:
@@ -408,6 +410,7 @@ def load_study(path: str | Path, *, storage_url: str | None = None, budget: int 
         storage_url: replaces the file's ``storage`` (relative SQLite paths
             resolve against the current directory).
         budget: replaces ``optimizer.budget``.
+        overrides: further :meth:`Study.with_overrides` arguments.
     Raises:
         StudyError: one line naming the file, the field, expected and found.
     """
@@ -424,7 +427,7 @@ def load_study(path: str | Path, *, storage_url: str | None = None, budget: int 
     except yaml.YAMLError as exc:
         raise StudyError(f"{label}: not valid YAML: {_yaml_problem(exc)}") from exc
     study = _build(data, base_dir=p.resolve().parent, label=label, path=p.resolve())
-    return study.with_overrides(storage_url=storage_url, budget=budget)
+    return study.with_overrides(storage_url=storage_url, budget=budget, **overrides)
 
 
 def study_from_dict(data: dict, *, base_dir: Path, source: str = "<dict>") -> Study:
