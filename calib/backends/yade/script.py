@@ -34,7 +34,6 @@ from yade.wrapper import (
     Ip2_FrictMat_FrictMat_FrictPhys,
     Law2_ScGeom6D_CohFrictPhys_CohesionMoment,
     Law2_ScGeom_FrictPhys_CundallStrack,
-    MatchMaker,
     NewtonIntegrator,
     PyRunner,
 )
@@ -168,8 +167,11 @@ def count_contacts(spheres):
         if not i.isReal or i.id1 not in sset or i.id2 not in sset:
             continue
         contacts += 1
-        if isinstance(i.phys, yade.wrapper.CohFrictPhys) and not i.phys.cohesionBroken:
-            bonds += 1
+        phys = i.phys
+        if isinstance(phys, yade.wrapper.CohFrictPhys) and not phys.cohesionBroken:
+            # a bond of zero strength acts as a plain contact: not counted
+            if phys.normalAdhesion > 0 or phys.shearAdhesion > 0:
+                bonds += 1
     return contacts, bonds
 
 
@@ -233,11 +235,6 @@ class ShearBox:
 
     def engines(self):
         g = self.test["gravity_m_s2"]
-        # Wall contacts take the wall's friction angle exactly (Yade's default
-        # would be the smaller of the two materials').
-        wall_match = MatchMaker(
-            matches=((self.wall_mat, self.sphere_mat, math.radians(self.wall_friction_deg)),), algo="min"
-        )
         O.engines = [
             ForceResetter(),
             InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb()]),
@@ -245,7 +242,7 @@ class ShearBox:
                 [Ig2_Sphere_Sphere_ScGeom6D(), Ig2_Box_Sphere_ScGeom6D()],
                 [
                     Ip2_CohFrictMat_CohFrictMat_CohFrictPhys(label="cohesive_ip"),
-                    Ip2_FrictMat_FrictMat_FrictPhys(frictAngle=wall_match),
+                    Ip2_FrictMat_FrictMat_FrictPhys(),  # walls: friction = min(sphere, wall)
                 ],
                 [
                     Law2_ScGeom6D_CohFrictPhys_CohesionMoment(

@@ -1,0 +1,236 @@
+"""The Yade backend against the real Yade 2023.02a (marked ``yade``).
+
+Locally these tests skip when Yade is absent; with ``CALIB_REQUIRE_YADE=1``
+(CI, which installs it with ``apt-get install -y yade``) a missing Yade
+fails them. The failure-path tests use fake executables written into the
+test's tmp dir (test doubles live in tests/ only) and need no Yade.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import stat
+import sys
+import textwrap
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.backends.base import Effects, Packing, ParticleMaterial, ShearTest, get_backend
+from calib.backends.yade import YadeBackend, driver
+from calib.errors import BackendCrashed, BackendError, BackendTimeout, BackendUnavailable
+from calib.fidelity import resolve
+
+YADE = shutil.which(os.environ.get("CALIB_YADE") or "yade")
+REQUIRED = os.environ.get("CALIB_REQUIRE_YADE") == "1"
+
+
+@pytest.fixture(scope="module")
+def yade_exe() -> str:
+    if YADE is None:
+        if REQUIRED:
+            pytest.fail("CALIB_REQUIRE_YADE=1 but no Yade executable found (apt-get install -y yade)")
+        pytest.skip("Yade is not installed here (apt-get install -y yade); set CALIB_REQUIRE_YADE=1 to fail instead")
+    return YADE
+
+
+# A tiny box: about 120 spheres, a 0.6 mm shear, 15 000 deposition steps at most.
+TINY = resolve(
+    {"preset": "smoke", "box_scale": 0.17, "shear_distance_mm": 0.6, "deposit_max_steps": 15000, "sample_interval_mm": 0.05}
+)
+MATERIAL = ParticleMaterial(cohesion_normal_pa=2000.0, cohesion_shear_pa=2000.0, eta_roll=0.05, eta_twist=0.05)
+
+
+def tiny_test(normal_stress_kpa: float = 19.61, **changes) -> ShearTest:
+    return ShearTest(MATERIAL, normal_stress_kpa, fidelity=TINY, seed=3).replace(**changes)
+
+
+@pytest.fixture(scope="module")
+def tiny_packing(yade_exe) -> Packing:
+    """One Yade-deposited sample shared by the shear tests (deposition is the slow part)."""
+    return YadeBackend(yade_executable=yade_exe, timeout_s=300).deposit(tiny_test())
+
+
+def fake_yade(tmp_path: Path, body: str) -> str:
+    """An executable that answers --version like Yade and then runs ``body``."""
+    path = tmp_path / "fake-yade"
+    path.write_text(
+        f"#!{sys.executable}\n"
+        + textwrap.dedent(
+            """
+            import sys, time, json
+            if "--version" in sys.argv:
+                print("Yade version: 2023.02a-fake")
+                sys.exit(0)
+            args = [a for a in sys.argv[1:] if a.endswith(".json")]
+            config, result = args[0], args[1]
+            print("fake yade started on", config)
+            """
+        )
+        + textwrap.dedent(body)
+    )
+    path.chmod(path.stat().st_mode | stat.S_IXUSR)
+    return str(path)
+
+
+# ----------------------------------------------------------------------------- no Yade needed
+
+
+@pytest.mark.yade
+def test_missing_executable_is_unavailable_with_install_hint(monkeypatch):
+    monkeypatch.delenv("CALIB_YADE", raising=False)
+    backend = YadeBackend(yade_executable="yade-that-does-not-exist-here")
+    with pytest.raises(BackendUnavailable) as info:
+        backend.run(tiny_test())
+    message = str(info.value)
+    assert "\n" not in message
+    assert "apt-get install yade" in message
+    assert "yade-that-does-not-exist-here" in message
+
+
+@pytest.mark.yade
+def test_env_variable_overrides_the_option(monkeypatch, tmp_path):
+    exe = fake_yade(tmp_path, "")
+    monkeypatch.setenv("CALIB_YADE", exe)
+    assert YadeBackend(yade_executable="yade-that-does-not-exist-here").executable() == exe
+    assert YadeBackend().version() == "Yade 2023.02a-fake"
+
+
+@pytest.mark.yade
+def test_unsupported_effects_are_refused_by_name():
+    backend = YadeBackend(yade_executable="yade-that-does-not-exist-here")
+    for effects, name in [
+        (Effects(rolling_stiffness_basis="kn"), "rolling_stiffness_basis"),
+        (Effects(twist_limit_basis="shear"), "twist_limit_basis"),
+        (Effects(consolidation_cohesion=0.1), "consolidation_cohesion"),
+    ]:
+        with pytest.raises(BackendError, match=name):
+            backend.validate(tiny_test(effects=effects))
+    # the two native effects pass validation
+    backend.validate(tiny_test(effects=Effects(bond_reformation=True, wall_friction_deg=20.0)))
+
+
+@pytest.mark.yade
+def test_malformed_result_is_a_crash_with_the_log_tail(monkeypatch, tmp_path):
+    monkeypatch.delenv("CALIB_YADE", raising=False)
+    exe = fake_yade(tmp_path, 'print("MARKER-before-garbage")\nopen(result, "w").write("{not json")\n')
+    with pytest.raises(BackendCrashed) as info:
+        YadeBackend(yade_executable=exe, timeout_s=60).run(tiny_test())
+    assert "malformed" in str(info.value)
+    assert "MARKER-before-garbage" in str(info.value)
+
+
+@pytest.mark.yade
+def test_missing_fields_and_nonzero_exit_are_crashes(monkeypatch, tmp_path):
+    monkeypatch.delenv("CALIB_YADE", raising=False)
+    exe = fake_yade(tmp_path, 'json.dump({"tau_max_kpa": 1.0}, open(result, "w"))\n')
+    with pytest.raises(BackendCrashed, match="lacks or garbles field"):
+        YadeBackend(yade_executable=exe, timeout_s=60).run(tiny_test())
+    (tmp_path / "sub").mkdir()
+    exe = fake_yade(tmp_path / "sub", 'print("MARKER-dying")\nsys.exit(3)\n')
+    with pytest.raises(BackendCrashed, match="status 3") as info:
+        YadeBackend(yade_executable=exe, timeout_s=60).run(tiny_test())
+    assert "MARKER-dying" in str(info.value)
+
+
+@pytest.mark.yade
+def test_timeout_kills_the_child_and_keeps_the_log(monkeypatch, tmp_path):
+    monkeypatch.delenv("CALIB_YADE", raising=False)
+    exe = fake_yade(tmp_path, 'print("MARKER-sleeping", flush=True)\ntime.sleep(60)\n')
+    with pytest.raises(BackendTimeout) as info:
+        YadeBackend(yade_executable=exe, timeout_s=1.5).run(tiny_test())
+    assert "MARKER-sleeping" in str(info.value)
+
+
+@pytest.mark.yade
+def test_timeout_option_is_checked():
+    with pytest.raises(BackendError, match="timeout_s"):
+        YadeBackend(timeout_s=-1)
+
+
+@pytest.mark.yade
+def test_registry_builds_the_yade_backend():
+    backend = get_backend("yade", yade_executable="x", timeout_s=5)
+    assert isinstance(backend, YadeBackend) and backend.timeout_s == 5
+
+
+# ----------------------------------------------------------------------------- real Yade
+
+
+@pytest.mark.yade
+def test_real_timeout_on_real_yade(yade_exe):
+    with pytest.raises(BackendTimeout, match="time limit"):
+        YadeBackend(yade_executable=yade_exe, timeout_s=0.5).run(tiny_test())
+
+
+@pytest.mark.yade
+def test_deposit_returns_a_settled_packing_inside_the_box(tiny_packing):
+    box = tiny_test().box.scaled(TINY.box_scale)
+    p = tiny_packing
+    assert 60 <= p.count <= 400
+    r = p.radii_mm
+    x, y, z = p.positions_mm.T
+    # inside the box frame (walls at 0 and L, W; floor at 0), give or take the overlaps
+    slack = 0.05 * r
+    assert np.all(x - r >= -slack) and np.all(x + r <= box.length_mm + slack)
+    assert np.all(y - r >= -slack) and np.all(y + r <= box.width_mm + slack)
+    assert np.all(z - r >= -slack)
+    # settled: the sample fills the lower box and reaches into the upper one
+    assert z.max() > box.lower_height_mm
+    assert p.meta["deposit_steps"] <= TINY.deposit_max_steps
+    assert math.isfinite(p.meta["unbalanced_force"]) and p.meta["coordination"] > 1.0  # sphere-sphere only; walls hold many
+    # radii follow d = 1.8 +- 0.1 mm truncated at 3 std
+    assert np.all(np.abs(2 * r - 1.8) <= 0.3 + 1e-12)
+
+
+@pytest.mark.yade
+def test_shear_curve_is_finite_and_strength_grows_with_load(yade_exe, tiny_packing):
+    backend = YadeBackend(yade_executable=yade_exe, timeout_s=300)
+    results = {}
+    for load in (11.96, 29.42):
+        res = backend.run(tiny_test(load, packing=tiny_packing))
+        results[load] = res
+        assert res.backend == "yade" and res.backend_version.startswith("Yade 2023")
+        assert len(res.displacement_mm) >= 10
+        assert np.all(np.isfinite(res.shear_stress_kpa))
+        assert np.all(np.diff(res.displacement_mm) > 0)
+        assert res.displacement_mm[-1] == pytest.approx(TINY.shear_distance_mm, abs=TINY.sample_interval_mm)
+        # Eq. 2: stress is the upper box's force over the box area
+        area_m2 = (60 * TINY.box_scale * 1e-3) ** 2
+        assert np.allclose(res.shear_stress_kpa, res.shear_force_n / area_m2 / 1e3)
+        assert res.tau_max_kpa == pytest.approx(res.shear_stress_kpa.max())
+        # the servo holds the normal stress during shearing (mean within 10 %)
+        assert np.mean(res.normal_stress_kpa) == pytest.approx(load, rel=0.10)
+        assert res.counts["spheres"] == tiny_packing.count
+        assert res.packing is None  # it started from the given sample
+    assert results[29.42].tau_max_kpa > results[11.96].tau_max_kpa
+    # a friction angle near the interparticle one: tau/sigma between tan 15 and tan 60 deg
+    ratio = results[29.42].tau_max_kpa / 29.42
+    assert math.tan(math.radians(15)) < ratio < math.tan(math.radians(60))
+
+
+@pytest.mark.yade
+def test_same_test_same_curve(yade_exe, tiny_packing):
+    backend = YadeBackend(yade_executable=yade_exe, timeout_s=300)
+    test = tiny_test(19.61, packing=tiny_packing)
+    a, b = backend.run(test), backend.run(test)
+    assert np.array_equal(a.shear_force_n, b.shear_force_n)
+
+
+@pytest.mark.yade
+def test_parallel_runs_do_not_collide(yade_exe, tiny_packing, tmp_path):
+    backend = YadeBackend(yade_executable=yade_exe, timeout_s=300, keep_workdir=True, workdir_root=tmp_path)
+    tests = [tiny_test(19.61, packing=tiny_packing), tiny_test(29.42, packing=tiny_packing)]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(backend.run, tests))
+    assert results[1].tau_max_kpa != results[0].tau_max_kpa
+    logs = sorted(tmp_path.glob("calib-yade-*/yade.log"))
+    assert len(logs) == 2
+    for log in logs:
+        text = log.read_text()
+        # no TCP prompt, no XML-RPC server: nothing to collide on
+        assert "TCP python prompt" not in text and "XMLRPC info provider" not in text
