@@ -76,7 +76,9 @@ def run_migrations_online() -> None:
         return
     engine = make_engine(_url())
     try:
-        with engine.connect() as conn:
+        # SQLite: take the write lock at BEGIN, so that a second process migrating
+        # the same new file waits and then finds it at head.
+        with engine.execution_options(calib_sqlite_begin="IMMEDIATE").connect() as conn:
             _run(conn)
     finally:
         engine.dispose()

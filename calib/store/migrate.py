@@ -8,6 +8,7 @@ as well as from a checkout (where ``alembic.ini`` points at the same folder).
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from alembic import command
@@ -21,6 +22,12 @@ from sqlalchemy.exc import SQLAlchemyError
 import calib.migrations
 from calib.errors import StoreError
 from calib.store.engine import make_engine, safe_url
+
+
+#: Alembic runs env.py through a module-global proxy (``alembic.context``), so two
+#: threads of one process must not migrate at once. Between processes, env.py takes
+#: an advisory lock on PostgreSQL and SQLite serialises writers itself.
+_LOCK = threading.RLock()
 
 
 def _script_location() -> str:
@@ -41,15 +48,17 @@ def alembic_config(url: str | None = None, connection: Connection | None = None)
 
 def head_revision() -> str:
     """The newest revision this calib knows."""
-    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+    with _LOCK:
+        head = ScriptDirectory.from_config(alembic_config()).get_current_head()
     assert head is not None, "calib.migrations has no revisions"
     return head
 
 
 def known_revisions() -> list[str]:
     """Every revision this calib knows, oldest first."""
-    script = ScriptDirectory.from_config(alembic_config())
-    return [rev.revision for rev in reversed(list(script.walk_revisions()))]
+    with _LOCK:
+        script = ScriptDirectory.from_config(alembic_config())
+        return [rev.revision for rev in reversed(list(script.walk_revisions()))]
 
 
 def revision_of(connection: Connection) -> str | None:
@@ -87,7 +96,8 @@ def upgrade(url: str, revision: str = "head", *, connection: Connection | None =
     """
     cfg = alembic_config(url, connection)
     try:
-        command.upgrade(cfg, revision)
+        with _LOCK:
+            command.upgrade(cfg, revision)
     except CommandError as exc:
         raise StoreError(f"cannot upgrade {safe_url(url)} to {revision!r}: {exc}") from exc
     except SQLAlchemyError as exc:

@@ -335,7 +335,7 @@ class TrialStore:
                 )
             if not create:
                 raise SchemaOutdated(f"storage {self._safe} has no calib schema yet; run {upgrade_cmd}")
-            with self._engine.connect() as conn:
+            with self._engine.execution_options(calib_sqlite_begin="IMMEDIATE").connect() as conn:
                 migrate.upgrade(self.url, "head", connection=conn)
             return
         if rev in migrate.known_revisions():

@@ -228,3 +228,26 @@ def test_in_memory_store_works(make_result):
         t = s.create_trial(sid, 5.0, {})
         s.add_run(t.id, 4.9, "dem", "k", "COMPLETE", result=make_result())
         assert s.find_run("k").trial_id == t.id
+
+
+def test_two_processes_create_the_same_new_file_at_once(tmp_path):
+    import subprocess
+    import sys
+
+    url = f"sqlite:///{tmp_path / 'race.db'}"
+    code = (
+        "import sys, time; from calib.store import TrialStore\n"
+        "t = float(sys.argv[2]); time.sleep(max(0.0, t - time.time()))\n"
+        "s = TrialStore(sys.argv[1]); sid = s.get_or_create_study('race', {}, 'h')\n"
+        "print(s.create_trial(sid, 1.0, {}).number)\n"
+    )
+    import time
+
+    start = f"{time.time() + 1.5}"
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code, url, start], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(3)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], [e for _, e in outs]
+    assert sorted(int(o) for o, _ in outs) == [0, 1, 2]

@@ -1,0 +1,118 @@
+"""Schema migrations: a database of revision 0001 is refused, then upgraded with its data."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import create_engine, inspect, text
+
+from calib.errors import SchemaOutdated, StoreError
+from calib.store import TrialStore, current_revision, head_revision, upgrade
+from calib.store.migrate import known_revisions
+from calib.store.models import Base
+
+
+def test_revisions_form_one_line():
+    assert known_revisions() == ["0001", "0002"]
+    assert head_revision() == "0002"
+
+
+def test_0001_database_is_refused_then_upgraded_with_its_data(sqlite_url, tmp_path, monkeypatch, make_result):
+    monkeypatch.chdir(tmp_path)  # the migrations are found from the package, not the working directory
+    assert upgrade(sqlite_url, "0001") == "0001"
+    assert current_revision(sqlite_url) == "0001"
+    engine = create_engine(sqlite_url)
+    with engine.begin() as conn:
+        assert "heartbeat_at" not in {c["name"] for c in inspect(conn).get_columns("trials")}
+        assert "locks" not in inspect(conn).get_table_names()
+        conn.execute(
+            text(
+                "INSERT INTO studies (id, name, spec_json, spec_hash, created_at, calib_version) "
+                "VALUES (1, 'old', :spec, 'h-old', '2024-01-02 03:04:05', '0.0.1')"
+            ),
+            {"spec": json.dumps({"name": "old"})},
+        )
+        conn.execute(
+            text(
+                "INSERT INTO trials (id, study_id, moisture_pct, number, params_json, state, objective, created_at, finished_at) "
+                "VALUES (7, 1, 12.3, 0, :p, 'COMPLETE', 0.25, '2024-01-02 03:04:06', '2024-01-02 03:05:00')"
+            ),
+            {"p": json.dumps({"cohesion_pa": 1000.0})},
+        )
+        res = make_result().to_dict()
+        res.pop("packing")
+        res["diagnostics"]["missing"] = "NaN"
+        conn.execute(
+            text(
+                "INSERT INTO runs (trial_id, normal_stress_kpa, backend, test_key, status, tau_max_kpa, "
+                "displacement_at_peak_mm, result_json, wall_s, created_at) "
+                "VALUES (7, 9.8, 'dem', 'old-key', 'COMPLETE', 12.0, 2.0, :r, 1.75, '2024-01-02 03:04:50')"
+            ),
+            {"r": json.dumps(res)},
+        )
+    engine.dispose()
+
+    with pytest.raises(SchemaOutdated) as err:
+        TrialStore(sqlite_url)
+    msg = str(err.value)
+    assert f"calib db upgrade --storage {sqlite_url}" in msg and "0001" in msg and "0002" in msg
+    assert current_revision(sqlite_url) == "0001"  # refusing changed nothing
+
+    assert upgrade(sqlite_url) == "0002"
+    with TrialStore(sqlite_url, create=False) as store:
+        rec = store.find_study("old")
+        assert rec.spec == {"name": "old"} and rec.created_at.year == 2024
+        [trial] = store.trials(rec.id)
+        assert (trial.id, trial.number, trial.state, trial.objective, trial.heartbeat_at) == (7, 0, "COMPLETE", 0.25, None)
+        assert trial.params == {"cohesion_pa": 1000.0}
+        run = store.find_run("old-key")
+        assert run.result().tau_max_kpa == 12.0 and len(run.result().displacement_mm) == 61
+        assert store.create_trial(rec.id, 12.3, {}).number == 1
+        store.acquire_lock(rec.id, "*", "h:1:x")  # the tables of 0002 work
+
+
+def test_head_schema_matches_the_models(sqlite_url):
+    upgrade(sqlite_url)
+    engine = create_engine(sqlite_url)
+    with engine.connect() as conn:
+        diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    engine.dispose()
+    assert diffs == []
+
+
+def test_downgrade_path_is_reversible(sqlite_url):
+    from alembic import command
+
+    from calib.store.migrate import alembic_config
+
+    upgrade(sqlite_url)
+    command.downgrade(alembic_config(sqlite_url), "0001")
+    assert current_revision(sqlite_url) == "0001"
+    command.downgrade(alembic_config(sqlite_url), "base")
+    assert current_revision(sqlite_url) is None
+    assert upgrade(sqlite_url) == "0002"
+
+
+def test_a_database_newer_than_this_calib_is_refused(sqlite_url):
+    upgrade(sqlite_url)
+    engine = create_engine(sqlite_url)
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE alembic_version SET version_num = '0099'"))
+    engine.dispose()
+    with pytest.raises(StoreError, match="0099, newer than this calib") as err:
+        TrialStore(sqlite_url)
+    assert not isinstance(err.value, SchemaOutdated)
+
+
+def test_empty_database_without_create_names_the_upgrade_command(sqlite_url, tmp_path):
+    (tmp_path / "store.db").touch()
+    with pytest.raises(SchemaOutdated, match="calib db upgrade"):
+        TrialStore(sqlite_url, create=False)
+
+
+def test_unknown_revision_is_a_store_error(sqlite_url):
+    with pytest.raises(StoreError, match="cannot upgrade"):
+        upgrade(sqlite_url, "0042")
