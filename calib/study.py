@@ -31,6 +31,7 @@ import yaml
 from calib import fidelity as fidelity_mod
 from calib.backends.base import (
     BACKENDS,
+    available_backends,
     BoxGeometry,
     Effects,
     Fidelity,
@@ -1019,7 +1020,7 @@ def _check_fidelity(fid: Fidelity, where: str) -> Fidelity:
 def _parse_backend(ctx: _Ctx, node: Any) -> BackendSpec:
     p = "backend"
     b = _mapping(ctx, node, p, BACKEND_KEYS, ("fidelity",))
-    name = _choice(ctx, b.get("name", "dem"), f"{p}.name", sorted(BACKENDS))
+    name = _choice(ctx, b.get("name", "dem"), f"{p}.name", sorted(available_backends()))
     fid = _check_fidelity(fidelity_mod.resolve(b["fidelity"], where=ctx.at(f"{p}.fidelity")), ctx.at(f"{p}.fidelity"))
     options = {} if b.get("options") is None else b["options"]
     if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):

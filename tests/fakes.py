@@ -6,7 +6,9 @@ Mohr–Coulomb line whose intercept grows with bond strength and whose slope
 grows with rolling resistance, like the paper's Fig. 6 observations. It can
 be told to fail (raise, return NaN) at given cohesions to exercise the failure
 paths. `InlineExecutor` runs jobs synchronously in this process, so a test can
-register doubles in the backend registry.
+register doubles in the backend registry. Subprocess tests reach the double
+through the plugin entry point in tests/plugin (PYTHONPATH), the same way a
+third-party backend would be installed.
 """
 
 from __future__ import annotations

@@ -452,11 +452,29 @@ def _yade() -> type[Backend]:
 #: Backend names resolve through this explicit table (no getattr on config strings).
 BACKENDS: dict[str, Any] = {"dem": _dem, "yade": _yade}
 
+#: Third-party backends register a ``Backend`` subclass under this entry-point group.
+ENTRY_POINT_GROUP = "calib.backends"
+
+
+def available_backends() -> dict[str, Any]:
+    """Built-in backends plus those installed as ``calib.backends`` entry points."""
+    from importlib.metadata import entry_points
+
+    found: dict[str, Any] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(ep.name, ep.load)
+    found.update(BACKENDS)  # built-in names cannot be shadowed by a plugin
+    return found
+
 
 def get_backend(name: str, **options: Any) -> Backend:
     """Instantiate the backend registered as ``name``."""
+    registry = available_backends()
     try:
-        factory = BACKENDS[name]
+        factory = registry[name]
     except KeyError:
-        raise BackendError(f"unknown backend '{name}'; expected one of {', '.join(sorted(BACKENDS))}") from None
-    return factory()(**options)
+        raise BackendError(f"unknown backend '{name}'; expected one of {', '.join(sorted(registry))}") from None
+    cls = factory()
+    if not (isinstance(cls, type) and issubclass(cls, Backend)):
+        raise BackendError(f"backend '{name}' does not resolve to a Backend subclass (got {cls!r})")
+    return cls(**options)

@@ -1,0 +1,203 @@
+"""The real `calib` command in a subprocess: bad input, SIGKILL/SIGINT and resume, export, status, report.
+
+Runs use the closed-form backend double (tests/fakes.py), reached through the
+`calib.backends` entry point of tests/plugin, with real local worker processes.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from calib.store import TrialStore
+
+ROOT = Path(__file__).resolve().parents[1]
+PLUGIN = ROOT / "tests" / "plugin"
+
+
+def env() -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(PLUGIN), e.get("PYTHONPATH", "")])
+    return e
+
+
+def calib(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "calib", *args], cwd=cwd, env=env(), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def study_doc(budget: int = 4, sleep_s: float = 0.0, workers: int = 2) -> dict:
+    cases = [(11.2, 1379, 42.2, 4.7, [14.42, 17.42, 25.47]), (18.7, 1393, 41.6, 4.8, [12.58, 17.78, 25.06])]
+    return {
+        "name": "cli",
+        "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2},
+        "lab": {"moistures": [
+            {"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi, "timestep_us": dt,
+             "points": [{"normal_stress_kpa": s, "tau_kpa": t} for s, t in zip((11.96, 19.61, 29.42), taus)]}
+            for m, rho, phi, dt, taus in cases]},
+        "parameters": {"cohesion_pa": {"low": 1e3, "high": 1e6, "scale": "log"}, "eta": {"low": 0.0, "high": 0.3}},
+        "optimizer": {"initial_points": 3, "budget": budget, "seed": 11, "batch_size": 2},
+        "backend": {"name": "analytic", "fidelity": "smoke", "options": {"sleep_s": sleep_s}},
+        "executor": {"kind": "local", "workers": workers},
+    }
+
+
+def write_study(folder: Path, doc: dict, name: str = "study.yaml") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def trials(db: Path) -> list[tuple]:
+    with TrialStore(f"sqlite:///{db}", create=False) as store:
+        sid = store.find_study("cli").id
+        rows = [(t.moisture_pct, t.number, t.state, tuple(sorted(t.params.items())), t.objective) for t in store.trials(sid)]
+        runs = store.runs(study_id=sid)
+    return rows, runs
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _bad(doc_or_text, tmp_path: Path):
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    path = folder / "study.yaml"
+    path.write_text(doc_or_text if isinstance(doc_or_text, str) else yaml.safe_dump(doc_or_text))
+    before = sorted(p.name for p in folder.iterdir())
+    proc = calib("run", str(path), cwd=folder)
+    after = sorted(p.name for p in folder.iterdir())
+    return proc, before, after
+
+
+def _unknown_key():
+    d = study_doc()
+    d["optimiser"] = d.pop("optimizer")
+    return d, "did you mean 'optimizer'"
+
+
+def _negative_load():
+    d = study_doc()
+    d["lab"]["moistures"][1]["points"][0]["normal_stress_kpa"] = -3
+    return d, "normal_stress_kpa"
+
+
+def _moisture_without_data():
+    d = study_doc()
+    d["lab"]["moistures"][0]["points"] = []
+    return d, "points"
+
+
+def _low_above_high():
+    d = study_doc()
+    d["parameters"]["eta"] = {"low": 0.4, "high": 0.1}
+    return d, "parameters.eta"
+
+
+@pytest.mark.parametrize("case", [_unknown_key, _negative_load, _moisture_without_data, _low_above_high,
+                                  lambda: ("name: [unclosed\n  - : :", "YAML"), lambda: ("just a sentence", "mapping")],
+                         ids=["unknown-key", "negative-load", "moisture-without-data", "low-above-high", "not-yaml", "not-a-mapping"])
+def test_malformed_study_one_line_no_traceback_no_database(case, tmp_path):
+    doc, needle = case()
+    proc, before, after = _bad(doc, tmp_path)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr and needle in lines[0]
+    assert lines[0].startswith("calib: error: ") and "study.yaml" in lines[0]
+    assert before == after, "a malformed study must not write anything"
+
+
+def test_status_of_a_study_never_run_names_the_command(tmp_path):
+    path = write_study(tmp_path, study_doc())
+    proc = calib("status", str(path), cwd=tmp_path)
+    assert proc.returncode != 0 and "calib run" in proc.stderr
+    assert not (tmp_path / "study.db").exists()
+
+
+# --------------------------------------------------------------------------- kill and resume
+
+
+def _run_until_some_trials(path: Path, db: Path, at_least: int, sig: int) -> tuple[int, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "calib", "run", str(path), "-q"], cwd=path.parent, env=env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        time.sleep(0.2)
+        if db.exists():
+            try:
+                done = [t for t in trials(db)[0] if t[2] != "RUNNING"]
+            except Exception:  # schema being created, or study row not there yet
+                continue
+            if len(done) >= at_least:
+                break
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    return proc.returncode, err
+
+
+def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
+    ref = write_study(tmp_path / "ref", study_doc(budget=5, sleep_s=0.15))
+    r = calib("run", str(ref), "-q", cwd=ref.parent, timeout=300)
+    assert r.returncode == 0, r.stderr
+    expected, _ = trials(ref.parent / "study.db")
+
+    cut = write_study(tmp_path / "cut", study_doc(budget=5, sleep_s=0.15))
+    db = cut.parent / "study.db"
+    rc, _ = _run_until_some_trials(cut, db, at_least=3, sig=signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    partial, partial_runs = trials(db)
+    assert len(partial) < len(expected)
+
+    r = calib("resume", str(cut), "-q", cwd=cut.parent, timeout=300)
+    assert r.returncode == 0, r.stderr
+    got, runs = trials(db)
+    assert got == expected
+    assert len(runs) == len({(x.trial_id, x.normal_stress_kpa) for x in runs}) == len(expected) * 3
+    # no finished run was lost or recomputed: every run stored before the kill is still there, unchanged
+    kept = {(x.trial_id, x.normal_stress_kpa): x.created_at for x in partial_runs}
+    now = {(x.trial_id, x.normal_stress_kpa): x.created_at for x in runs}
+    assert all(now[k] == v for k, v in kept.items())
+
+    out = calib("export", str(cut), "--format", "csv", cwd=cut.parent)
+    assert out.returncode == 0, out.stderr
+    rows = list(csv.DictReader(io.StringIO("".join(l + "\n" for l in out.stdout.splitlines() if not l.startswith("#")))))
+    assert [float(row["moisture_pct"]) for row in rows] == [11.2, 18.7]
+    for column in ("cohesion_normal_pa", "cohesion_shear_pa", "eta_roll", "eta_twist", "friction_angle_sim_deg",
+                   "cohesion_sim_kpa", "rel_error_11.96kpa_pct", "rel_error_29.42kpa_pct", "mean_error_pct",
+                   "max_error_pct", "trials_used"):
+        assert column in rows[0]
+    assert all(int(row["trials_used"]) == 5 for row in rows)
+
+
+def test_sigint_stops_cleanly_and_resume_finishes(tmp_path):
+    path = write_study(tmp_path, study_doc(budget=4, sleep_s=0.15))
+    db = tmp_path / "study.db"
+    rc, err = _run_until_some_trials(path, db, at_least=2, sig=signal.SIGINT)
+    assert rc == 130, err
+    assert "calib resume" in err and "Traceback" not in err
+    r = calib("resume", str(path), "-q", cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    got, runs = trials(db)
+    assert len(got) == 8 and all(t[2] == "COMPLETE" for t in got)
+
+    status = calib("status", str(path), cwd=tmp_path)
+    assert status.returncode == 0
+    assert "4 done / 0 failed / 4 budget" in status.stdout
+
+    report = calib("report", str(path), "-o", str(tmp_path / "rep"), cwd=tmp_path, timeout=180)
+    assert report.returncode == 0, report.stderr
+    names = sorted(p.name for p in (tmp_path / "rep").iterdir())
+    for expected in ("convergence.png", "envelopes.png", "fits.png", "index.md", "table.csv", "curves_11.2.png"):
+        assert expected in names
+    assert (tmp_path / "rep" / "convergence.png").read_bytes()[:4] == b"\x89PNG"
