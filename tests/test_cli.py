@@ -201,3 +201,19 @@ def test_sigint_stops_cleanly_and_resume_finishes(tmp_path):
     for expected in ("convergence.png", "envelopes.png", "fits.png", "index.md", "table.csv", "curves_11.2.png"):
         assert expected in names
     assert (tmp_path / "rep" / "convergence.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_old_schema_is_refused_until_calib_db_upgrade(tmp_path):
+    from calib.store.migrate import current_revision, head_revision, upgrade
+
+    path = write_study(tmp_path, study_doc(budget=1))
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    upgrade(url, "0001")
+    proc = calib("run", str(path), "-q", cwd=tmp_path)
+    assert proc.returncode != 0 and "calib db upgrade" in proc.stderr and "Traceback" not in proc.stderr
+    assert current_revision(url) == "0001"  # refused without touching it
+    up = calib("db", "upgrade", str(path), cwd=tmp_path)
+    assert up.returncode == 0, up.stderr
+    assert current_revision(url) == head_revision()
+    cur = calib("db", "current", "--storage", url, cwd=tmp_path)
+    assert "up to date" in cur.stdout
