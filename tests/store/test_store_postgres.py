@@ -152,3 +152,17 @@ def test_round_trip_on_postgres(pg_url, make_result):
         assert s.trials(sid)[0].details == {"rel_errors": [0.1, "Infinity"]}
         s.save_sample("k1", sid, 12.3, res.packing)
         np.testing.assert_array_equal(s.load_sample("k1").radii_mm, res.packing.radii_mm)
+
+
+def test_head_schema_matches_the_models_on_postgres(pg_url):
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    from calib.store.models import Base
+
+    TrialStore(pg_url).close()
+    engine = create_engine(pg_url)
+    with engine.connect() as conn:
+        diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    engine.dispose()
+    assert diffs == []
