@@ -37,6 +37,7 @@ import abc
 import collections
 import concurrent.futures as cf
 import difflib
+import functools
 import logging
 import multiprocessing
 import multiprocessing.connection as mpc
@@ -545,7 +546,7 @@ class DaskExecutor(Executor):
 
     With ``address`` it connects to a running scheduler (``tcp://host:8786``);
     that cluster's own ``distributed.scheduler.allowed-failures`` then decides
-    how often a job may lose its worker, and ``max_retries`` is only reported.
+    how often a job may lose its worker, and ``max_retries`` is not applied.
     Without it, it starts and owns a :class:`distributed.LocalCluster` of
     ``workers`` single-threaded worker processes (each under a nanny that
     restarts it if it dies) whose scheduler has ``allowed-failures =
@@ -553,6 +554,11 @@ class DaskExecutor(Executor):
     the job it runs and a dying worker costs no other job an attempt. A job
     that kept killing workers arrives as Dask's ``KilledWorker``, mapped to
     ExecutorError.
+
+    Results are fetched into the coordinator as soon as a job finishes and the
+    task is then released on the cluster: Dask keeps results in worker memory,
+    and a worker that dies would otherwise take finished results with it
+    (the scheduler would silently run those jobs again).
 
     Args:
         address: scheduler address of an existing cluster, or None.
@@ -569,9 +575,10 @@ class DaskExecutor(Executor):
             import distributed
         except ImportError as exc:  # pragma: no cover - dask is a dependency
             raise ExecutorError(f"the dask executor needs dask[distributed] ({exc}); pip install 'dask[distributed]'") from exc
-        self._distributed = distributed
         self._cluster: Any = None
         self._client: Any = None
+        self._lock = threading.Lock()
+        self._pending: dict[str, Job] = {}
         if address is not None:
             if workers is not None:
                 raise ExecutorError(
@@ -619,43 +626,68 @@ class DaskExecutor(Executor):
         return self._client
 
     def _submit(self, job: Job) -> None:
-        job._future = self._client.submit(_run_payload, job._payload, key=f"{job.key}-{os.urandom(6).hex()}", pure=False)
+        job._future = cf.Future()
         job.attempts = 1
+        task = self._client.submit(_run_payload, job._payload, key=f"{job.key}-{os.urandom(6).hex()}", pure=False)
+        with self._lock:
+            self._pending[task.key] = job
+        task.add_done_callback(functools.partial(self._collect, job))
 
-    def _wait_any(self, jobs: list[Job], timeout: float | None) -> None:
+    def _collect(self, job: Job, task: Any) -> None:
+        """Dask callback thread: bring the outcome home, then release the task."""
+        from distributed.scheduler import KilledWorker
+
+        value: Any = None
+        error: BaseException | None = None
         try:
-            self._distributed.wait([job._future for job in jobs], timeout=timeout, return_when="FIRST_COMPLETED")
-        except TimeoutError:
+            value = task.result()
+        except KilledWorker as exc:
+            job.attempts = exc.allowed_failures + 1
+            error = ExecutorError(
+                f"job {job.key!r} failed: worker killed each of the {job.attempts} times it ran (KilledWorker); "
+                f"gave up after allowed-failures={exc.allowed_failures} resubmissions"
+            )
+            error.__cause__ = exc
+        except cf.CancelledError as exc:
+            error = ExecutorError(f"job {job.key!r} did not finish: it was cancelled (executor closed?)")
+            error.__cause__ = exc
+        except BaseException as exc:  # the job function's own exception
+            error = exc
+        if error is None or not isinstance(error, ExecutorError):
+            self._refresh_attempts(job, task.key)
+        try:
+            task.release()
+        except Exception:  # the client may be closing
             pass
+        self._finish(job, task.key, value, error)
 
-    def _refresh_attempts(self, job: Job) -> None:
-        """Ask the scheduler how many workers died running ``job`` (best effort)."""
-        key = job._future.key
+    def _finish(self, job: Job, task_key: str, value: Any, error: BaseException | None) -> None:
+        with self._lock:
+            self._pending.pop(task_key, None)
+            if job._future.done():
+                return
+            if error is None:
+                job._future.set_result(value)
+            else:
+                job._future.set_exception(error)
+
+    def _refresh_attempts(self, job: Job, task_key: str) -> None:
+        """Ask the scheduler how many workers died running the task (best effort)."""
 
         def suspicious(dask_scheduler: Any) -> int:  # runs on the scheduler; nested so it pickles by value
-            ts = dask_scheduler.tasks.get(key)
+            ts = dask_scheduler.tasks.get(task_key)
             return 0 if ts is None else int(ts.suspicious)
 
         try:
-            job.attempts = 1 + self._client.run_on_scheduler(suspicious)
+            job.attempts = 1 + int(self._client.run_on_scheduler(suspicious))
         except Exception:  # diagnostics only
             pass
 
-    def _result(self, job: Job) -> Any:
-        from distributed.scheduler import KilledWorker
+    def _wait_any(self, jobs: list[Job], timeout: float | None) -> None:
+        cf.wait([job._future for job in jobs], timeout=timeout, return_when=cf.FIRST_COMPLETED)
 
-        try:
-            value = job._future.result()
-        except KilledWorker as exc:
-            job.attempts = exc.allowed_failures + 1
-            raise ExecutorError(
-                f"job {job.key!r} failed: worker killed each of the {job.attempts} times it ran (KilledWorker); "
-                f"gave up after allowed-failures={exc.allowed_failures} resubmissions"
-            ) from exc
-        except cf.CancelledError as exc:
-            raise ExecutorError(f"job {job.key!r} did not finish: it was cancelled (executor closed?)") from exc
-        self._refresh_attempts(job)
-        return value
+    def _result(self, job: Job) -> Any:
+        return job._future.result()
 
     def _close(self) -> None:
         if self._client is not None:
@@ -668,6 +700,10 @@ class DaskExecutor(Executor):
                 self._cluster.close()
             except Exception as exc:  # pragma: no cover
                 log.warning("closing the Dask LocalCluster failed: %s", exc)
+        with self._lock:
+            stranded = list(self._pending.items())
+        for task_key, job in stranded:
+            self._finish(job, task_key, None, ExecutorError(f"job {job.key!r} did not finish: the executor was closed"))
 
 
 # --------------------------------------------------------------------------- registry

@@ -123,12 +123,12 @@ def test_kwargs_and_positional_only_names(executor):
 def test_wait_returns_first_completed(executor):
     # warm up so that both workers are up before the race starts
     executor.result(executor.submit("warm", sleep_and_return, 0.0, "w"))
-    slow = executor.submit("slow", sleep_and_return, 3.0, "slow")
+    slow = executor.submit("slow", sleep_and_return, 2.0, "slow")
     fast = executor.submit("fast", sleep_and_return, 0.05, "fast")
     t0 = time.monotonic()
     done, pending = executor.wait([slow, fast], timeout=30)
     assert done == [fast] and pending == [slow]
-    assert time.monotonic() - t0 < 2.5
+    assert time.monotonic() - t0 < 1.5
     assert executor.result(fast) == "fast"
     done, pending = executor.wait([slow], timeout=0.05)
     assert done == [] and pending == [slow]
@@ -221,9 +221,8 @@ def test_close_leaves_no_child_processes(kind):
     assert _children() - baseline == set()
     with pytest.raises(ExecutorError, match="closed"):
         ex.submit("late", sum_of_squares, 1)
-    if kind == "local":
-        with pytest.raises(ExecutorError, match="still-running"):
-            ex.result(running)
+    with pytest.raises(ExecutorError, match="'still-running' did not finish"):
+        ex.result(running)
 
 
 def test_local_workers_keep_coordinator_stdout_clean(capfd):
