@@ -13,17 +13,18 @@
 # shear direction, z up. Units: the JSON speaks mm/kPa, this script SI.
 import json
 import math
-import random
 import sys
 import time
 import traceback
 
+import numpy
 import yade
 from yade import utils
 from yade.wrapper import (
     Bo1_Box_Aabb,
     Bo1_Sphere_Aabb,
     CohFrictMat,
+    CohFrictPhys,
     ForceResetter,
     FrictMat,
     Ig2_Box_Sphere_ScGeom6D,
@@ -41,176 +42,173 @@ from yade.wrapper import (
 O = yade.wrapper.Omega()
 MM = 1e-3  # m per mm
 
-# Servo of the massless load plate: each step it moves by
-# GAIN * (F_plate - F_target) / K_plate, where K_plate is the summed normal
-# stiffness of its current contacts, never faster than SERVO_MAX_SPEED_M_S.
-SERVO_GAIN = 0.3
-SERVO_MAX_SPEED_M_S = 0.05
-LOAD_TOLERANCE = 0.02  # |F - F_target| / F_target that ends step 4
-LOAD_HOLD_STEPS = 200  # ... when held that long
-LOAD_MAX_STEPS = 200_000
-DEPOSIT_CHUNK_STEPS = 2_000
-
-
-# --------------------------------------------------------------------------- helpers
+# These mirror the in-house engine (calib/backends/dem/shearbox.py, sample.py)
+# so that both backends run the same procedure; keep them in step.
+SERVO_ALPHA = 0.05  # fraction of the force error closed per step by the plate's contact stiffness
+LOAD_TOLERANCE = 0.02  # |mean plate force - target| / target that ends loading ...
+LOAD_UNBALANCED = 0.02  # ... together with this unbalanced force, three chunks in a row
+PACKING_FRACTION = 0.5993  # spheres generated: this solid fraction of the whole box
+DEPOSIT_CHECK_STEPS = 200  # the unbalanced force is checked this often while depositing
+# Walls are thin boxes (this many mean radii): the in-house walls are
+# zero-thickness rectangles, so a sphere near a wall's end meets its edge,
+# not a face as wide as a thick box (spheres never get near a box's inside).
+WALL_THICKNESS = 0.05
 
 
 def fail(result_path, message):
     with open(result_path, "w") as fh:
-        json.dump({"error": message, "yade_version": yade.config.version}, fh)
+        json.dump({"error": message, "yade_version": "Yade " + yade.config.version}, fh)
     sys.exit(1)
 
 
-def sphere_radii_m(particle, count, rng):
-    """Normal distribution d = mean +- std (paper 2.4), truncated at 3 std."""
-    mean, std = particle["diameter_mm"] * MM, particle["diameter_std_mm"] * MM
-    radii = []
-    while len(radii) < count:
-        d = rng.gauss(mean, std) if std > 0 else mean
-        if abs(d - mean) <= 3 * std:
-            radii.append(0.5 * d)
-    return radii
+# --------------------------------------------------------------------------- geometry
 
 
-class Box:
-    """Inner size of the scaled shear box [m] and where its walls are."""
-
-    def __init__(self, test):
-        scale = test["fidelity"]["box_scale"]
-        b = test["box"]
-        self.length = b["length_mm"] * scale * MM
-        self.width = b["width_mm"] * scale * MM
-        self.lower = b["lower_height_mm"] * scale * MM
-        self.upper = b["upper_height_mm"] * scale * MM
-        self.height = self.lower + self.upper
-        self.area = self.length * self.width
-        self.shear = test["fidelity"]["shear_distance_mm"] * MM
-        self.thick = 2.0 * test["particle"]["diameter_mm"] * MM  # wall thickness
+def geometry_m(test):
+    """Scaled box (length, width, lower height, upper height) [m]."""
+    scale = test["fidelity"]["box_scale"]
+    b = test["box"]
+    return tuple(b[k] * scale * MM for k in ("length_mm", "width_mm", "lower_height_mm", "upper_height_mm"))
 
 
-def build_walls(box, wall_mat, fill_height):
-    """Box bodies of the lower box, the upper box (with the hopper above it).
+def add_box(lo, hi, material):
+    centre = tuple(0.5 * (a + b) for a, b in zip(lo, hi))
+    half = tuple(0.5 * (b - a) for a, b in zip(lo, hi))
+    return O.bodies.append(utils.box(centre, half, fixed=True, material=material))
 
-    Lower box: bottom + 4 sides up to the shear plane, and a rim in -x at the
-    shear plane that keeps covering the upper box's open bottom as the lower
-    box moves away in +x. Upper box: 4 sides from the shear plane up to
-    ``fill_height`` (the open-bottomed hopper of the paper's deposition is its
-    continuation), and a rim in +x at the shear plane over the part of the
-    lower box that slides out. Returns (lower ids, upper ids).
+
+def build_walls(L, W, hl, hu, rim, extra, frame_top, material, thick):
+    """Steel walls as Box bodies, returned as {"lower": ids, "upper": ids, "frame": ids}.
+
+    Each box's inner face is one wall of the in-house engine's layout (zero-
+    thickness rectangles there); the box extends ``thick`` outward from it, so
+    that ends and edges sit where the in-house engine has them.
+    Lower box (moves in +x): floor, four sides up to the shear plane z = hl,
+    and a rim in the shear plane reaching ``rim`` back from its left wall
+    (under the gap the motion opens). Upper box (fixed, the shear force is
+    read on it): four sides from z = hl to hl + hu + extra, and a rim in the
+    shear plane reaching ``rim`` forward from its right wall (over the part of
+    the lower box that slides out). Frame: the sides continued up to
+    ``frame_top`` while depositing (the paper's open-bottomed box).
     """
-    L, W, t, s = box.length, box.width, box.thick, box.shear
-    zl, zu = box.lower, fill_height
-    reach = s + t  # rims cover the whole shear distance
-
-    def add(lo, hi):
-        centre = tuple(0.5 * (a + b) for a, b in zip(lo, hi))
-        half = tuple(0.5 * (b - a) for a, b in zip(lo, hi))
-        return O.bodies.append(utils.box(centre, half, fixed=True, material=wall_mat))
-
+    t = thick
+    top = hl + hu + extra
     lower = [
-        add((-t - reach, -t, -t), (L + t, W + t, 0.0)),  # bottom
-        add((-t, -t, 0.0), (0.0, W + t, zl)),  # x = 0 side
-        add((L, -t, 0.0), (L + t, W + t, zl)),  # x = L side
-        add((-t, -t, 0.0), (L + t, 0.0, zl)),  # y = 0 side
-        add((-t, W, 0.0), (L + t, W + t, zl)),  # y = W side
-        add((-t - reach, -t, zl - t), (-t, W + t, zl)),  # rim in -x at the shear plane
+        add_box((0.0, 0.0, -t), (L, W, 0.0), material),  # floor
+        add_box((-t, 0.0, 0.0), (0.0, W, hl), material),  # left, x = 0
+        add_box((L, 0.0, 0.0), (L + t, W, hl), material),  # right, x = L
+        add_box((0.0, -t, 0.0), (L, 0.0, hl), material),  # front, y = 0
+        add_box((0.0, W, 0.0), (L, W + t, hl), material),  # back, y = W
+        add_box((-rim, 0.0, hl - t), (0.0, W, hl), material),  # rim, top face in the shear plane
     ]
     upper = [
-        add((-t, -t, zl), (0.0, W + t, zu)),
-        add((L, -t, zl), (L + t, W + t, zu)),
-        add((-t, -t, zl), (L + t + reach, 0.0, zu)),
-        add((-t, W, zl), (L + t + reach, W + t, zu)),
-        add((L + t, -t, zl), (L + t + reach, W + t, zl + t)),  # rim in +x at the shear plane
+        add_box((-t, 0.0, hl), (0.0, W, top), material),
+        add_box((L, 0.0, hl), (L + t, W, top), material),
+        add_box((0.0, -t, hl), (L, 0.0, top), material),
+        add_box((0.0, W, hl), (L, W + t, top), material),
+        add_box((L, 0.0, hl), (L + rim, W, hl + t), material),  # rim, bottom face in the shear plane
     ]
-    return lower, upper
+    frame = []
+    if frame_top is not None and frame_top > top:
+        frame = [
+            add_box((-t, 0.0, top), (0.0, W, frame_top), material),
+            add_box((L, 0.0, top), (L + t, W, frame_top), material),
+            add_box((0.0, -t, top), (L, 0.0, frame_top), material),
+            add_box((0.0, W, top), (L, W + t, frame_top), material),
+        ]
+    return {"lower": lower, "upper": upper, "frame": frame}
 
 
-def loose_cloud(box, particle, seed):
-    """Step 1: spheres on a jittered lattice over the box footprint.
+def generate(test):
+    """Step 1: normal diameters (clipped at 3 sd) on a jittered lattice.
 
-    As many as fill the whole box (both halves) at a solid fraction of 0.6,
-    stacked upwards from the bottom; returns (centres, radii) in m.
+    Returns centres [m], radii [m] and the top of the cloud [m].
     """
-    rng = random.Random(seed)
-    d = particle["diameter_mm"] * MM
-    mean_volume = math.pi / 6 * d**3
-    count = max(1, int(round(0.6 * box.area * box.height / mean_volume)))
-    radii = sphere_radii_m(particle, count, rng)
-    pitch = 2.0 * max(radii) * 1.05
-    nx = max(1, int(box.length // pitch))
-    ny = max(1, int(box.width // pitch))
-    gap_x = (box.length - nx * pitch) / 2 + pitch / 2
-    gap_y = (box.width - ny * pitch) / 2 + pitch / 2
-    jitter = 0.025 * pitch
-    centres = []
-    for i in range(count):
-        layer, k = divmod(i, nx * ny)
-        ix, iy = divmod(k, ny)
-        centres.append(
-            (
-                gap_x + ix * pitch + rng.uniform(-jitter, jitter),
-                gap_y + iy * pitch + rng.uniform(-jitter, jitter),
-                pitch / 2 + layer * pitch + rng.uniform(-jitter, jitter),
-            )
-        )
-    return centres, radii
+    L, W, hl, hu = geometry_m(test)
+    p = test["particle"]
+    mu, sd = p["diameter_mm"], p["diameter_std_mm"]
+    mean_volume = math.pi / 6.0 * (mu**3 + 3.0 * mu * sd**2)
+    n = max(2, int(round(PACKING_FRACTION * (L / MM) * (W / MM) * ((hl + hu) / MM) / mean_volume)))
+    rng = numpy.random.default_rng(test["seed"])
+    mu, sd = mu * MM, sd * MM
+    d = rng.normal(mu, sd, n) if sd > 0 else numpy.full(n, mu)
+    d = numpy.clip(d, max(mu - 3 * sd, 0.2 * mu), mu + 3 * sd)
+    s = 1.02 * float(d.max())
+    nx, ny = max(1, int(L // s)), max(1, int(W // s))
+    layers = int(math.ceil(n / (nx * ny)))
+    ix, iy, iz = numpy.meshgrid(numpy.arange(nx), numpy.arange(ny), numpy.arange(layers), indexing="ij")
+    sites = numpy.stack([ix.ravel(), iy.ravel(), iz.ravel()], axis=1)
+    sites = sites[numpy.lexsort((sites[:, 0], sites[:, 1], sites[:, 2]))][:n]  # lowest layers first
+    pos = numpy.empty((n, 3))
+    pos[:, 0] = 0.5 * (L - nx * s) + 0.5 * s + sites[:, 0] * s
+    pos[:, 1] = 0.5 * (W - ny * s) + 0.5 * s + sites[:, 1] * s
+    pos[:, 2] = 0.5 * s + sites[:, 2] * s
+    d = d[rng.permutation(n)]
+    room = 0.45 * (s - d)
+    pos += rng.uniform(-1.0, 1.0, (n, 3)) * room[:, None]
+    return pos, 0.5 * d, float(pos[:, 2].max() + s)
 
 
-def sphere_ids():
-    return [b.id for b in O.bodies if isinstance(b.shape, yade.wrapper.Sphere)]
+def timestep(test, radii):
+    """dt = (timestep_s or factor * Eq. 23) * sqrt(mass_scale), as the in-house engine.
+
+    Mass scaling multiplies every inertia by mass_scale, so the critical step
+    grows by its square root; an explicit timestep_s is the unscaled step.
+    """
+    p = test["particle"]
+    base = test.get("timestep_s")
+    if base is None:
+        base = test["fidelity"]["timestep_factor"] * float(min(radii)) * math.sqrt(p["density_kg_m3"] / p["young_pa"])
+    return float(base) * math.sqrt(test["fidelity"]["mass_scale"])
 
 
-def count_contacts(spheres):
-    sset = set(spheres)
-    contacts = bonds = 0
-    for i in O.interactions:
-        if not i.isReal or i.id1 not in sset or i.id2 not in sset:
-            continue
-        contacts += 1
-        phys = i.phys
-        if isinstance(phys, yade.wrapper.CohFrictPhys) and not phys.cohesionBroken:
-            # a bond of zero strength acts as a plain contact: not counted
-            if phys.normalAdhesion > 0 or phys.shearAdhesion > 0:
-                bonds += 1
-    return contacts, bonds
-
-
-def coordination(spheres):
-    contacts, _ = count_contacts(spheres)
-    return 2.0 * contacts / max(1, len(spheres))
+def wall_kn(radius, test):
+    """kn of a sphere-box contact (Ip2_FrictMat_FrictMat_FrictPhys: box radius = sphere radius)."""
+    es, ew = test["particle"]["young_pa"], test["wall"]["young_pa"]
+    return 2.0 * ew * radius * es * radius / (ew * radius + es * radius)
 
 
 # --------------------------------------------------------------------------- the test
 
 
 class ShearBox:
+    """One Yade scene: the spheres, the steel walls, the engines and the phases.
+
+    The PyRunner ``tick`` runs every step between the force computation and
+    Newton's integration: it sums the forces on the upper box and on the
+    plate, drives the servo, and ends each phase with O.pause() (so that each
+    phase is one O.run call: a call costs about 40 ms in Yade 2023.02a).
+    """
+
     def __init__(self, test):
         self.test = test
-        self.box = Box(test)
-        self.particle = test["particle"]
         self.fid = test["fidelity"]
         self.mass_scale = float(self.fid["mass_scale"])
+        self.L, self.W, self.hl, self.hu = geometry_m(test)
+        self.area = self.L * self.W
         self.steps = {}
         self.wall_s = {}
         self.diagnostics = {}
-        self.bonds_created = 0
-        self.samples = []
+        self.bonds_made = 0
+        self.phase = "idle"
         self.plate = None
-        self.target_force = test["normal_stress_kpa"] * 1e3 * self.box.area
+        self.target = test["normal_stress_kpa"] * 1e3 * self.area
+        p = test["particle"]
+        self.cohesive = p["cohesion_normal_pa"] > 0 or p["cohesion_shear_pa"] > 0
 
     # ------------------------------------------------------------ scene
     def materials(self):
-        p, w, eff = self.particle, self.test["wall"], self.test["effects"]
+        p, w, eff = self.test["particle"], self.test["wall"], self.test["effects"]
         self.sphere_mat = O.materials.append(
             CohFrictMat(
-                young=p["young_pa"],
+                young=p["young_pa"],  # Eq. 3
                 poisson=p["stiffness_ratio"],  # ks / kn (Eq. 4)
                 density=p["density_kg_m3"] * self.mass_scale,  # inertia only: gravity is divided back
-                frictionAngle=math.radians(p["friction_deg"]),
+                frictionAngle=math.radians(p["friction_deg"]),  # Eq. 7
                 normalCohesion=p["cohesion_normal_pa"],  # Eq. 10
                 shearCohesion=p["cohesion_shear_pa"],  # Eq. 11
                 isCohesive=True,
-                fragile=True,  # a bond breaks once its strength is exceeded
+                fragile=True,  # a bond breaks once its strength is exceeded, for good
                 momentRotationLaw=True,
                 etaRoll=p["eta_roll"],  # Eq. 19
                 etaTwist=p["eta_twist"],  # Eq. 20
@@ -219,219 +217,259 @@ class ShearBox:
                 label="particles",
             )
         )
-        wall_friction = w["friction_deg"] if eff.get("wall_friction_deg") is None else eff["wall_friction_deg"]
-        self.wall_friction_deg = wall_friction
         # FrictMat walls: no cohesive Ip2 ever runs on a wall contact (a
-        # CohFrictMat wall with setCohesionNow segfaults Yade 2023.02a).
+        # CohFrictMat utils.wall with setCohesionNow segfaults Yade 2023.02a).
+        # Yade takes the smaller friction angle of sphere and wall.
+        phi_w = w["friction_deg"] if eff.get("wall_friction_deg") is None else eff["wall_friction_deg"]
+        self.diagnostics["wall_friction_deg"] = min(phi_w, p["friction_deg"])
         self.wall_mat = O.materials.append(
             FrictMat(
                 young=w["young_pa"],
                 poisson=w["stiffness_ratio"],
                 density=w["density_kg_m3"],
-                frictionAngle=math.radians(wall_friction),
+                frictionAngle=math.radians(phi_w),
                 label="steel",
             )
         )
 
-    def engines(self):
+    def engines(self, damping):
         g = self.test["gravity_m_s2"]
+        self.cohesive_ip = Ip2_CohFrictMat_CohFrictMat_CohFrictPhys(label="cohesive_ip")
+        self.ticker = PyRunner(command="shearbox.tick()", iterPeriod=1, dead=True, label="ticker")
+        self.depo_check = PyRunner(command="shearbox.deposit_check()", iterPeriod=DEPOSIT_CHECK_STEPS, dead=True)
         O.engines = [
             ForceResetter(),
             InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb()]),
             InteractionLoop(
                 [Ig2_Sphere_Sphere_ScGeom6D(), Ig2_Box_Sphere_ScGeom6D()],
-                [
-                    Ip2_CohFrictMat_CohFrictMat_CohFrictPhys(label="cohesive_ip"),
-                    Ip2_FrictMat_FrictMat_FrictPhys(),  # walls: friction = min(sphere, wall)
-                ],
+                [self.cohesive_ip, Ip2_FrictMat_FrictMat_FrictPhys()],
                 [
                     Law2_ScGeom6D_CohFrictPhys_CohesionMoment(
                         useIncrementalForm=True,  # Eqs. 17-18; the total form warns per contact per step
                         always_use_moment_law=True,  # moments survive a broken bond
                         label="cohesive_law",
                     ),
-                    Law2_ScGeom_FrictPhys_CundallStrack(),
+                    Law2_ScGeom_FrictPhys_CundallStrack(),  # sphere-wall: Eqs. 5-8, no bond, no moment
                 ],
             ),
-            PyRunner(command="shearbox.servo()", iterPeriod=1, dead=True, label="servo_runner"),
-            PyRunner(command="shearbox.record()", iterPeriod=1, dead=True, label="record_runner"),
-            # Eq. 24; gravity over mass_scale keeps the weight unscaled
-            NewtonIntegrator(damping=self.test["damping"], gravity=(0, 0, -g / self.mass_scale), label="newton"),
+            self.ticker,
+            self.depo_check,
+            # Eq. 24; gravity over mass_scale keeps the weight m g unscaled
+            NewtonIntegrator(damping=damping, gravity=(0, 0, -g / self.mass_scale), label="newton"),
         ]
 
-    def timestep(self, radii):
-        if self.test.get("timestep_s"):
-            return float(self.test["timestep_s"])
-        p = self.particle
-        density = p["density_kg_m3"] * self.mass_scale
-        return self.fid["timestep_factor"] * min(radii) * math.sqrt(density / p["young_pa"])  # Eq. 23
-
     def add_spheres(self, centres, radii):
-        ids = []
-        for c, r in zip(centres, radii):
-            ids.append(O.bodies.append(utils.sphere(c, r, material=self.sphere_mat)))
-        self.spheres = ids
-        return ids
+        self.spheres = [
+            O.bodies.append(utils.sphere(tuple(float(x) for x in c), float(r), material=self.sphere_mat))
+            for c, r in zip(centres, radii)
+        ]
 
-    # ------------------------------------------------------------ steps
-    def setup(self, packing):
+    def scene(self, centres, radii, rim, frame_top, damping):
         O.reset()
         self.materials()
-        if packing is None:
-            centres, radii = loose_cloud(self.box, self.particle, self.test["seed"])
-        else:
-            centres = [tuple(c * MM for c in p) for p in packing["positions_mm"]]
-            radii = [r * MM for r in packing["radii_mm"]]
-        top = max(c[2] + r for c, r in zip(centres, radii))
-        self.fill_height = max(top, self.box.height) + 2 * max(radii)
-        self.lower_ids, self.upper_ids = build_walls(self.box, self.wall_mat, self.fill_height)
+        r_mean = float(numpy.mean(radii))
+        self.walls = build_walls(
+            self.L, self.W, self.hl, self.hu, rim=rim, extra=4.0 * r_mean, frame_top=frame_top,
+            material=self.wall_mat, thick=WALL_THICKNESS * r_mean,
+        )  # fmt: skip
         self.add_spheres(centres, radii)
-        self.engines()
-        O.dt = self.timestep(radii)
+        self.engines(damping)
+        O.dt = timestep(self.test, radii)
         self.diagnostics["dt_s"] = O.dt
 
+    # ------------------------------------------------------------ step 2
+    def deposit_check(self):
+        unb = utils.unbalancedForce()  # includes gravity, as the in-house ratio
+        self.unbalanced = unb
+        if unb < self.fid["deposit_unbalanced"]:
+            O.pause()
+
     def deposit(self):
-        """Step 2: settle under gravity until the unbalanced force drops."""
+        """Steps 1-2: generate, settle under gravity, return the packing (capped)."""
         t0 = time.perf_counter()
+        centres, radii, top = generate(self.test)
+        r_mean = float(numpy.mean(radii))
+        self.scene(centres, radii, rim=2.0 * r_mean, frame_top=top + 4.0 * float(numpy.max(radii)),
+                   damping=self.test["damping"])  # fmt: skip
         limit = int(self.fid["deposit_max_steps"])
-        threshold = float(self.fid["deposit_unbalanced"])
-        steps = 0
-        unbalanced = float("inf")
-        while steps < limit:
-            n = min(DEPOSIT_CHUNK_STEPS, limit - steps)
-            O.run(n, True)
-            steps += n
-            # Yade's unbalancedForce() counts gravity in the body forces.
-            unbalanced = utils.unbalancedForce()
-            if unbalanced < threshold:
-                break
-        self.steps["deposit"] = steps
+        self.unbalanced = float("inf")
+        self.depo_check.dead = False
+        start = O.iter
+        O.run(limit, True)  # deposit_check pauses it once settled
+        steps = O.iter - start
+        self.unbalanced = utils.unbalancedForce()
+        converged = self.unbalanced < self.fid["deposit_unbalanced"]
+        pos = numpy.array([list(O.bodies[i].state.pos) for i in self.spheres])
+        rad = numpy.array([O.bodies[i].shape.radius for i in self.spheres])
+        top_m = float((pos[:, 2] + rad).max())
+        contacts_pp, _, contacts_w = self.contact_counts()
+        meta = {
+            "backend": "yade",
+            "engine": "Yade " + yade.config.version,
+            "unbalanced_force": float(self.unbalanced),
+            "converged": bool(converged),
+            "coordination": (2.0 * contacts_pp + contacts_w) / len(self.spheres),
+            "coordination_particles": 2.0 * contacts_pp / len(self.spheres),
+            "steps": int(steps),
+            "spheres": len(self.spheres),
+            "seed": int(self.test["seed"]),
+            "top_mm": top_m / MM,
+            "solid_fraction": float((4.0 / 3.0 * math.pi * rad**3).sum() / (self.area * top_m)),
+            "dt_s": O.dt,
+            "box_mm": [self.L / MM, self.W / MM, self.hl / MM, self.hu / MM],
+            "wall_s": time.perf_counter() - t0,
+        }
+        self.steps["deposit"] = int(steps)
         self.wall_s["deposit"] = time.perf_counter() - t0
-        self.diagnostics["deposit_unbalanced"] = unbalanced
-        self.diagnostics["deposit_converged"] = float(unbalanced < threshold)
-        return unbalanced
+        self.diagnostics["deposit_unbalanced"] = float(self.unbalanced)
+        self.diagnostics["deposit_converged"] = float(converged)
+        return {"positions_mm": (pos / MM).tolist(), "radii_mm": (rad / MM).tolist(), "meta": meta}
 
-    def bond(self):
-        """Step 3: bond every touching pair of spheres (setCohesionNow)."""
-        t0 = time.perf_counter()
-        ip = O.engines[2].physDispatcher.functors[0]
-        ip.setCohesionNow = True
-        O.run(1, True)
-        # the flag clears itself once the cohesive functor ran on a contact;
-        # with no contact at all it would stay on and bond later contacts
-        ip.setCohesionNow = False
-        if self.test["effects"].get("bond_reformation"):
-            ip.setCohesionOnNewContacts = True
-        _, self.bonds_created = count_contacts(self.spheres)
-        self.steps["bond"] = 1
-        self.wall_s["bond"] = time.perf_counter() - t0
+    # ------------------------------------------------------------ steps 3-5
+    def contact_counts(self):
+        """(sphere-sphere contacts, intact bonds with strength, sphere-wall contacts)."""
+        sset = set(self.spheres)
+        pp = bonds = walls = 0
+        for i in O.interactions:
+            if not i.isReal:
+                continue
+            if i.id1 in sset and i.id2 in sset:
+                pp += 1
+                phys = i.phys
+                if isinstance(phys, CohFrictPhys) and not phys.cohesionBroken:
+                    if phys.normalAdhesion > 0 or phys.shearAdhesion > 0:
+                        bonds += 1
+            else:
+                walls += 1
+        return pp, bonds, walls
 
-    def plate_force(self):
-        # O.forces excludes gravity; the plate is massless anyway
-        return O.forces.f(self.plate)[2]
-
-    def servo(self):
-        force = self.plate_force()  # > 0: the spheres push the plate up
-        stiffness = 0.0
+    def tick(self):
+        f = O.forces.f
+        fp = f(self.plate)[2]  # the spheres push the plate up: > 0
+        self.acc_upper += sum(f(i)[0] for i in self.walls["upper"])
+        self.acc_plate += fp
+        self.acc_steps += 1
+        # massless servo plate: velocity proportional to the force error, capped
+        k = 0.0
         for i in O.interactions.withBody(self.plate):
             if i.isReal:
-                stiffness += i.phys.kn
-        error = force - self.target_force
-        if stiffness > 0:
-            speed = SERVO_GAIN * error / stiffness / O.dt
-        else:
-            speed = -SERVO_MAX_SPEED_M_S
-        speed = max(-SERVO_MAX_SPEED_M_S, min(SERVO_MAX_SPEED_M_S, speed))
-        O.bodies[self.plate].state.vel = (0, 0, speed)
+                k += i.phys.kn
+        v = SERVO_ALPHA * (fp - self.target) / (max(k, self.kref) * O.dt)
+        v = min(max(v, -self.vmax), self.vmax)
+        O.bodies[self.plate].state.vel = (0.0, 0.0, v)
+        self.phase_steps += 1
+        if self.phase == "load":
+            if self.acc_steps >= self.chunk:
+                f_mean = self.acc_plate / self.acc_steps
+                ok = abs(f_mean - self.target) / self.target < LOAD_TOLERANCE and utils.unbalancedForce() < LOAD_UNBALANCED
+                self.good = self.good + 1 if ok else 0
+                self.last_chunk = (self.acc_upper / self.acc_steps, f_mean)
+                self.reset_acc()
+                if self.good >= 3 or self.phase_steps >= self.load_max:
+                    O.pause()
+            elif self.phase_steps >= self.load_max:
+                O.pause()
+        elif self.phase == "shear" and self.acc_steps >= self.per_sample:
+            self.samples.append(
+                (
+                    O.bodies[self.walls["lower"][0]].state.pos[0] - self.lower_x0,
+                    self.acc_upper / self.acc_steps,
+                    self.acc_plate / self.acc_steps,
+                    self.plate_z(),
+                )
+            )
+            self.reset_acc()
+            if len(self.samples) > self.n_samples:
+                O.pause()
 
-    def load(self):
-        """Step 4: lower the plate onto the sample and hold the normal stress."""
+    def reset_acc(self):
+        self.acc_upper = 0.0
+        self.acc_plate = 0.0
+        self.acc_steps = 0
+
+    def plate_z(self):
+        return O.bodies[self.plate].state.pos[2] - self.plate_half
+
+    def shear_test(self, packing):
+        """Steps 3-5 on a deposited packing (positions and radii in mm)."""
+        t_start = time.perf_counter()
+        centres = numpy.asarray(packing["positions_mm"], dtype=float).reshape(-1, 3) * MM
+        radii = numpy.asarray(packing["radii_mm"], dtype=float) * MM
+        fid = self.fid
+        rim = max(fid["shear_distance_mm"] * MM + 2.0 * float(radii.max()), 2.0 * float(radii.mean()))
+        self.scene(centres, radii, rim=rim, frame_top=None, damping=self.test["damping"])
+
+        # Step 3: bonds between touching spheres (setCohesionNow)
+        t0 = time.perf_counter()
+        self.steps["bond"] = 0
+        if self.cohesive:
+            self.cohesive_ip.setCohesionNow = True
+            O.run(1, True)
+            # the flag clears itself once the cohesive functor ran on a
+            # contact; with no contact it would stay on and bond later ones
+            self.cohesive_ip.setCohesionNow = False
+            _, self.bonds_made, _ = self.contact_counts()
+            self.steps["bond"] = 1
+            if self.test["effects"].get("bond_reformation"):
+                self.cohesive_ip.setCohesionOnNewContacts = True
+        self.wall_s["bond"] = time.perf_counter() - t0
+
+        # Step 4: the load plate, servo-controlled to sigma_load
         t0 = time.perf_counter()
         top = max(O.bodies[i].state.pos[2] + O.bodies[i].shape.radius for i in self.spheres)
-        L, W, t, reach = self.box.length, self.box.width, self.box.thick, self.box.shear + self.box.thick
-        lo = (-t - reach, -t - reach, top)
-        hi = (L + t + reach, W + t + reach, top + t)
-        centre = tuple(0.5 * (a + b) for a, b in zip(lo, hi))
-        half = tuple(0.5 * (b - a) for a, b in zip(lo, hi))
-        self.plate = O.bodies.append(utils.box(centre, half, fixed=True, material=self.wall_mat))
-        self.plate_half = half[2]
-        runner = [e for e in O.engines if getattr(e, "label", "") == "servo_runner"][0]
-        runner.dead = False
-        steps = 0
-        held = 0
-        while steps < LOAD_MAX_STEPS and held < LOAD_HOLD_STEPS:
-            O.run(LOAD_HOLD_STEPS, True)
-            steps += LOAD_HOLD_STEPS
-            rel = abs(self.plate_force() - self.target_force) / self.target_force
-            held = held + LOAD_HOLD_STEPS if rel < LOAD_TOLERANCE else 0
-        self.steps["load"] = steps
+        big = 10.0 * (self.L + self.W + self.hl + self.hu)
+        thick = 4.0 * float(radii.mean())
+        self.plate = add_box((-big, -big, top), (big, big, top + thick), self.wall_mat)
+        self.plate_half = 0.5 * thick
+        v_shear = fid["shear_speed_mm_s"] * MM
+        self.kref = wall_kn(float(radii.mean()), self.test)
+        self.vmax = max(10.0 * v_shear, 5e-3)
+        chunk = max(50, int(round(0.02 * fid["sample_interval_mm"] * MM / (v_shear * O.dt))))
+        self.chunk = min(chunk, 500)
+        self.load_max = max(20 * self.chunk, int(0.5 * fid["deposit_max_steps"]))
+        self.good = 0
+        self.last_chunk = (0.0, 0.0)
+        self.reset_acc()
+        self.phase, self.phase_steps = "load", 0
+        self.ticker.dead = False
+        O.run(self.load_max + 1, True)
+        self.steps["load"] = self.phase_steps
         self.wall_s["load"] = time.perf_counter() - t0
-        self.diagnostics["load_force_error"] = (self.plate_force() - self.target_force) / self.target_force
+        self.diagnostics["load_converged"] = float(self.good >= 3)
+        self.diagnostics["unbalanced_after_load"] = utils.unbalancedForce()
+        self.diagnostics["plate_z_after_load_mm"] = self.plate_z() / MM
 
-    def upper_force_x(self):
-        """Horizontal force the spheres exert on the upper box (+x)."""
-        return sum(O.forces.f(i)[0] for i in self.upper_ids)
-
-    def record(self):
-        self.samples.append(
-            (
-                O.bodies[self.lower_ids[0]].state.pos[0] - self.lower_x0,
-                self.upper_force_x(),
-                O.bodies[self.plate].state.pos[2] - self.plate_half,
-                self.plate_force(),
-            )
-        )
-
-    def shear(self):
-        """Step 5: move the lower box in +x; sample the upper box's force."""
+        # Step 5: shear the lower box
         t0 = time.perf_counter()
-        speed = self.fid["shear_speed_mm_s"] * MM
-        for i in self.lower_ids:
-            O.bodies[i].state.vel = (speed, 0, 0)
-        interval = self.fid["sample_interval_mm"] * MM
-        every = max(1, int(round(interval / (speed * O.dt))))
-        total = int(math.ceil(self.box.shear / (speed * O.dt)))
-        total = every * int(math.ceil(total / every))
-        self.lower_x0 = O.bodies[self.lower_ids[0]].state.pos[0]
-        self.record()
-        runner = [e for e in O.engines if getattr(e, "label", "") == "record_runner"][0]
-        runner.iterPeriod = every
-        runner.dead = False
-        runner.iterLast = O.iter  # first sample one interval from now
-        O.run(total, True)
-        self.steps["shear"] = total
+        self.vmax = 2.0 * v_shear
+        for i in self.walls["lower"]:
+            O.bodies[i].state.vel = (v_shear, 0.0, 0.0)
+        self.lower_x0 = O.bodies[self.walls["lower"][0]].state.pos[0]
+        self.n_samples = max(1, int(round(fid["shear_distance_mm"] / fid["sample_interval_mm"])))
+        self.per_sample = max(1, int(round(fid["sample_interval_mm"] * MM / (v_shear * O.dt))))
+        # sample 0: the last loading chunk
+        self.samples = [(0.0, self.last_chunk[0], self.last_chunk[1], self.plate_z())]
+        self.reset_acc()
+        self.phase, self.phase_steps = "shear", 0
+        O.run(self.n_samples * self.per_sample + 1, True)
+        self.steps["shear"] = self.phase_steps
         self.wall_s["shear"] = time.perf_counter() - t0
+        self.ticker.dead = True
+        self.diagnostics["run_s"] = time.perf_counter() - t_start
 
     # ------------------------------------------------------------ outputs
-    def packing(self):
-        pos, rad = [], []
-        for i in self.spheres:
-            b = O.bodies[i]
-            pos.append([b.state.pos[k] / MM for k in range(3)])
-            rad.append(b.shape.radius / MM)
-        return {
-            "positions_mm": pos,
-            "radii_mm": rad,
-            "meta": {
-                "backend": "yade",
-                "unbalanced_force": self.diagnostics.get("deposit_unbalanced", float("nan")),
-                "coordination": coordination(self.spheres),
-                "deposit_steps": self.steps.get("deposit", 0),
-                "converged": bool(self.diagnostics.get("deposit_converged", 0.0)),
-                "seed": self.test["seed"],
-            },
-        }
-
     def result(self, packing):
         disp = [s[0] / MM for s in self.samples]
         force = [s[1] for s in self.samples]
-        stress = [f / self.box.area / 1e3 for f in force]  # Eq. 2
-        plate = [s[2] / MM for s in self.samples]
-        normal = [s[3] / self.box.area / 1e3 for s in self.samples]
+        stress = [f / self.area / 1e3 for f in force]  # Eq. 2
+        normal = [s[2] / self.area / 1e3 for s in self.samples]
+        plate = [s[3] / MM for s in self.samples]
         k = max(range(len(stress)), key=stress.__getitem__)
-        contacts, intact = count_contacts(self.spheres)
-        self.diagnostics["wall_friction_deg"] = self.wall_friction_deg
+        pp, intact, walls = self.contact_counts()
         self.diagnostics["mass_scale"] = self.mass_scale
+        self.diagnostics["bonds_at_setcohesion"] = float(self.bonds_made)
+        self.diagnostics["unbalanced_end"] = utils.unbalancedForce()
+        self.diagnostics["coordination_end"] = (2.0 * pp + walls) / len(self.spheres)
         return {
             "displacement_mm": disp,
             "shear_force_n": force,
@@ -442,9 +480,10 @@ class ShearBox:
             "displacement_at_peak_mm": disp[k],
             "counts": {
                 "spheres": len(self.spheres),
-                "contacts": contacts,
+                "contacts": pp + walls,
                 "bonds_intact": intact,
-                "bonds_broken": max(0, self.bonds_created - intact),
+                # fragile bonds erased in tension leave no trace: count by difference
+                "bonds_broken": max(0, self.bonds_made - intact),
             },
             "steps": self.steps,
             "wall_s": self.wall_s,
@@ -455,7 +494,7 @@ class ShearBox:
         }
 
 
-shearbox = None  # the PyRunners call shearbox.servo() / shearbox.record()
+shearbox = None  # the PyRunners call shearbox.tick() and shearbox.deposit_check()
 
 
 def main(argv):
@@ -470,18 +509,14 @@ def main(argv):
         job, test = config.get("job", "shear"), config["test"]
         shearbox = ShearBox(test)
         given = test.get("packing")
-        shearbox.setup(given)
-        own_packing = None
-        if given is None:
-            shearbox.deposit()
-            own_packing = shearbox.packing()
+        own = None
+        if given is None:  # steps 1-2 here, then the same path as a given sample
+            own = shearbox.deposit()
         if job == "deposit":
-            out = {"packing": own_packing, "yade_version": "Yade " + yade.config.version}
+            out = {"packing": own}
         else:
-            shearbox.bond()
-            shearbox.load()
-            shearbox.shear()
-            out = shearbox.result(own_packing)
+            shearbox.shear_test(given if given is not None else own)
+            out = shearbox.result(own)
         out["yade_version"] = "Yade " + yade.config.version
         with open(result_path, "w") as fh:
             json.dump(out, fh)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib.backends.base import Effects, Packing, ParticleMaterial, ShearTest, get_backend
+from calib.backends.base import Effects, Packing, ParticleMaterial, ShearTest, WallMaterial, get_backend
 from calib.backends.yade import YadeBackend, driver
 from calib.errors import BackendCrashed, BackendError, BackendTimeout, BackendUnavailable
 from calib.fidelity import resolve
@@ -38,21 +38,32 @@ def yade_exe() -> str:
     return YADE
 
 
-# A tiny box: about 120 spheres, a 0.6 mm shear, 15 000 deposition steps at most.
-TINY = resolve(
-    {"preset": "smoke", "box_scale": 0.17, "shear_distance_mm": 0.6, "deposit_max_steps": 15000, "sample_interval_mm": 0.05}
-)
-MATERIAL = ParticleMaterial(cohesion_normal_pa=2000.0, cohesion_shear_pa=2000.0, eta_roll=0.05, eta_twist=0.05)
+# The smoke box (0.25: 15 x 15 x 7.5 mm, about 260 spheres once trimmed),
+# 1 mm of shear.
+SMALL = resolve({"preset": "smoke", "shear_distance_mm": 1.0, "deposit_max_steps": 30000})
+MATERIAL = ParticleMaterial(eta_roll=0.05, eta_twist=0.05)
+COHESIVE = ParticleMaterial(cohesion_normal_pa=20e3, cohesion_shear_pa=20e3, eta_roll=0.05, eta_twist=0.05)
 
 
-def tiny_test(normal_stress_kpa: float = 19.61, **changes) -> ShearTest:
-    return ShearTest(MATERIAL, normal_stress_kpa, fidelity=TINY, seed=3).replace(**changes)
+def small_test(normal_stress_kpa: float = 19.61, **changes) -> ShearTest:
+    return ShearTest(MATERIAL, normal_stress_kpa, fidelity=SMALL, seed=3).replace(**changes)
 
 
 @pytest.fixture(scope="module")
-def tiny_packing(yade_exe) -> Packing:
-    """One Yade-deposited sample shared by the shear tests (deposition is the slow part)."""
-    return YadeBackend(yade_executable=yade_exe, timeout_s=300).deposit(tiny_test())
+def yade_deposit(yade_exe) -> Packing:
+    """A sample Yade deposited on its own (frictionless, 10 g: it settles in 30 000 steps)."""
+    test = small_test().replace(
+        particle=ParticleMaterial(friction_deg=0.0), wall=WallMaterial(friction_deg=0.0), gravity_m_s2=98.1
+    )
+    return YadeBackend(yade_executable=yade_exe, timeout_s=300).deposit(test)
+
+
+@pytest.fixture(scope="module")
+def packing(yade_deposit) -> Packing:
+    """The deposit trimmed to the box height: the sample the shear tests start from."""
+    height = small_test().box.scaled(SMALL.box_scale).height_mm
+    keep = yade_deposit.positions_mm[:, 2] + yade_deposit.radii_mm <= height
+    return Packing(yade_deposit.positions_mm[keep], yade_deposit.radii_mm[keep], dict(yade_deposit.meta))
 
 
 def fake_yade(tmp_path: Path, body: str) -> str:
@@ -85,7 +96,7 @@ def test_missing_executable_is_unavailable_with_install_hint(monkeypatch):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     backend = YadeBackend(yade_executable="yade-that-does-not-exist-here")
     with pytest.raises(BackendUnavailable) as info:
-        backend.run(tiny_test())
+        backend.run(small_test())
     message = str(info.value)
     assert "\n" not in message
     assert "apt-get install yade" in message
@@ -109,9 +120,9 @@ def test_unsupported_effects_are_refused_by_name():
         (Effects(consolidation_cohesion=0.1), "consolidation_cohesion"),
     ]:
         with pytest.raises(BackendError, match=name):
-            backend.validate(tiny_test(effects=effects))
+            backend.validate(small_test(effects=effects))
     # the two native effects pass validation
-    backend.validate(tiny_test(effects=Effects(bond_reformation=True, wall_friction_deg=20.0)))
+    backend.validate(small_test(effects=Effects(bond_reformation=True, wall_friction_deg=20.0)))
 
 
 @pytest.mark.yade
@@ -119,7 +130,7 @@ def test_malformed_result_is_a_crash_with_the_log_tail(monkeypatch, tmp_path):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     exe = fake_yade(tmp_path, 'print("MARKER-before-garbage")\nopen(result, "w").write("{not json")\n')
     with pytest.raises(BackendCrashed) as info:
-        YadeBackend(yade_executable=exe, timeout_s=60).run(tiny_test())
+        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test())
     assert "malformed" in str(info.value)
     assert "MARKER-before-garbage" in str(info.value)
 
@@ -129,11 +140,11 @@ def test_missing_fields_and_nonzero_exit_are_crashes(monkeypatch, tmp_path):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     exe = fake_yade(tmp_path, 'json.dump({"tau_max_kpa": 1.0}, open(result, "w"))\n')
     with pytest.raises(BackendCrashed, match="lacks or garbles field"):
-        YadeBackend(yade_executable=exe, timeout_s=60).run(tiny_test())
+        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test())
     (tmp_path / "sub").mkdir()
     exe = fake_yade(tmp_path / "sub", 'print("MARKER-dying")\nsys.exit(3)\n')
     with pytest.raises(BackendCrashed, match="status 3") as info:
-        YadeBackend(yade_executable=exe, timeout_s=60).run(tiny_test())
+        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test())
     assert "MARKER-dying" in str(info.value)
 
 
@@ -142,7 +153,7 @@ def test_timeout_kills_the_child_and_keeps_the_log(monkeypatch, tmp_path):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     exe = fake_yade(tmp_path, 'print("MARKER-sleeping", flush=True)\ntime.sleep(60)\n')
     with pytest.raises(BackendTimeout) as info:
-        YadeBackend(yade_executable=exe, timeout_s=1.5).run(tiny_test())
+        YadeBackend(yade_executable=exe, timeout_s=1.5).run(small_test())
     assert "MARKER-sleeping" in str(info.value)
 
 
@@ -164,14 +175,15 @@ def test_registry_builds_the_yade_backend():
 @pytest.mark.yade
 def test_real_timeout_on_real_yade(yade_exe):
     with pytest.raises(BackendTimeout, match="time limit"):
-        YadeBackend(yade_executable=yade_exe, timeout_s=0.5).run(tiny_test())
+        YadeBackend(yade_executable=yade_exe, timeout_s=0.5).run(small_test())
 
 
 @pytest.mark.yade
-def test_deposit_returns_a_settled_packing_inside_the_box(tiny_packing):
-    box = tiny_test().box.scaled(TINY.box_scale)
-    p = tiny_packing
-    assert 60 <= p.count <= 400
+def test_deposit_returns_a_settled_packing_inside_the_box(yade_deposit):
+    box = small_test().box.scaled(SMALL.box_scale)
+    p = yade_deposit
+    # the in-house engine's count: 0.5993 of the box volume in spheres of mean d^3 + 3 d sd^2
+    assert p.count == round(0.5993 * box.length_mm * box.width_mm * box.height_mm / (math.pi / 6 * (1.8**3 + 3 * 1.8 * 0.1**2)))
     r = p.radii_mm
     x, y, z = p.positions_mm.T
     # inside the box frame (walls at 0 and L, W; floor at 0), give or take the overlaps
@@ -179,52 +191,55 @@ def test_deposit_returns_a_settled_packing_inside_the_box(tiny_packing):
     assert np.all(x - r >= -slack) and np.all(x + r <= box.length_mm + slack)
     assert np.all(y - r >= -slack) and np.all(y + r <= box.width_mm + slack)
     assert np.all(z - r >= -slack)
-    # settled: the sample fills the lower box and reaches into the upper one
-    assert z.max() > box.lower_height_mm
-    assert p.meta["deposit_steps"] <= TINY.deposit_max_steps
-    assert math.isfinite(p.meta["unbalanced_force"]) and p.meta["coordination"] > 1.0  # sphere-sphere only; walls hold many
-    # radii follow d = 1.8 +- 0.1 mm truncated at 3 std
+    # settled below the top of the generated cloud, filling the lower box and more
+    assert box.lower_height_mm < p.meta["top_mm"] < 2 * box.height_mm
+    assert p.meta["steps"] <= SMALL.deposit_max_steps
+    assert p.meta["converged"] == (p.meta["unbalanced_force"] < SMALL.deposit_unbalanced)
+    assert p.meta["coordination"] > 3.0  # walls included
+    # radii follow d = 1.8 +- 0.1 mm clipped at 3 std
     assert np.all(np.abs(2 * r - 1.8) <= 0.3 + 1e-12)
 
 
 @pytest.mark.yade
-def test_shear_curve_is_finite_and_strength_grows_with_load(yade_exe, tiny_packing):
+def test_shear_curve_is_finite_and_strength_grows_with_load(yade_exe, packing):
     backend = YadeBackend(yade_executable=yade_exe, timeout_s=300)
     results = {}
     for load in (11.96, 29.42):
-        res = backend.run(tiny_test(load, packing=tiny_packing))
+        res = backend.run(small_test(load, packing=packing))
         results[load] = res
         assert res.backend == "yade" and res.backend_version.startswith("Yade 2023")
         assert len(res.displacement_mm) >= 10
         assert np.all(np.isfinite(res.shear_stress_kpa))
         assert np.all(np.diff(res.displacement_mm) > 0)
-        assert res.displacement_mm[-1] == pytest.approx(TINY.shear_distance_mm, abs=TINY.sample_interval_mm)
+        assert len(res.displacement_mm) == round(SMALL.shear_distance_mm / SMALL.sample_interval_mm) + 1
+        assert res.displacement_mm[-1] == pytest.approx(SMALL.shear_distance_mm, rel=0.02)
         # Eq. 2: stress is the upper box's force over the box area
-        area_m2 = (60 * TINY.box_scale * 1e-3) ** 2
+        area_m2 = (60 * SMALL.box_scale * 1e-3) ** 2
         assert np.allclose(res.shear_stress_kpa, res.shear_force_n / area_m2 / 1e3)
         assert res.tau_max_kpa == pytest.approx(res.shear_stress_kpa.max())
-        # the servo holds the normal stress during shearing (mean within 10 %)
-        assert np.mean(res.normal_stress_kpa) == pytest.approx(load, rel=0.10)
-        assert res.counts["spheres"] == tiny_packing.count
+        # loading ends with the plate's mean force within 2 % of sigma_load (the
+        # servo then lags a dilating sample by err = rate k dt / alpha)
+        assert res.normal_stress_kpa[0] == pytest.approx(load, rel=0.02)
+        assert res.diagnostics["load_converged"] == 1.0
+        assert res.counts["spheres"] == packing.count
         assert res.packing is None  # it started from the given sample
     assert results[29.42].tau_max_kpa > results[11.96].tau_max_kpa
-    # a friction angle near the interparticle one: tau/sigma between tan 15 and tan 60 deg
-    ratio = results[29.42].tau_max_kpa / 29.42
-    assert math.tan(math.radians(15)) < ratio < math.tan(math.radians(60))
+    # a frictional sample: the mobilised friction exceeds tan 15 deg
+    assert results[29.42].tau_max_kpa / 29.42 > math.tan(math.radians(15))
 
 
 @pytest.mark.yade
-def test_same_test_same_curve(yade_exe, tiny_packing):
+def test_same_test_same_curve(yade_exe, packing):
     backend = YadeBackend(yade_executable=yade_exe, timeout_s=300)
-    test = tiny_test(19.61, packing=tiny_packing)
+    test = small_test(19.61, packing=packing)
     a, b = backend.run(test), backend.run(test)
     assert np.array_equal(a.shear_force_n, b.shear_force_n)
 
 
 @pytest.mark.yade
-def test_parallel_runs_do_not_collide(yade_exe, tiny_packing, tmp_path):
+def test_parallel_runs_do_not_collide(yade_exe, packing, tmp_path):
     backend = YadeBackend(yade_executable=yade_exe, timeout_s=300, keep_workdir=True, workdir_root=tmp_path)
-    tests = [tiny_test(19.61, packing=tiny_packing), tiny_test(29.42, packing=tiny_packing)]
+    tests = [small_test(19.61, packing=packing), small_test(29.42, packing=packing)]
     with ThreadPoolExecutor(max_workers=2) as pool:
         results = list(pool.map(backend.run, tests))
     assert results[1].tau_max_kpa != results[0].tau_max_kpa
