@@ -579,21 +579,27 @@ class DaskExecutor(Executor):
         self._client: Any = None
         self._lock = threading.Lock()
         self._pending: dict[str, Job] = {}
-        if address is not None:
-            if workers is not None:
-                raise ExecutorError(
-                    f"executor.workers applies to a LocalCluster only; the cluster at {address} has its own workers "
-                    f"(drop workers or drop address)"
-                )
-            try:
-                self._client = distributed.Client(address, timeout="10s", set_as_default=False)
-            except (OSError, TimeoutError) as exc:
-                raise ExecutorError(f"cannot reach the Dask scheduler at {address}: {exc}; is it running?") from exc
-            return
+        if address is not None and workers is not None:
+            raise ExecutorError(
+                f"executor.workers applies to a LocalCluster only; the cluster at {address} has its own workers "
+                f"(drop workers or drop address)"
+            )
         if workers is None:
             workers = os.cpu_count() or 1
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise ExecutorError(f"workers must be an integer >= 1, got {workers!r}")
+        # distributed logs every connection and worker start at INFO into the
+        # coordinator's logging; keep only its errors while this executor lives
+        self._dask_logger = logging.getLogger("distributed")
+        self._dask_log_level = self._dask_logger.level
+        self._dask_logger.setLevel(max(self._dask_logger.getEffectiveLevel(), logging.ERROR))
+        if address is not None:
+            try:
+                self._client = distributed.Client(address, timeout="10s", set_as_default=False)
+            except (OSError, TimeoutError) as exc:
+                self._close()
+                raise ExecutorError(f"cannot reach the Dask scheduler at {address}: {exc}; is it running?") from exc
+            return
         config = {
             "distributed.scheduler.allowed-failures": max_retries,
             "distributed.scheduler.worker-saturation": 1.0,
@@ -703,6 +709,7 @@ class DaskExecutor(Executor):
                 self._cluster.close()
             except Exception as exc:  # pragma: no cover
                 log.warning("closing the Dask LocalCluster failed: %s", exc)
+        self._dask_logger.setLevel(self._dask_log_level)
         with self._lock:
             stranded = list(self._pending.items())
         for task_key, job in stranded:
