@@ -27,7 +27,7 @@ def analytic_backend():
 
 
 def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict | None = None, moistures=(11.2, 18.7),
-               objective: str = "mean"):
+               objective: str = "mean", timeout_s: float = 600):
     cases = {
         11.2: (1379, 42.2, 4.7, [(11.96, 14.42), (19.61, 17.42), (29.42, 25.47)]),
         18.7: (1393, 41.6, 4.8, [(11.96, 12.58), (19.61, 17.78), (29.42, 25.06)]),
@@ -43,7 +43,7 @@ def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict
         "parameters": {"cohesion_pa": {"low": 1e3, "high": 1e6, "scale": "log"}, "eta": {"low": 0.0, "high": 0.3}},
         "objective": objective,
         "optimizer": {"initial_points": 3, "budget": budget, "seed": 7, "batch_size": batch},
-        "backend": {"name": "analytic", "fidelity": "smoke", "options": options or {}},
+        "backend": {"name": "analytic", "fidelity": "smoke", "options": options or {}, "timeout_s": timeout_s},
         "storage": "sqlite:///unit.db",
     }
     tmp_path.mkdir(parents=True, exist_ok=True)
@@ -174,3 +174,13 @@ def test_export_table_and_fits(tmp_path):
     assert cal.fits["cohesion_normal_pa"]["degree"] == 2
     csv = render(study, cal, "csv")
     assert csv.count("\n# fit ") == 4
+
+
+def test_a_run_past_its_timeout_fails_its_trial_with_the_reason(tmp_path):
+    study = make_study(tmp_path, budget=2, moistures=(11.2,), options={"sleep_s": 3.0}, timeout_s=0.3)
+    summaries = run_study(study, executor=fakes.InlineExecutor())
+    assert summaries[0].failed == 2 and summaries[0].complete == 0
+    with TrialStore(study.storage_url, create=False) as store:
+        sid = store.find_study("unit").id
+        errors = [t.error for t in store.trials(sid)]
+    assert all("BackendTimeout" in e and "backend.timeout_s" in e for e in errors)
