@@ -13,7 +13,14 @@ Usage::
 
 Options: ``yade_executable`` (default ``"yade"``; the environment variable
 ``CALIB_YADE`` overrides it), ``timeout_s`` (wall-clock limit of one Yade
-process, default 6 h; None for none).
+process, default 6 h; None for none), ``deposit_with`` (``"yade"``, the
+default, or ``"dem"``: who deposits when a test brings no packing).
+
+Deposition: Yade's gravity deposition with plain Cundall damping creeps and
+stalls at an unbalanced force of 0.1-0.3, so it stops at
+``fidelity.deposit_max_steps`` whatever it reached (``meta['converged']``
+says whether the threshold was met). A sample deposited by the in-house
+engine (``test.packing``, or ``deposit_with="dem"``) is the better start.
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ from calib.backends.yade import driver
 from calib.errors import BackendCrashed, BackendError
 
 DEFAULT_TIMEOUT_S = 6 * 3600.0
+#: who deposits a sample when a test brings none: Yade itself (capped at
+#: fidelity.deposit_max_steps, see the module docstring) or the in-house engine
+DEPOSIT_ENGINES = ("yade", "dem")
 
 
 class YadeBackend(Backend):
@@ -51,11 +61,15 @@ class YadeBackend(Backend):
         workdir_root: str | Path | None = None,
         yade_executable: str | None = None,
         timeout_s: float | None = DEFAULT_TIMEOUT_S,
+        deposit_with: str = "yade",
         **options: Any,
     ) -> None:
         super().__init__(keep_workdir=keep_workdir, workdir_root=workdir_root, **options)
         if timeout_s is not None and not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
             raise BackendError(f"yade option timeout_s must be a positive number of seconds or None, got {timeout_s!r}")
+        if deposit_with not in DEPOSIT_ENGINES:
+            raise BackendError(f"yade option deposit_with must be one of {', '.join(DEPOSIT_ENGINES)}, got {deposit_with!r}")
+        self.deposit_with = deposit_with
         self.yade_executable = yade_executable
         self.timeout_s = None if timeout_s is None else float(timeout_s)
 
@@ -79,6 +93,10 @@ class YadeBackend(Backend):
 
     # ------------------------------------------------------------------ contract
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
+        deposited = None
+        if test.packing is None and self.deposit_with == "dem":
+            deposited = self.deposit(test)
+            test = test.replace(packing=deposited)
         run = self._run_child("shear", test, workdir)
         try:
             result = ShearResult.from_dict(run.result)
@@ -88,6 +106,8 @@ class YadeBackend(Backend):
             ) from exc
         result.backend = self.name
         result.backend_version = run.result.get("yade_version") or result.backend_version
+        if deposited is not None:
+            result.packing = deposited
         return result
 
     def deposit(self, test: ShearTest) -> Packing:
@@ -98,9 +118,16 @@ class YadeBackend(Backend):
         ``fidelity.deposit_max_steps`` steps, whichever comes first;
         ``meta['converged']`` says which.
 
+        With the option ``deposit_with="dem"`` the in-house engine deposits
+        instead (the same sample both backends then start from).
+
         Raises:
             BackendError: Yade is missing, crashed, or timed out.
         """
+        if self.deposit_with == "dem":
+            from calib.backends.dem import DemBackend
+
+            return DemBackend().deposit(test.replace(packing=None))
         self.validate(test.replace(packing=None))
         root = None if self.workdir_root is None else str(self.workdir_root)
         if root is not None:

@@ -158,9 +158,11 @@ def test_timeout_kills_the_child_and_keeps_the_log(monkeypatch, tmp_path):
 
 
 @pytest.mark.yade
-def test_timeout_option_is_checked():
+def test_options_are_checked():
     with pytest.raises(BackendError, match="timeout_s"):
         YadeBackend(timeout_s=-1)
+    with pytest.raises(BackendError, match="deposit_with must be one of yade, dem"):
+        YadeBackend(deposit_with="lammps")
 
 
 @pytest.mark.yade
