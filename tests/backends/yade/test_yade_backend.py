@@ -251,3 +251,19 @@ def test_parallel_runs_do_not_collide(yade_exe, packing, tmp_path):
         text = log.read_text()
         # no TCP prompt, no XML-RPC server: nothing to collide on
         assert "TCP python prompt" not in text and "XMLRPC info provider" not in text
+
+
+@pytest.mark.yade
+def test_native_effects_are_honoured(yade_exe, packing):
+    backend = YadeBackend(yade_executable=yade_exe, timeout_s=300)
+    plain = backend.run(small_test(19.61, particle=COHESIVE, packing=packing))
+    # bond_reformation (setCohesionOnNewContacts): contacts made while shearing bond too
+    reform = backend.run(small_test(19.61, particle=COHESIVE, packing=packing, effects=Effects(bond_reformation=True)))
+    assert plain.diagnostics["bonds_at_setcohesion"] == reform.diagnostics["bonds_at_setcohesion"] > 0
+    assert reform.counts["bonds_intact"] > plain.counts["bonds_intact"]
+    # wall_friction_deg: frictionless steel; Yade takes the smaller of the two angles
+    slick = backend.run(small_test(19.61, particle=COHESIVE, packing=packing, effects=Effects(wall_friction_deg=0.0)))
+    assert plain.diagnostics["wall_friction_deg"] == pytest.approx(40.1)
+    assert slick.diagnostics["wall_friction_deg"] == 0.0
+    # the side walls no longer drag the upper half along: less force on the upper box
+    assert slick.tau_max_kpa < plain.tau_max_kpa
