@@ -267,3 +267,12 @@ def test_native_effects_are_honoured(yade_exe, packing):
     assert slick.diagnostics["wall_friction_deg"] == 0.0
     # the side walls no longer drag the upper half along: less force on the upper box
     assert slick.tau_max_kpa < plain.tau_max_kpa
+
+
+@pytest.mark.yade
+def test_an_error_inside_the_yade_script_is_a_crash_with_its_traceback(yade_exe, tmp_path):
+    with pytest.raises(BackendCrashed) as info:
+        driver.run_yade({"job": "shear", "test": {"fidelity": {}}}, tmp_path, yade_exe, timeout_s=120)
+    message = str(info.value)
+    assert "status 1" in message and "KeyError" in message
+    assert (tmp_path / "yade.log").exists() and (tmp_path / "result.json").exists()
