@@ -600,6 +600,7 @@ class DaskExecutor(Executor):
                 self._close()
                 raise ExecutorError(f"cannot reach the Dask scheduler at {address}: {exc}; is it running?") from exc
             return
+        self._workers = workers
         config = {
             "distributed.scheduler.allowed-failures": max_retries,
             "distributed.scheduler.worker-saturation": 1.0,
@@ -625,8 +626,11 @@ class DaskExecutor(Executor):
 
     @property
     def slots(self) -> int:
+        """Threads of the cluster: fixed for an owned LocalCluster, asked of the scheduler otherwise."""
         if self._closed:
             return 0
+        if self._cluster is not None:
+            return self._workers  # nannies restart dead workers, so the count stays
         return max(1, sum(self._client.nthreads().values()))
 
     @property
