@@ -30,6 +30,10 @@ because the in-house deposition did not yet settle below its threshold):
   in-house law follows a newer Yade (bonds also carry rolling and twisting
   adhesion and break when a moment exceeds it); Yade 2023.02a's CohFrictPhys
   has neither, its bonds break only in tension or shear.
+* frictional at the quick fidelity (``--fidelity quick``, ~645 spheres,
+  backend_parity-quick.*): tau_max agrees within +0.4 %, +3.0 %, -0.8 %
+  and the displacement at the peak within +3.7 %, +1.8 %, +5.3 % at
+  11.96, 19.61, 29.42 kPa, all inside the spread: 5 of 6 within the target.
 * in-house speed-up: about 2.4x in particle-steps/s (Yade pays a Python
   PyRunner per step for the servo and the force sums), about 3.8x in whole
   run() time (plus Yade's process start).
