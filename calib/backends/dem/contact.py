@@ -1,0 +1,356 @@
+"""CohFrictMat contact law between two spheres (paper section 2.3).
+
+Semantics follow Yade's ``Ip2_CohFrictMat_CohFrictMat_CohFrictPhys`` and
+``Law2_ScGeom6D_CohFrictPhys_CohesionMoment`` (fragile bonds, incremental
+moments, ``always_use_moment_law=True``):
+
+* Pair ``p`` joins particles ``i < j``; the normal ``n`` points from i to j,
+  ``un = Ri + Rj - |xj - xi|`` is the overlap, ``Fn = kn un`` (> 0 pushes
+  apart). The force on i is ``-(Fn n + Fs)``, on j its opposite.
+* A contact is created when ``un > 0`` (shear force and moments start at
+  zero). An unbonded (or broken) contact is removed as soon as ``Fn < 0``.
+* A bond (``bonded = 1``) has normal, shear, rolling and twisting adhesions.
+  It breaks (fragile) when the tension exceeds the normal adhesion, when
+  ``|Fs| > shear adhesion + Fn tan(phi)``, or when a bending/twisting moment
+  exceeds its adhesion plus its frictional limit; the contact is then
+  re-evaluated as unbonded within the same step (Yade's recursive
+  ``checkPlasticity``).
+* Rolling and twisting adhesion of a bond are Yade's defaults
+  ``0.25 sigma_coh r^3`` and ``0.5 tau_coh r^3`` (r = min radius).
+
+Everything is SI. Kernels are pure functions over arrays; the only state they
+touch is the pair state passed in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from calib.backends.dem.config import CACHE, PARALLEL
+
+# --------------------------------------------------------------------------- parameter vector
+# One float64 vector carries the scalar model parameters into every kernel.
+P_E = 0  # particle Young's modulus [Pa]
+P_NU = 1  # particle ks/kn ratio [-]
+P_TANPHI = 2  # tan of the interparticle friction angle
+P_ETAR = 3  # rolling resistance coefficient eta_r
+P_ETATW = 4  # twisting resistance coefficient eta_tw
+P_AKR = 5  # alpha_kr (Eq. 15)
+P_AKTW = 6  # alpha_ktw (Eq. 16)
+P_DT = 7  # time step [s]
+P_ROLL_KN = 8  # 1: kr = R1 R2 kn alpha_kr (effect rolling_stiffness_basis="kn")
+P_TWIST_SHEAR = 9  # 1: twisting limit eta_tw R |Fs| (effect twist_limit_basis="shear")
+P_REFORM = 10  # 1: bond new contacts as they form (setCohesionOnNewContacts)
+P_SCOH = 11  # sigma_coh [Pa]
+P_TCOH = 12  # tau_coh [Pa]
+P_CONSOL = 13  # consolidation cohesion coefficient c [-]
+P_EW = 14  # wall Young's modulus [Pa]
+P_NUW = 15  # wall ks/kn ratio
+P_TANPHIW = 16  # tan of the sphere-wall friction angle (min of both, as Yade)
+P_DAMP = 17  # Cundall damping lambda_d
+P_GZ = 18  # gravity acceleration along z [m/s^2] (negative: down)
+P_COUNT = 19
+
+
+@njit(cache=CACHE)
+def sgn(x):
+    """sign(x) with sign(0) = 0, as Yade's math::sign."""
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return -1.0
+    return 0.0
+
+
+@njit(cache=CACHE)
+def pair_stiffness(Ri, Rj, P):
+    """kn, ks, kr, ktw of a sphere-sphere contact (same material)."""
+    E = P[P_E]
+    nu = P[P_NU]
+    kn = 2.0 * E * Ri * E * Rj / (E * Ri + E * Rj)  # Eq. 3: harmonic mean of E R
+    if nu > 0.0:
+        ks = 2.0 * E * Ri * nu * E * Rj * nu / (E * Ri * nu + E * Rj * nu)  # Eq. 4: = nu kn
+    else:
+        ks = 0.0
+    base = kn if P[P_ROLL_KN] > 0.0 else ks
+    kr = Ri * Rj * base * P[P_AKR]  # Eq. 15 (or ref. [12] with kn)
+    ktw = Ri * Rj * ks * P[P_AKTW]  # Eq. 16
+    return kn, ks, kr, ktw
+
+
+@njit(cache=CACHE)
+def bond_adhesions(Ri, Rj, Fn, P, adh, p):
+    """Write the adhesions of a new bond into adh[p] (Eqs. 10-11).
+
+    normal = sigma_coh r^2 + c max(Fn, 0), shear = tau_coh r^2 + c max(Fn, 0)
+    (consolidation cohesion: the bond's strengths grow by c times the contact
+    pressure Fn / r^2 at bonding), rolling = 0.25 normal r, twisting = 0.5 shear r.
+    Returns 1 if the bond has any strength (and so exists), else 0.
+    """
+    r = min(Ri, Rj)
+    gain = P[P_CONSOL] * max(Fn, 0.0)
+    an = P[P_SCOH] * r * r + gain  # Eq. 10
+    as_ = P[P_TCOH] * r * r + gain  # Eq. 11
+    if an <= 0.0 and as_ <= 0.0:
+        return 0
+    adh[p, 0] = an
+    adh[p, 1] = as_
+    adh[p, 2] = 0.25 * an * r
+    adh[p, 3] = 0.5 * as_ * r
+    return 1
+
+
+@njit(cache=CACHE)
+def _clear(p, active, bonded, fs, mb, mt, fout, tiout, tjout, fmag):
+    active[p] = 0
+    bonded[p] = 0
+    for k in range(3):
+        fs[p, k] = 0.0
+        mb[p, k] = 0.0
+        mt[p, k] = 0.0
+        fout[p, k] = 0.0
+        tiout[p, k] = 0.0
+        tjout[p, k] = 0.0
+    fmag[p] = 0.0
+
+
+@njit(cache=CACHE)
+def _rotate(v, p, ox, oy, oz, tx, ty, tz):
+    """ScGeom::rotate: v -= v x orth; v -= v x twist (small-angle rotation)."""
+    vx = v[p, 0]
+    vy = v[p, 1]
+    vz = v[p, 2]
+    ax = vy * oz - vz * oy
+    ay = vz * ox - vx * oz
+    az = vx * oy - vy * ox
+    vx -= ax
+    vy -= ay
+    vz -= az
+    ax = vy * tz - vz * ty
+    ay = vz * tx - vx * tz
+    az = vx * ty - vy * tx
+    v[p, 0] = vx - ax
+    v[p, 1] = vy - ay
+    v[p, 2] = vz - az
+
+
+@njit(cache=CACHE)
+def pair_law(p, i, j, pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag):
+    """One step of the CohFrictMat law for pair p = (i, j); writes its forces.
+
+    Outputs: fout[p] force on i, tiout[p] torque on i, tjout[p] torque on j,
+    fmag[p] = |Fn n + Fs| (for the unbalanced-force ratio).
+    """
+    dt = P[P_DT]
+    dx = pos[j, 0] - pos[i, 0]
+    dy = pos[j, 1] - pos[i, 1]
+    dz = pos[j, 2] - pos[i, 2]
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    Ri = rad[i]
+    Rj = rad[j]
+    un = Ri + Rj - dist
+    if active[p] == 0:
+        if un <= 0.0 or dist == 0.0:
+            for k in range(3):
+                fout[p, k] = 0.0
+                tiout[p, k] = 0.0
+                tjout[p, k] = 0.0
+            fmag[p] = 0.0
+            return
+    nx = dx / dist
+    ny = dy / dist
+    nz = dz / dist
+    kn, ks, kr, ktw = pair_stiffness(Ri, Rj, P)
+    if active[p] == 0:  # a fresh contact: springs start at zero
+        active[p] = 1
+        bonded[p] = 0
+        for k in range(3):
+            fs[p, k] = 0.0
+            mb[p, k] = 0.0
+            mt[p, k] = 0.0
+        nprev[p, 0] = nx
+        nprev[p, 1] = ny
+        nprev[p, 2] = nz
+        if P[P_REFORM] > 0.0:  # setCohesionOnNewContacts
+            if bond_adhesions(Ri, Rj, kn * un, P, adh, p) == 1:
+                bonded[p] = 1
+                nform[p] += 1
+    # Eq. 6 (ScGeom): carry the stored shear force and moments into the new
+    # tangent plane, and turn them with the mean spin about the normal
+    px = nprev[p, 0]
+    py = nprev[p, 1]
+    pz = nprev[p, 2]
+    ox = py * nz - pz * ny
+    oy = pz * nx - px * nz
+    oz = px * ny - py * nx
+    ang = 0.5 * dt * (px * (angvel[i, 0] + angvel[j, 0]) + py * (angvel[i, 1] + angvel[j, 1]) + pz * (angvel[i, 2] + angvel[j, 2]))
+    tx = ang * px
+    ty = ang * py
+    tz = ang * pz
+    _rotate(fs, p, ox, oy, oz, tx, ty, tz)
+    if kr > 0.0:
+        _rotate(mb, p, ox, oy, oz, tx, ty, tz)
+    if ktw > 0.0:
+        _rotate(mt, p, ox, oy, oz, tx, ty, tz)
+    nprev[p, 0] = nx
+    nprev[p, 1] = ny
+    nprev[p, 2] = nz
+    # Eq. 6: relative velocity at the contact (Yade's avoidGranularRatcheting form)
+    alpha = (Ri + Rj) / (Ri + Rj - un)
+    wi0 = angvel[i, 0]
+    wi1 = angvel[i, 1]
+    wi2 = angvel[i, 2]
+    wj0 = angvel[j, 0]
+    wj1 = angvel[j, 1]
+    wj2 = angvel[j, 2]
+    # w_j x (-Rj n) - w_i x (Ri n) = -(Ri w_i + Rj w_j) x n
+    sx = Ri * wi0 + Rj * wj0
+    sy = Ri * wi1 + Rj * wj1
+    sz = Ri * wi2 + Rj * wj2
+    vx = (vel[j, 0] - vel[i, 0]) * alpha - (sy * nz - sz * ny)
+    vy = (vel[j, 1] - vel[i, 1]) * alpha - (sz * nx - sx * nz)
+    vz = (vel[j, 2] - vel[i, 2]) * alpha - (sx * ny - sy * nx)
+    vn = vx * nx + vy * ny + vz * nz
+    fs[p, 0] -= ks * (vx - vn * nx) * dt
+    fs[p, 1] -= ks * (vy - vn * ny) * dt
+    fs[p, 2] -= ks * (vz - vn * nz) * dt
+    # Eqs. 12-18: incremental bending and twisting moments
+    rx = wj0 - wi0  # Eq. 12
+    ry = wj1 - wi1
+    rz = wj2 - wi2
+    rn = rx * nx + ry * ny + rz * nz  # Eq. 14
+    if kr > 0.0:
+        mb[p, 0] -= kr * (rx - rn * nx) * dt  # Eqs. 13, 17
+        mb[p, 1] -= kr * (ry - rn * ny) * dt
+        mb[p, 2] -= kr * (rz - rn * nz) * dt
+    else:
+        mb[p, 0] = 0.0
+        mb[p, 1] = 0.0
+        mb[p, 2] = 0.0
+    if ktw > 0.0:
+        mt[p, 0] -= ktw * rn * nx * dt  # Eq. 18
+        mt[p, 1] -= ktw * rn * ny * dt
+        mt[p, 2] -= ktw * rn * nz * dt
+    else:
+        mt[p, 0] = 0.0
+        mt[p, 1] = 0.0
+        mt[p, 2] = 0.0
+    Fn = kn * un  # Eq. 5
+    fs2 = fs[p, 0] ** 2 + fs[p, 1] ** 2 + fs[p, 2] ** 2
+    mb2 = mb[p, 0] ** 2 + mb[p, 1] ** 2 + mb[p, 2] ** 2
+    mt2 = mt[p, 0] ** 2 + mt[p, 1] ** 2 + mt[p, 2] ** 2
+    tanphi = P[P_TANPHI]
+    rmin = min(Ri, Rj)
+    rollpl = P[P_ETAR] * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
+    twistpl = P[P_ETATW] * rmin  # Eq. 20
+    twist_shear = P[P_TWIST_SHEAR] > 0.0
+    # failure checks: a broken bond re-evaluates the contact as unbonded
+    maxfs = 0.0
+    maxroll = 0.0
+    maxtwist = 0.0
+    for _attempt in range(2):
+        if bonded[p] == 0:
+            if Fn < 0.0:  # no tension without a bond: the contact is lost
+                _clear(p, active, bonded, fs, mb, mt, fout, tiout, tjout, fmag)
+                return
+            an = 0.0
+            as_ = 0.0
+            ar = 0.0
+            at = 0.0
+        else:
+            an = adh[p, 0]
+            as_ = adh[p, 1]
+            ar = adh[p, 2]
+            at = adh[p, 3]
+        maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
+        maxroll = max(0.0, ar + rollpl * Fn)  # Eq. 19 plus rolling adhesion
+        if twist_shear:
+            fsl = min(math.sqrt(fs2), maxfs)
+            maxtwist = max(0.0, at + twistpl * fsl)  # ref. [12]: eta_tw R |Fs|
+        else:
+            maxtwist = max(0.0, at + twistpl * Fn)  # Eq. 20 plus twisting adhesion
+        if bonded[p] == 1:
+            breaks = (-Fn > an) or (fs2 > maxfs * maxfs)
+            if kr > 0.0 and ar > 0.0 and mb2 > maxroll * maxroll:
+                breaks = True
+            if ktw > 0.0 and at > 0.0 and mt2 > maxtwist * maxtwist:
+                breaks = True
+            if breaks:  # fragile bond: gone for good
+                bonded[p] = 0
+                continue
+        break
+    # Eq. 8: slide on the Coulomb limit
+    if fs2 > maxfs * maxfs:
+        ratio = maxfs / math.sqrt(fs2)
+        fs[p, 0] *= ratio
+        fs[p, 1] *= ratio
+        fs[p, 2] *= ratio
+    # Eqs. 21-22: limit the moments
+    if mb2 > maxroll * maxroll:
+        ratio = maxroll / math.sqrt(mb2)
+        mb[p, 0] *= ratio
+        mb[p, 1] *= ratio
+        mb[p, 2] *= ratio
+    if mt2 > maxtwist * maxtwist:
+        ratio = maxtwist / math.sqrt(mt2)
+        mt[p, 0] *= ratio
+        mt[p, 1] *= ratio
+        mt[p, 2] *= ratio
+    # Eq. 9: total force on i, torques about each centre (lever to the contact point)
+    f0 = -(Fn * nx + fs[p, 0])
+    f1 = -(Fn * ny + fs[p, 1])
+    f2 = -(Fn * nz + fs[p, 2])
+    fout[p, 0] = f0
+    fout[p, 1] = f1
+    fout[p, 2] = f2
+    fmag[p] = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    cx = ny * f2 - nz * f1
+    cy = nz * f0 - nx * f2
+    cz = nx * f1 - ny * f0
+    li = Ri - 0.5 * un
+    lj = Rj - 0.5 * un
+    m0 = mb[p, 0] + mt[p, 0]
+    m1 = mb[p, 1] + mt[p, 1]
+    m2 = mb[p, 2] + mt[p, 2]
+    tiout[p, 0] = li * cx - m0
+    tiout[p, 1] = li * cy - m1
+    tiout[p, 2] = li * cz - m2
+    tjout[p, 0] = lj * cx + m0
+    tjout[p, 1] = lj * cy + m1
+    tjout[p, 2] = lj * cz + m2
+
+
+@njit(cache=CACHE, parallel=PARALLEL)
+def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag):
+    """The contact law on every candidate pair (each writes only its own slot)."""
+    for p in prange(npairs):
+        pair_law(p, pi[p], pj[p], pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag)
+
+
+@njit(cache=CACHE)
+def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
+    """setCohesionNow: bond every touching particle pair (Fn = kn un at bonding)."""
+    made = 0
+    for p in range(npairs):
+        i = pi[p]
+        j = pj[p]
+        dx = pos[j, 0] - pos[i, 0]
+        dy = pos[j, 1] - pos[i, 1]
+        dz = pos[j, 2] - pos[i, 2]
+        un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
+        if active[p] == 1 and un > 0.0:
+            kn, ks, kr, ktw = pair_stiffness(rad[i], rad[j], P)
+            if bond_adhesions(rad[i], rad[j], kn * un, P, adh, p) == 1:
+                if bonded[p] == 0:
+                    nform[p] += 1
+                bonded[p] = 1
+                made += 1
+    return made
+
+
+def new_params() -> np.ndarray:
+    """A zeroed parameter vector of the right length."""
+    return np.zeros(P_COUNT, dtype=np.float64)
