@@ -285,7 +285,7 @@ class ShearBox:
             O.pause()
 
     def deposit(self):
-        """Steps 1-2: generate, settle under gravity, return the packing (capped)."""
+        """Steps 1-2: generate, settle under gravity, strike off, return the packing (capped)."""
         t0 = time.perf_counter()
         centres, radii, top = generate(self.test)
         r_mean = float(numpy.mean(radii))
@@ -296,6 +296,17 @@ class ShearBox:
         self.depo_check.dead = False
         start = O.iter
         O.run(limit, True)  # deposit_check pauses it once settled
+        # strike off, as the in-house engine: the spheres whose centres lie
+        # above the box top are removed (the fill frame held them), the frame
+        # goes, and the rest settles again within what is left of the cap
+        above = [i for i in self.spheres if O.bodies[i].state.pos[2] > self.hl + self.hu]
+        for i in above + self.walls["frame"]:
+            O.bodies.erase(i)
+        self.spheres = [i for i in self.spheres if i not in set(above)]
+        self.walls["frame"] = []
+        left = limit - (O.iter - start)
+        if above and left > 0:
+            O.run(left, True)
         steps = O.iter - start
         self.unbalanced = utils.unbalancedForce()
         converged = self.unbalanced < self.fid["deposit_unbalanced"]
@@ -311,6 +322,7 @@ class ShearBox:
             "coordination": (2.0 * contacts_pp + contacts_w) / len(self.spheres),
             "coordination_particles": 2.0 * contacts_pp / len(self.spheres),
             "steps": int(steps),
+            "removed_above_box": len(above),
             "spheres": len(self.spheres),
             "seed": int(self.test["seed"]),
             "top_mm": top_m / MM,

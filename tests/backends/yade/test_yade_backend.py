@@ -185,16 +185,19 @@ def test_deposit_returns_a_settled_packing_inside_the_box(yade_deposit):
     box = small_test().box.scaled(SMALL.box_scale)
     p = yade_deposit
     # the in-house engine's count: 0.5993 of the box volume in spheres of mean d^3 + 3 d sd^2
-    assert p.count == round(0.5993 * box.length_mm * box.width_mm * box.height_mm / (math.pi / 6 * (1.8**3 + 3 * 1.8 * 0.1**2)))
+    generated = round(0.5993 * box.length_mm * box.width_mm * box.height_mm / (math.pi / 6 * (1.8**3 + 3 * 1.8 * 0.1**2)))
+    assert p.count + p.meta["removed_above_box"] == generated
     r = p.radii_mm
     x, y, z = p.positions_mm.T
+    # struck off at the box top (centres above it removed), then settled again
+    assert p.meta["removed_above_box"] > 0 and np.all(z <= box.height_mm + 0.05)
     # inside the box frame (walls at 0 and L, W; floor at 0), give or take the overlaps
     slack = 0.05 * r
     assert np.all(x - r >= -slack) and np.all(x + r <= box.length_mm + slack)
     assert np.all(y - r >= -slack) and np.all(y + r <= box.width_mm + slack)
     assert np.all(z - r >= -slack)
-    # settled below the top of the generated cloud, filling the lower box and more
-    assert box.lower_height_mm < p.meta["top_mm"] < 2 * box.height_mm
+    # settled: filling the lower box and more
+    assert box.lower_height_mm < p.meta["top_mm"] < box.height_mm + 2 * r.max()
     assert p.meta["steps"] <= SMALL.deposit_max_steps
     assert p.meta["converged"] == (p.meta["unbalanced_force"] < SMALL.deposit_unbalanced)
     assert p.meta["coordination"] > 3.0  # walls included
