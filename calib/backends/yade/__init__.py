@@ -16,6 +16,29 @@ Options: ``yade_executable`` (default ``"yade"``; the environment variable
 process, default 6 h; None for none), ``deposit_with`` (``"yade"``, the
 default, or ``"dem"``: who deposits when a test brings no packing).
 
+How the script maps the model (the same procedure as the in-house engine,
+``calib/backends/dem/shearbox.py``; keep the two in step):
+
+* spheres: ``CohFrictMat`` (young, poisson = ks/kn, density x mass_scale,
+  frictionAngle, normal/shearCohesion, etaRoll/etaTwist, alphaKr/alphaKtw,
+  fragile, momentRotationLaw) with ``Ip2_CohFrictMat_CohFrictMat_CohFrictPhys``
+  and ``Law2_ScGeom6D_CohFrictPhys_CohesionMoment(useIncrementalForm=True,
+  always_use_moment_law=True)``; gravity g / mass_scale so that the weight
+  stays m g; ``NewtonIntegrator(damping)`` is Eq. 24.
+* steel walls: ``FrictMat`` thin ``Box`` bodies whose inner faces are the
+  in-house engine's wall rectangles (lower box with its rim, upper box with
+  its rim, fill frame while depositing), ``Ip2_FrictMat_FrictMat_FrictPhys``
+  + ``Law2_ScGeom_FrictPhys_CundallStrack`` (friction = the smaller angle).
+* load plate: a massless wide box moved by a PyRunner each step,
+  v = alpha (F - F0) / (max(sum kn, kn_ref) dt), capped; the same PyRunner
+  sums the x force on the upper box and the plate force; samples are the
+  means over each ``sample_interval_mm``.
+* bonds: ``setCohesionNow`` for one step when the material has cohesion;
+  ``setCohesionOnNewContacts`` for the bond_reformation effect.
+
+Yade 2023.02a's bonds carry no rolling or twisting adhesion and break only in
+tension or shear; the moment limits are eta R |Fn| whether bonded or not.
+
 Deposition: Yade's gravity deposition with plain Cundall damping creeps and
 stalls at an unbalanced force of 0.1-0.3, so it stops at
 ``fidelity.deposit_max_steps`` whatever it reached (``meta['converged']``
