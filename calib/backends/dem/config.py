@@ -18,3 +18,45 @@ PARALLEL = os.environ.get("CALIB_DEM_PARALLEL", "0") == "1"
 # cached step loop would keep the kernels of the other setting; the parallel
 # build is therefore never cached.
 CACHE = not PARALLEL
+
+
+def _drop_stale_cache() -> None:
+    """Delete Numba's cached kernels when any kernel source changed.
+
+    Numba checks only the timestamp of the file that defines a cached
+    function, but a cached caller embeds its callees: after an edit of
+    ``contact.py`` the cached step loop of ``engine.py`` would keep the old
+    law. The sources are hashed and the cache is cleared when they differ.
+    """
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in ("config.py", "contact.py", "walls.py", "integrate.py", "neighbours.py", "engine.py", "sample.py"):
+        try:
+            h.update((here / name).read_bytes())
+        except OSError:
+            pass
+    digest = h.hexdigest()
+    cache = here / "__pycache__"
+    stamp = cache / "calib_dem_sources.sha256"
+    try:
+        if stamp.exists() and stamp.read_text() == digest:
+            return
+        if cache.exists():
+            for f in list(cache.glob("*.nbi")) + list(cache.glob("*.nbc")):
+                try:
+                    f.unlink()
+                except OSError:
+                    pass
+        cache.mkdir(exist_ok=True)
+        tmp = cache / f"{stamp.name}.{os.getpid()}"
+        tmp.write_text(digest)
+        tmp.replace(stamp)
+    except OSError:
+        pass  # a read-only install: nothing to clear
+
+
+if CACHE:
+    _drop_stale_cache()

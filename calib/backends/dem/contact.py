@@ -52,7 +52,8 @@ P_NUW = 15  # wall ks/kn ratio
 P_TANPHIW = 16  # tan of the sphere-wall friction angle (min of both, as Yade)
 P_DAMP = 17  # Cundall damping lambda_d
 P_GZ = 18  # gravity acceleration along z [m/s^2] (negative: down)
-P_COUNT = 19
+P_GX = 19  # gravity acceleration along x [m/s^2] (tilted-gravity tests)
+P_COUNT = 20
 
 
 @njit(cache=CACHE)

@@ -10,6 +10,8 @@ then
   (Yade damps angular accelerations with its first-order form)
 * v += a dt, x += v dt, w += alpha dt.
 
+A particle with inv_m = inv_i = 0 is kinematic (tests drive it).
+
 Mass scaling: m' = mass_scale m and I' = 0.4 m' R^2 are used for inertia
 only; the gravity force stays m g.
 """
@@ -23,7 +25,7 @@ from numba import njit, prange
 
 from calib.backends.dem.config import CACHE, PARALLEL
 
-from calib.backends.dem.contact import P_DAMP, P_DT, P_GZ, sgn
+from calib.backends.dem.contact import P_DAMP, P_DT, P_GX, P_GZ, sgn
 
 
 def critical_timestep(radii_m: np.ndarray, density_kg_m3: float, young_pa: float) -> float:
@@ -43,8 +45,9 @@ def integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, 
     dt = P[P_DT]
     lam = P[P_DAMP]
     gz = P[P_GZ]
+    gx = P[P_GX]
     for i in prange(n):
-        f0 = wf[i, 0]
+        f0 = wf[i, 0] + m_grav[i] * gx
         f1 = wf[i, 1]
         f2 = wf[i, 2] + m_grav[i] * gz
         t0 = wt[i, 0]
@@ -99,7 +102,10 @@ def integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, 
         angvel[i, 0] = w0
         angvel[i, 1] = w1
         angvel[i, 2] = w2
-        ke[i] = 0.5 * (v0 * v0 + v1 * v1 + v2 * v2) / im + 0.5 * (w0 * w0 + w1 * w1 + w2 * w2) / ii
+        if im > 0.0 and ii > 0.0:
+            ke[i] = 0.5 * (v0 * v0 + v1 * v1 + v2 * v2) / im + 0.5 * (w0 * w0 + w1 * w1 + w2 * w2) / ii
+        else:  # a kinematic particle (infinite inertia) moves at its set velocity
+            ke[i] = 0.0
         d0 = x0 - pos0[i, 0]
         d1 = x1 - pos0[i, 1]
         d2 = x2 - pos0[i, 2]

@@ -47,6 +47,16 @@ CLOUD_FRACTION = 0.3  # solid fraction of the generated cloud
 PACKING_FRACTION = 0.5993  # 21 000 spheres of 1.8 +- 0.1 mm in 60 x 60 x 30 mm (the paper)
 
 
+_MEMORY: dict[str, Packing] = {}  # in-process cache keyed by content (a few packings)
+_MEMORY_SIZE = 8
+
+
+def _remember(key: str, packing: Packing) -> None:
+    _MEMORY[key] = packing
+    while len(_MEMORY) > _MEMORY_SIZE:
+        _MEMORY.pop(next(iter(_MEMORY)))
+
+
 def deposit_key(test: ShearTest) -> str:
     """Content key of the deposition: everything that shapes the packing."""
     p = test.particle
@@ -177,12 +187,16 @@ def _packing_from_sim(sim: Simulation, meta: dict) -> Packing:
 def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     """Steps 1-2: generate and deposit; optionally cached on disk by content."""
     key = deposit_key(test)
+    if key in _MEMORY:
+        return _MEMORY[key]
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"packing-{key}.json"
         if path.exists():
             try:
-                return Packing.from_dict(json.loads(path.read_text()))
+                packing = Packing.from_dict(json.loads(path.read_text()))
+                _remember(key, packing)
+                return packing
             except (OSError, ValueError, KeyError):
                 pass  # a damaged cache entry is recomputed
     t0 = time.perf_counter()
@@ -244,6 +258,7 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
         "box_mm": [L * 1e3, W * 1e3, hl * 1e3, hu * 1e3],
     }
     packing = _packing_from_sim(sim, meta)
+    _remember(key, packing)
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
