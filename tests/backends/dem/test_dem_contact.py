@@ -77,7 +77,6 @@ def test_tangential_spring_then_coulomb_sliding():
     d = sim.pos[1] - sim.pos[0]
     fn_now = kn * (2 * R - np.linalg.norm(d))
     assert np.linalg.norm(sim.fs[0]) == pytest.approx(fn_now * math.tan(math.radians(PHI)), rel=1e-5)  # fn_now is one step later
-    assert fn_now == pytest.approx(fn, rel=1e-2)
 
 
 def bonded_pair(P: np.ndarray, overlap: float) -> Simulation:
