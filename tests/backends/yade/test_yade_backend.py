@@ -279,3 +279,22 @@ def test_an_error_inside_the_yade_script_is_a_crash_with_its_traceback(yade_exe,
     message = str(info.value)
     assert "status 1" in message and "KeyError" in message
     assert (tmp_path / "yade.log").exists() and (tmp_path / "result.json").exists()
+
+
+@pytest.mark.yade
+def test_one_sphere_under_the_plate_matches_the_closed_form(yade_exe):
+    """A sphere between floor and plate: each contact compresses by F / kn (Eq. 3, wall radius = R)."""
+    radius_mm = 0.9
+    fid = resolve({"preset": "smoke", "shear_distance_mm": 0.1, "sample_interval_mm": 0.05})
+    box = small_test().box.scaled(fid.box_scale)
+    one = Packing(np.array([[box.length_mm / 2, box.width_mm / 2, radius_mm]]), np.array([radius_mm]))
+    test = ShearTest(ParticleMaterial(diameter_std_mm=0.0), 11.96, fidelity=fid, packing=one)
+    res = YadeBackend(yade_executable=yade_exe, timeout_s=120).run(test)
+    force_n = 11.96e3 * box.area_mm2 * 1e-6
+    r = radius_mm * 1e-3
+    e_s, e_w = test.particle.young_pa, test.wall.young_pa
+    kn = 2 * e_w * r * e_s * r / (e_w * r + e_s * r)
+    weight_n = test.particle.density_kg_m3 * 4 / 3 * math.pi * r**3 * test.gravity_m_s2
+    expected_mm = (2 * r - force_n / kn - (force_n + weight_n) / kn) * 1e3
+    assert res.normal_stress_kpa[0] == pytest.approx(11.96, rel=0.02)
+    assert res.plate_z_mm[0] == pytest.approx(expected_mm, abs=0.02 * (2 * force_n / kn) * 1e3)
