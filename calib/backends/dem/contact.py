@@ -67,63 +67,47 @@ def sgn(x):
 
 
 @njit(cache=CACHE)
-def pair_stiffness(Ri, Rj, P):
+def stiffness(Ri, Rj, E, nu, akr, aktw, roll_kn):
     """kn, ks, kr, ktw of a sphere-sphere contact (same material)."""
-    E = P[P_E]
-    nu = P[P_NU]
     kn = 2.0 * E * Ri * E * Rj / (E * Ri + E * Rj)  # Eq. 3: harmonic mean of E R
     if nu > 0.0:
         ks = 2.0 * E * Ri * nu * E * Rj * nu / (E * Ri * nu + E * Rj * nu)  # Eq. 4: = nu kn
     else:
         ks = 0.0
-    base = kn if P[P_ROLL_KN] > 0.0 else ks
-    kr = Ri * Rj * base * P[P_AKR]  # Eq. 15 (or ref. [12] with kn)
-    ktw = Ri * Rj * ks * P[P_AKTW]  # Eq. 16
+    base = kn if roll_kn > 0.0 else ks
+    kr = Ri * Rj * base * akr  # Eq. 15 (or ref. [12] with kn)
+    ktw = Ri * Rj * ks * aktw  # Eq. 16
     return kn, ks, kr, ktw
 
 
 @njit(cache=CACHE)
-def bond_adhesions(Ri, Rj, Fn, P, adh, p):
-    """Write the adhesions of a new bond into adh[p] (Eqs. 10-11).
+def pair_stiffness(Ri, Rj, P):
+    """kn, ks, kr, ktw from the parameter vector."""
+    return stiffness(Ri, Rj, P[P_E], P[P_NU], P[P_AKR], P[P_AKTW], P[P_ROLL_KN])
+
+
+@njit(cache=CACHE)
+def adhesions(Ri, Rj, Fn, scoh, tcoh, consol):
+    """Adhesions of a new bond (Eqs. 10-11): (exists, normal, shear, rolling, twisting).
 
     normal = sigma_coh r^2 + c max(Fn, 0), shear = tau_coh r^2 + c max(Fn, 0)
     (consolidation cohesion: the bond's strengths grow by c times the contact
-    pressure Fn / r^2 at bonding), rolling = 0.25 normal r, twisting = 0.5 shear r.
-    Returns 1 if the bond has any strength (and so exists), else 0.
+    pressure Fn / r^2 at bonding), rolling = 0.25 normal r, twisting = 0.5 shear r
+    (Yade's rollingAdhesion and twistingAdhesion with their default cohesions).
+    A bond without any strength is not made.
     """
     r = min(Ri, Rj)
-    gain = P[P_CONSOL] * max(Fn, 0.0)
-    an = P[P_SCOH] * r * r + gain  # Eq. 10
-    as_ = P[P_TCOH] * r * r + gain  # Eq. 11
+    gain = consol * max(Fn, 0.0)
+    an = scoh * r * r + gain  # Eq. 10
+    as_ = tcoh * r * r + gain  # Eq. 11
     if an <= 0.0 and as_ <= 0.0:
-        return 0
-    adh[p, 0] = an
-    adh[p, 1] = as_
-    adh[p, 2] = 0.25 * an * r
-    adh[p, 3] = 0.5 * as_ * r
-    return 1
+        return False, 0.0, 0.0, 0.0, 0.0
+    return True, an, as_, 0.25 * an * r, 0.5 * as_ * r
 
 
 @njit(cache=CACHE)
-def _clear(p, active, bonded, fs, mb, mt, fout, tiout, tjout, fmag):
-    active[p] = 0
-    bonded[p] = 0
-    for k in range(3):
-        fs[p, k] = 0.0
-        mb[p, k] = 0.0
-        mt[p, k] = 0.0
-        fout[p, k] = 0.0
-        tiout[p, k] = 0.0
-        tjout[p, k] = 0.0
-    fmag[p] = 0.0
-
-
-@njit(cache=CACHE)
-def _rotate(v, p, ox, oy, oz, tx, ty, tz):
+def rotate(vx, vy, vz, ox, oy, oz, tx, ty, tz):
     """ScGeom::rotate: v -= v x orth; v -= v x twist (small-angle rotation)."""
-    vx = v[p, 0]
-    vy = v[p, 1]
-    vz = v[p, 2]
     ax = vy * oz - vz * oy
     ay = vz * ox - vx * oz
     az = vx * oy - vy * ox
@@ -133,202 +117,222 @@ def _rotate(v, p, ox, oy, oz, tx, ty, tz):
     ax = vy * tz - vz * ty
     ay = vz * tx - vx * tz
     az = vx * ty - vy * tx
-    v[p, 0] = vx - ax
-    v[p, 1] = vy - ay
-    v[p, 2] = vz - az
+    return vx - ax, vy - ay, vz - az
 
 
 @njit(cache=CACHE)
-def pair_law(p, i, j, pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag):
-    """One step of the CohFrictMat law for pair p = (i, j); writes its forces.
-
-    Outputs: fout[p] force on i, tiout[p] torque on i, tjout[p] torque on j,
-    fmag[p] = |Fn n + Fs| (for the unbalanced-force ratio).
-    """
-    dt = P[P_DT]
-    dx = pos[j, 0] - pos[i, 0]
-    dy = pos[j, 1] - pos[i, 1]
-    dz = pos[j, 2] - pos[i, 2]
-    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-    Ri = rad[i]
-    Rj = rad[j]
-    un = Ri + Rj - dist
-    if active[p] == 0:
-        if un <= 0.0 or dist == 0.0:
-            for k in range(3):
-                fout[p, k] = 0.0
-                tiout[p, k] = 0.0
-                tjout[p, k] = 0.0
-            fmag[p] = 0.0
-            return
-    nx = dx / dist
-    ny = dy / dist
-    nz = dz / dist
-    kn, ks, kr, ktw = pair_stiffness(Ri, Rj, P)
-    if active[p] == 0:  # a fresh contact: springs start at zero
-        active[p] = 1
-        bonded[p] = 0
-        for k in range(3):
-            fs[p, k] = 0.0
-            mb[p, k] = 0.0
-            mt[p, k] = 0.0
-        nprev[p, 0] = nx
-        nprev[p, 1] = ny
-        nprev[p, 2] = nz
-        if P[P_REFORM] > 0.0:  # setCohesionOnNewContacts
-            if bond_adhesions(Ri, Rj, kn * un, P, adh, p) == 1:
-                bonded[p] = 1
-                nform[p] += 1
-    # Eq. 6 (ScGeom): carry the stored shear force and moments into the new
-    # tangent plane, and turn them with the mean spin about the normal
-    px = nprev[p, 0]
-    py = nprev[p, 1]
-    pz = nprev[p, 2]
-    ox = py * nz - pz * ny
-    oy = pz * nx - px * nz
-    oz = px * ny - py * nx
-    ang = 0.5 * dt * (px * (angvel[i, 0] + angvel[j, 0]) + py * (angvel[i, 1] + angvel[j, 1]) + pz * (angvel[i, 2] + angvel[j, 2]))
-    tx = ang * px
-    ty = ang * py
-    tz = ang * pz
-    _rotate(fs, p, ox, oy, oz, tx, ty, tz)
-    if kr > 0.0:
-        _rotate(mb, p, ox, oy, oz, tx, ty, tz)
-    if ktw > 0.0:
-        _rotate(mt, p, ox, oy, oz, tx, ty, tz)
-    nprev[p, 0] = nx
-    nprev[p, 1] = ny
-    nprev[p, 2] = nz
-    # Eq. 6: relative velocity at the contact (Yade's avoidGranularRatcheting form)
-    alpha = (Ri + Rj) / (Ri + Rj - un)
-    wi0 = angvel[i, 0]
-    wi1 = angvel[i, 1]
-    wi2 = angvel[i, 2]
-    wj0 = angvel[j, 0]
-    wj1 = angvel[j, 1]
-    wj2 = angvel[j, 2]
-    # w_j x (-Rj n) - w_i x (Ri n) = -(Ri w_i + Rj w_j) x n
-    sx = Ri * wi0 + Rj * wj0
-    sy = Ri * wi1 + Rj * wj1
-    sz = Ri * wi2 + Rj * wj2
-    vx = (vel[j, 0] - vel[i, 0]) * alpha - (sy * nz - sz * ny)
-    vy = (vel[j, 1] - vel[i, 1]) * alpha - (sz * nx - sx * nz)
-    vz = (vel[j, 2] - vel[i, 2]) * alpha - (sx * ny - sy * nx)
-    vn = vx * nx + vy * ny + vz * nz
-    fs[p, 0] -= ks * (vx - vn * nx) * dt
-    fs[p, 1] -= ks * (vy - vn * ny) * dt
-    fs[p, 2] -= ks * (vz - vn * nz) * dt
-    # Eqs. 12-18: incremental bending and twisting moments
-    rx = wj0 - wi0  # Eq. 12
-    ry = wj1 - wi1
-    rz = wj2 - wi2
-    rn = rx * nx + ry * ny + rz * nz  # Eq. 14
-    if kr > 0.0:
-        mb[p, 0] -= kr * (rx - rn * nx) * dt  # Eqs. 13, 17
-        mb[p, 1] -= kr * (ry - rn * ny) * dt
-        mb[p, 2] -= kr * (rz - rn * nz) * dt
-    else:
-        mb[p, 0] = 0.0
-        mb[p, 1] = 0.0
-        mb[p, 2] = 0.0
-    if ktw > 0.0:
-        mt[p, 0] -= ktw * rn * nx * dt  # Eq. 18
-        mt[p, 1] -= ktw * rn * ny * dt
-        mt[p, 2] -= ktw * rn * nz * dt
-    else:
-        mt[p, 0] = 0.0
-        mt[p, 1] = 0.0
-        mt[p, 2] = 0.0
-    Fn = kn * un  # Eq. 5
-    fs2 = fs[p, 0] ** 2 + fs[p, 1] ** 2 + fs[p, 2] ** 2
-    mb2 = mb[p, 0] ** 2 + mb[p, 1] ** 2 + mb[p, 2] ** 2
-    mt2 = mt[p, 0] ** 2 + mt[p, 1] ** 2 + mt[p, 2] ** 2
-    tanphi = P[P_TANPHI]
-    rmin = min(Ri, Rj)
-    rollpl = P[P_ETAR] * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
-    twistpl = P[P_ETATW] * rmin  # Eq. 20
-    twist_shear = P[P_TWIST_SHEAR] > 0.0
-    # failure checks: a broken bond re-evaluates the contact as unbonded
-    maxfs = 0.0
-    maxroll = 0.0
-    maxtwist = 0.0
-    for _attempt in range(2):
-        if bonded[p] == 0:
-            if Fn < 0.0:  # no tension without a bond: the contact is lost
-                _clear(p, active, bonded, fs, mb, mt, fout, tiout, tjout, fmag)
-                return
-            an = 0.0
-            as_ = 0.0
-            ar = 0.0
-            at = 0.0
-        else:
-            an = adh[p, 0]
-            as_ = adh[p, 1]
-            ar = adh[p, 2]
-            at = adh[p, 3]
-        maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
-        maxroll = max(0.0, ar + rollpl * Fn)  # Eq. 19 plus rolling adhesion
-        if twist_shear:
-            fsl = min(math.sqrt(fs2), maxfs)
-            maxtwist = max(0.0, at + twistpl * fsl)  # ref. [12]: eta_tw R |Fs|
-        else:
-            maxtwist = max(0.0, at + twistpl * Fn)  # Eq. 20 plus twisting adhesion
-        if bonded[p] == 1:
-            breaks = (-Fn > an) or (fs2 > maxfs * maxfs)
-            if kr > 0.0 and ar > 0.0 and mb2 > maxroll * maxroll:
-                breaks = True
-            if ktw > 0.0 and at > 0.0 and mt2 > maxtwist * maxtwist:
-                breaks = True
-            if breaks:  # fragile bond: gone for good
-                bonded[p] = 0
-                continue
-        break
-    # Eq. 8: slide on the Coulomb limit
-    if fs2 > maxfs * maxfs:
-        ratio = maxfs / math.sqrt(fs2)
-        fs[p, 0] *= ratio
-        fs[p, 1] *= ratio
-        fs[p, 2] *= ratio
-    # Eqs. 21-22: limit the moments
-    if mb2 > maxroll * maxroll:
-        ratio = maxroll / math.sqrt(mb2)
-        mb[p, 0] *= ratio
-        mb[p, 1] *= ratio
-        mb[p, 2] *= ratio
-    if mt2 > maxtwist * maxtwist:
-        ratio = maxtwist / math.sqrt(mt2)
-        mt[p, 0] *= ratio
-        mt[p, 1] *= ratio
-        mt[p, 2] *= ratio
-    # Eq. 9: total force on i, torques about each centre (lever to the contact point)
-    f0 = -(Fn * nx + fs[p, 0])
-    f1 = -(Fn * ny + fs[p, 1])
-    f2 = -(Fn * nz + fs[p, 2])
-    fout[p, 0] = f0
-    fout[p, 1] = f1
-    fout[p, 2] = f2
-    fmag[p] = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-    cx = ny * f2 - nz * f1
-    cy = nz * f0 - nx * f2
-    cz = nx * f1 - ny * f0
-    li = Ri - 0.5 * un
-    lj = Rj - 0.5 * un
-    m0 = mb[p, 0] + mt[p, 0]
-    m1 = mb[p, 1] + mt[p, 1]
-    m2 = mb[p, 2] + mt[p, 2]
-    tiout[p, 0] = li * cx - m0
-    tiout[p, 1] = li * cy - m1
-    tiout[p, 2] = li * cz - m2
-    tjout[p, 0] = lj * cx + m0
-    tjout[p, 1] = lj * cy + m1
-    tjout[p, 2] = lj * cz + m2
+def limit(vx, vy, vz, vmax):
+    """Scale (vx, vy, vz) down to length vmax if longer (Eqs. 8, 21, 22)."""
+    v2 = vx * vx + vy * vy + vz * vz
+    if v2 > vmax * vmax:
+        ratio = vmax / math.sqrt(v2)
+        return vx * ratio, vy * ratio, vz * ratio
+    return vx, vy, vz
 
 
 @njit(cache=CACHE, parallel=PARALLEL)
 def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag):
-    """The contact law on every candidate pair (each writes only its own slot)."""
+    """One step of the CohFrictMat law on every candidate pair p = (i, j).
+
+    Each pair writes only its own slots: fout[p] force on i, tiout[p] torque
+    on i, tjout[p] torque on j, fmag[p] = |Fn n + Fs| (for the unbalanced
+    force). The body calls only scalar helpers (no array arguments), so that
+    no reference counting runs in the loop.
+    """
+    dt = P[P_DT]
+    E = P[P_E]
+    nu = P[P_NU]
+    akr = P[P_AKR]
+    aktw = P[P_AKTW]
+    roll_kn = P[P_ROLL_KN]
+    tanphi = P[P_TANPHI]
+    etar = P[P_ETAR]
+    etatw = P[P_ETATW]
+    reform = P[P_REFORM] > 0.0
+    twist_shear = P[P_TWIST_SHEAR] > 0.0
+    scoh = P[P_SCOH]
+    tcoh = P[P_TCOH]
+    consol = P[P_CONSOL]
     for p in prange(npairs):
-        pair_law(p, pi[p], pj[p], pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag)
+        i = pi[p]
+        j = pj[p]
+        dx = pos[j, 0] - pos[i, 0]
+        dy = pos[j, 1] - pos[i, 1]
+        dz = pos[j, 2] - pos[i, 2]
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        Ri = rad[i]
+        Rj = rad[j]
+        un = Ri + Rj - dist
+        alive = active[p] == 1 or (un > 0.0 and dist > 0.0)
+        nx = ny = nz = Fn = 0.0
+        f0 = f1 = f2 = b0 = b1 = b2 = m0 = m1 = m2 = 0.0
+        maxfs = maxroll = maxtwist = 0.0
+        if alive:
+            nx = dx / dist
+            ny = dy / dist
+            nz = dz / dist
+            kn, ks, kr, ktw = stiffness(Ri, Rj, E, nu, akr, aktw, roll_kn)
+            if active[p] == 0:  # a fresh contact: springs start at zero
+                active[p] = 1
+                bonded[p] = 0
+                for k in range(3):
+                    fs[p, k] = 0.0
+                    mb[p, k] = 0.0
+                    mt[p, k] = 0.0
+                nprev[p, 0] = nx
+                nprev[p, 1] = ny
+                nprev[p, 2] = nz
+                if reform:  # setCohesionOnNewContacts
+                    made, an, as_, ar, at = adhesions(Ri, Rj, kn * un, scoh, tcoh, consol)
+                    if made:
+                        bonded[p] = 1
+                        nform[p] += 1
+                        adh[p, 0] = an
+                        adh[p, 1] = as_
+                        adh[p, 2] = ar
+                        adh[p, 3] = at
+            # Eq. 6 (ScGeom): carry the stored shear force and moments into the
+            # new tangent plane and turn them with the mean spin about the normal
+            px = nprev[p, 0]
+            py = nprev[p, 1]
+            pz = nprev[p, 2]
+            ox = py * nz - pz * ny
+            oy = pz * nx - px * nz
+            oz = px * ny - py * nx
+            wi0 = angvel[i, 0]
+            wi1 = angvel[i, 1]
+            wi2 = angvel[i, 2]
+            wj0 = angvel[j, 0]
+            wj1 = angvel[j, 1]
+            wj2 = angvel[j, 2]
+            ang = 0.5 * dt * (px * (wi0 + wj0) + py * (wi1 + wj1) + pz * (wi2 + wj2))
+            tx = ang * px
+            ty = ang * py
+            tz = ang * pz
+            f0, f1, f2 = rotate(fs[p, 0], fs[p, 1], fs[p, 2], ox, oy, oz, tx, ty, tz)
+            nprev[p, 0] = nx
+            nprev[p, 1] = ny
+            nprev[p, 2] = nz
+            # Eq. 6: relative velocity at the contact (Yade's avoidGranularRatcheting form):
+            # (vj - vi) alpha + wj x (-Rj n) - wi x (Ri n) = (vj - vi) alpha - (Ri wi + Rj wj) x n
+            alpha = (Ri + Rj) / (Ri + Rj - un)
+            sx = Ri * wi0 + Rj * wj0
+            sy = Ri * wi1 + Rj * wj1
+            sz = Ri * wi2 + Rj * wj2
+            vx = (vel[j, 0] - vel[i, 0]) * alpha - (sy * nz - sz * ny)
+            vy = (vel[j, 1] - vel[i, 1]) * alpha - (sz * nx - sx * nz)
+            vz = (vel[j, 2] - vel[i, 2]) * alpha - (sx * ny - sy * nx)
+            vn = vx * nx + vy * ny + vz * nz
+            f0 -= ks * (vx - vn * nx) * dt
+            f1 -= ks * (vy - vn * ny) * dt
+            f2 -= ks * (vz - vn * nz) * dt
+            # Eqs. 12-18: incremental bending and twisting moments
+            rx = wj0 - wi0  # Eq. 12
+            ry = wj1 - wi1
+            rz = wj2 - wi2
+            rn = rx * nx + ry * ny + rz * nz  # Eq. 14
+            if kr > 0.0:
+                b0, b1, b2 = rotate(mb[p, 0], mb[p, 1], mb[p, 2], ox, oy, oz, tx, ty, tz)
+                b0 -= kr * (rx - rn * nx) * dt  # Eqs. 13, 17
+                b1 -= kr * (ry - rn * ny) * dt
+                b2 -= kr * (rz - rn * nz) * dt
+            else:
+                b0 = 0.0
+                b1 = 0.0
+                b2 = 0.0
+            if ktw > 0.0:
+                m0, m1, m2 = rotate(mt[p, 0], mt[p, 1], mt[p, 2], ox, oy, oz, tx, ty, tz)
+                m0 -= ktw * rn * nx * dt  # Eq. 18
+                m1 -= ktw * rn * ny * dt
+                m2 -= ktw * rn * nz * dt
+            else:
+                m0 = 0.0
+                m1 = 0.0
+                m2 = 0.0
+            Fn = kn * un  # Eq. 5
+            fs2 = f0 * f0 + f1 * f1 + f2 * f2
+            mb2 = b0 * b0 + b1 * b1 + b2 * b2
+            mt2 = m0 * m0 + m1 * m1 + m2 * m2
+            rmin = min(Ri, Rj)
+            rollpl = etar * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
+            twistpl = etatw * rmin  # Eq. 20
+            # failure (Yade's checkPlasticity): a broken bond re-evaluates the contact unbonded
+            for _attempt in range(2):
+                if bonded[p] == 0:
+                    if Fn < 0.0:  # no tension without a bond: the contact is lost
+                        alive = False
+                        break
+                    an = 0.0
+                    as_ = 0.0
+                    ar = 0.0
+                    at = 0.0
+                else:
+                    an = adh[p, 0]
+                    as_ = adh[p, 1]
+                    ar = adh[p, 2]
+                    at = adh[p, 3]
+                maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
+                maxroll = max(0.0, ar + rollpl * Fn)  # Eq. 19 plus rolling adhesion
+                if twist_shear:
+                    maxtwist = max(0.0, at + twistpl * min(math.sqrt(fs2), maxfs))  # ref. [12]: eta_tw R |Fs|
+                else:
+                    maxtwist = max(0.0, at + twistpl * Fn)  # Eq. 20 plus twisting adhesion
+                if bonded[p] == 1:
+                    breaks = (-Fn > an) or (fs2 > maxfs * maxfs)
+                    if kr > 0.0 and ar > 0.0 and mb2 > maxroll * maxroll:
+                        breaks = True
+                    if ktw > 0.0 and at > 0.0 and mt2 > maxtwist * maxtwist:
+                        breaks = True
+                    if breaks:  # fragile bond: gone for good
+                        bonded[p] = 0
+                        continue
+                break
+        if not alive:  # no contact (or one lost this step): nothing stored, no force
+            active[p] = 0
+            bonded[p] = 0
+            for k in range(3):
+                fs[p, k] = 0.0
+                mb[p, k] = 0.0
+                mt[p, k] = 0.0
+                fout[p, k] = 0.0
+                tiout[p, k] = 0.0
+                tjout[p, k] = 0.0
+            fmag[p] = 0.0
+            continue
+        f0, f1, f2 = limit(f0, f1, f2, maxfs)  # Eq. 8: slide on the Coulomb limit
+        b0, b1, b2 = limit(b0, b1, b2, maxroll)  # Eq. 21
+        m0, m1, m2 = limit(m0, m1, m2, maxtwist)  # Eq. 22
+        fs[p, 0] = f0
+        fs[p, 1] = f1
+        fs[p, 2] = f2
+        mb[p, 0] = b0
+        mb[p, 1] = b1
+        mb[p, 2] = b2
+        mt[p, 0] = m0
+        mt[p, 1] = m1
+        mt[p, 2] = m2
+        # Eq. 9: total force on i; torques about each centre (lever to the contact point)
+        g0 = -(Fn * nx + f0)
+        g1 = -(Fn * ny + f1)
+        g2 = -(Fn * nz + f2)
+        fout[p, 0] = g0
+        fout[p, 1] = g1
+        fout[p, 2] = g2
+        fmag[p] = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        cx = ny * g2 - nz * g1
+        cy = nz * g0 - nx * g2
+        cz = nx * g1 - ny * g0
+        li = Ri - 0.5 * un
+        lj = Rj - 0.5 * un
+        q0 = b0 + m0
+        q1 = b1 + m1
+        q2 = b2 + m2
+        tiout[p, 0] = li * cx - q0
+        tiout[p, 1] = li * cy - q1
+        tiout[p, 2] = li * cz - q2
+        tjout[p, 0] = lj * cx + q0
+        tjout[p, 1] = lj * cy + q1
+        tjout[p, 2] = lj * cz + q2
 
 
 @njit(cache=CACHE)
@@ -344,10 +348,15 @@ def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
         un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
         if active[p] == 1 and un > 0.0:
             kn, ks, kr, ktw = pair_stiffness(rad[i], rad[j], P)
-            if bond_adhesions(rad[i], rad[j], kn * un, P, adh, p) == 1:
+            ok, an, as_, ar, at = adhesions(rad[i], rad[j], kn * un, P[P_SCOH], P[P_TCOH], P[P_CONSOL])
+            if ok:
                 if bonded[p] == 0:
                     nform[p] += 1
                 bonded[p] = 1
+                adh[p, 0] = an
+                adh[p, 1] = as_
+                adh[p, 2] = ar
+                adh[p, 3] = at
                 made += 1
     return made
 

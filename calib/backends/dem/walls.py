@@ -24,7 +24,7 @@ from numba import njit, prange
 
 from calib.backends.dem.config import CACHE, PARALLEL
 
-from calib.backends.dem.contact import P_DT, P_E, P_EW, P_NU, P_NUW, P_TANPHIW
+from calib.backends.dem.contact import P_DT, P_E, P_EW, P_NU, P_NUW, P_TANPHIW, limit, rotate
 
 
 @dataclass
@@ -67,161 +67,128 @@ def _clamp(x, lo, hi):
 
 
 @njit(cache=CACHE)
-def closest_point(axis, geom, w, off, x0, x1, x2):
-    """Closest point of wall w (shifted by its group offset) to (x0, x1, x2)."""
-    a = axis[w]
+def closest(a, coord, lob, hib, loc, hic, o0, o1, o2, x0, x1, x2):
+    """Closest point of a wall (axis a, shifted by (o0, o1, o2)) to (x0, x1, x2)."""
     if a == 0:  # b = y, c = z
-        return (geom[w, 0] + off[0], _clamp(x1, geom[w, 1] + off[1], geom[w, 2] + off[1]),
-                _clamp(x2, geom[w, 3] + off[2], geom[w, 4] + off[2]))
+        return coord + o0, _clamp(x1, lob + o1, hib + o1), _clamp(x2, loc + o2, hic + o2)
     if a == 1:  # b = z, c = x
-        return (_clamp(x0, geom[w, 3] + off[0], geom[w, 4] + off[0]), geom[w, 0] + off[1],
-                _clamp(x2, geom[w, 1] + off[2], geom[w, 2] + off[2]))
-    # a == 2: b = x, c = y
-    return (_clamp(x0, geom[w, 1] + off[0], geom[w, 2] + off[0]), _clamp(x1, geom[w, 3] + off[1], geom[w, 4] + off[1]),
-            geom[w, 0] + off[2])
+        return _clamp(x0, loc + o0, hic + o0), coord + o1, _clamp(x2, lob + o2, hib + o2)
+    return _clamp(x0, lob + o0, hib + o0), _clamp(x1, loc + o1, hic + o1), coord + o2  # a == 2: b = x, c = y
 
 
 @njit(cache=CACHE)
-def wall_law(i, w, s, pos, vel, angvel, rad, axis, geom, group, goff, gvel, P, wact, wfs, wnp, slot_f, slot_mag, slot_kn):
-    """One step of the sphere-wall law for particle i and wall w (candidate slot s).
-
-    Writes the force on the sphere into slot_f[i, s] and returns the torque
-    on the sphere (three floats).
-    """
-    g = group[w]
-    q0, q1, q2 = closest_point(axis, geom, w, goff[g], pos[i, 0], pos[i, 1], pos[i, 2])
-    dx = pos[i, 0] - q0
-    dy = pos[i, 1] - q1
-    dz = pos[i, 2] - q2
-    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-    R = rad[i]
-    un = R - dist
-    slot_f[i, s, 0] = 0.0
-    slot_f[i, s, 1] = 0.0
-    slot_f[i, s, 2] = 0.0
-    slot_mag[i, s] = 0.0
-    slot_kn[i, s] = 0.0
-    if un <= 0.0 or dist == 0.0:  # no contact, or a separating one is removed
-        wact[i, w] = 0
-        return 0.0, 0.0, 0.0
-    nx = dx / dist
-    ny = dy / dist
-    nz = dz / dist
-    dt = P[P_DT]
-    if wact[i, w] == 0:  # fresh contact
-        wact[i, w] = 1
-        wfs[i, w, 0] = 0.0
-        wfs[i, w, 1] = 0.0
-        wfs[i, w, 2] = 0.0
-        wnp[i, w, 0] = nx
-        wnp[i, w, 1] = ny
-        wnp[i, w, 2] = nz
-    # Eq. 6 (ScGeom): rotate the stored shear force into the new tangent plane
-    px = wnp[i, w, 0]
-    py = wnp[i, w, 1]
-    pz = wnp[i, w, 2]
-    ox = py * nz - pz * ny
-    oy = pz * nx - px * nz
-    oz = px * ny - py * nx
-    ang = 0.5 * dt * (px * angvel[i, 0] + py * angvel[i, 1] + pz * angvel[i, 2])
-    fx = wfs[i, w, 0]
-    fy = wfs[i, w, 1]
-    fz = wfs[i, w, 2]
-    ax = fy * oz - fz * oy
-    ay = fz * ox - fx * oz
-    az = fx * oy - fy * ox
-    fx -= ax
-    fy -= ay
-    fz -= az
-    tx = ang * px
-    ty = ang * py
-    tz = ang * pz
-    ax = fy * tz - fz * ty
-    ay = fz * tx - fx * tz
-    az = fx * ty - fy * tx
-    fx -= ax
-    fy -= ay
-    fz -= az
-    wnp[i, w, 0] = nx
-    wnp[i, w, 1] = ny
-    wnp[i, w, 2] = nz
-    Es = P[P_E]
-    Ew = P[P_EW]
-    nus = P[P_NU]
-    nuw = P[P_NUW]
-    kn = 2.0 * Ew * R * Es * R / (Ew * R + Es * R)  # Eq. 3 with the wall's E
-    if nus > 0.0 and nuw > 0.0:
-        ks = 2.0 * Ew * R * nuw * Es * R * nus / (Ew * R * nuw + Es * R * nus)  # Eq. 4
-    else:
-        ks = 0.0
-    # relative velocity of the sphere's contact point against the wall
-    lev = R - 0.5 * un
-    rx = -lev * nx
-    ry = -lev * ny
-    rz = -lev * nz
-    vx = vel[i, 0] + (angvel[i, 1] * rz - angvel[i, 2] * ry) - gvel[g, 0]
-    vy = vel[i, 1] + (angvel[i, 2] * rx - angvel[i, 0] * rz) - gvel[g, 1]
-    vz = vel[i, 2] + (angvel[i, 0] * ry - angvel[i, 1] * rx) - gvel[g, 2]
-    vn = vx * nx + vy * ny + vz * nz
-    fx -= ks * (vx - vn * nx) * dt  # Eq. 6
-    fy -= ks * (vy - vn * ny) * dt
-    fz -= ks * (vz - vn * nz) * dt
-    Fn = kn * un  # Eq. 5
-    maxfs = Fn * P[P_TANPHIW]  # Eq. 7 (no bond at walls)
-    f2 = fx * fx + fy * fy + fz * fz
-    if f2 > maxfs * maxfs:  # Eq. 8
-        ratio = maxfs / math.sqrt(f2)
-        fx *= ratio
-        fy *= ratio
-        fz *= ratio
-    wfs[i, w, 0] = fx
-    wfs[i, w, 1] = fy
-    wfs[i, w, 2] = fz
-    Fx = Fn * nx + fx
-    Fy = Fn * ny + fy
-    Fz = Fn * nz + fz
-    slot_f[i, s, 0] = Fx
-    slot_f[i, s, 1] = Fy
-    slot_f[i, s, 2] = Fz
-    slot_mag[i, s] = math.sqrt(Fx * Fx + Fy * Fy + Fz * Fz)
-    slot_kn[i, s] = kn
-    return ry * Fz - rz * Fy, rz * Fx - rx * Fz, rx * Fy - ry * Fx
+def closest_point(axis, geom, w, off, x0, x1, x2):
+    """Closest point of wall w (shifted by its group offset) to (x0, x1, x2)."""
+    return closest(axis[w], geom[w, 0], geom[w, 1], geom[w, 2], geom[w, 3], geom[w, 4], off[0], off[1], off[2], x0, x1, x2)
 
 
 @njit(cache=CACHE, parallel=PARALLEL)
 def wall_forces(nwl, wlist, cand, ncand, pos, vel, angvel, rad, axis, geom, group, on, goff, gvel, P, wact, wfs, wnp, slot_f, slot_mag, slot_kn, wf, wt):
-    """Sphere-wall forces of every particle that has candidate walls."""
+    """The sphere-wall law for every particle that has candidate walls.
+
+    Writes the force of each (particle, candidate slot) into slot_f (on the
+    sphere), |F| into slot_mag, kn into slot_kn (0: no contact), and the sums
+    into wf, wt. Scalar helpers only inside the loop (no reference counting).
+    """
+    dt = P[P_DT]
+    Es = P[P_E]
+    Ew = P[P_EW]
+    nus = P[P_NU]
+    nuw = P[P_NUW]
+    tanw = P[P_TANPHIW]
     for k in prange(nwl):
         i = wlist[k]
-        f0 = 0.0
-        f1 = 0.0
-        f2 = 0.0
-        t0 = 0.0
-        t1 = 0.0
-        t2 = 0.0
+        F0 = 0.0
+        F1 = 0.0
+        F2 = 0.0
+        T0 = 0.0
+        T1 = 0.0
+        T2 = 0.0
+        x0 = pos[i, 0]
+        x1 = pos[i, 1]
+        x2 = pos[i, 2]
+        R = rad[i]
         for s in range(ncand[i]):
             w = cand[i, s]
-            if on[w] == 0:
-                slot_f[i, s, 0] = 0.0
-                slot_f[i, s, 1] = 0.0
-                slot_f[i, s, 2] = 0.0
-                slot_mag[i, s] = 0.0
-                slot_kn[i, s] = 0.0
+            slot_f[i, s, 0] = 0.0
+            slot_f[i, s, 1] = 0.0
+            slot_f[i, s, 2] = 0.0
+            slot_mag[i, s] = 0.0
+            slot_kn[i, s] = 0.0
+            g = group[w]
+            q0, q1, q2 = closest(axis[w], geom[w, 0], geom[w, 1], geom[w, 2], geom[w, 3], geom[w, 4],
+                                 goff[g, 0], goff[g, 1], goff[g, 2], x0, x1, x2)
+            dx = x0 - q0
+            dy = x1 - q1
+            dz = x2 - q2
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            un = R - dist
+            if on[w] == 0 or un <= 0.0 or dist == 0.0:  # no contact; a separating one is removed
                 wact[i, w] = 0
                 continue
-            a, b, c = wall_law(i, w, s, pos, vel, angvel, rad, axis, geom, group, goff, gvel, P, wact, wfs, wnp, slot_f, slot_mag, slot_kn)
-            f0 += slot_f[i, s, 0]
-            f1 += slot_f[i, s, 1]
-            f2 += slot_f[i, s, 2]
-            t0 += a
-            t1 += b
-            t2 += c
-        wf[i, 0] = f0
-        wf[i, 1] = f1
-        wf[i, 2] = f2
-        wt[i, 0] = t0
-        wt[i, 1] = t1
-        wt[i, 2] = t2
+            nx = dx / dist  # from the wall to the sphere
+            ny = dy / dist
+            nz = dz / dist
+            if wact[i, w] == 0:  # fresh contact
+                wact[i, w] = 1
+                wfs[i, w, 0] = 0.0
+                wfs[i, w, 1] = 0.0
+                wfs[i, w, 2] = 0.0
+                wnp[i, w, 0] = nx
+                wnp[i, w, 1] = ny
+                wnp[i, w, 2] = nz
+            # Eq. 6 (ScGeom): rotate the stored shear force into the new tangent plane
+            px = wnp[i, w, 0]
+            py = wnp[i, w, 1]
+            pz = wnp[i, w, 2]
+            ang = 0.5 * dt * (px * angvel[i, 0] + py * angvel[i, 1] + pz * angvel[i, 2])
+            fx, fy, fz = rotate(wfs[i, w, 0], wfs[i, w, 1], wfs[i, w, 2], py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx,
+                                ang * px, ang * py, ang * pz)
+            wnp[i, w, 0] = nx
+            wnp[i, w, 1] = ny
+            wnp[i, w, 2] = nz
+            kn = 2.0 * Ew * R * Es * R / (Ew * R + Es * R)  # Eq. 3 with the wall's E and R
+            if nus > 0.0 and nuw > 0.0:
+                ks = 2.0 * Ew * R * nuw * Es * R * nus / (Ew * R * nuw + Es * R * nus)  # Eq. 4
+            else:
+                ks = 0.0
+            # velocity of the sphere's contact point relative to the wall
+            lev = R - 0.5 * un
+            rx = -lev * nx
+            ry = -lev * ny
+            rz = -lev * nz
+            vx = vel[i, 0] + (angvel[i, 1] * rz - angvel[i, 2] * ry) - gvel[g, 0]
+            vy = vel[i, 1] + (angvel[i, 2] * rx - angvel[i, 0] * rz) - gvel[g, 1]
+            vz = vel[i, 2] + (angvel[i, 0] * ry - angvel[i, 1] * rx) - gvel[g, 2]
+            vn = vx * nx + vy * ny + vz * nz
+            fx -= ks * (vx - vn * nx) * dt  # Eq. 6
+            fy -= ks * (vy - vn * ny) * dt
+            fz -= ks * (vz - vn * nz) * dt
+            Fn = kn * un  # Eq. 5
+            fx, fy, fz = limit(fx, fy, fz, Fn * tanw)  # Eqs. 7-8, no bond at walls
+            wfs[i, w, 0] = fx
+            wfs[i, w, 1] = fy
+            wfs[i, w, 2] = fz
+            Fx = Fn * nx + fx
+            Fy = Fn * ny + fy
+            Fz = Fn * nz + fz
+            slot_f[i, s, 0] = Fx
+            slot_f[i, s, 1] = Fy
+            slot_f[i, s, 2] = Fz
+            slot_mag[i, s] = math.sqrt(Fx * Fx + Fy * Fy + Fz * Fz)
+            slot_kn[i, s] = kn
+            F0 += Fx
+            F1 += Fy
+            F2 += Fz
+            T0 += ry * Fz - rz * Fy
+            T1 += rz * Fx - rx * Fz
+            T2 += rx * Fy - ry * Fx
+        wf[i, 0] = F0
+        wf[i, 1] = F1
+        wf[i, 2] = F2
+        wt[i, 0] = T0
+        wt[i, 1] = T1
+        wt[i, 2] = T2
 
 
 @njit(cache=CACHE)
