@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -187,11 +188,12 @@ def _packing_from_sim(sim: Simulation, meta: dict) -> Packing:
 def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     """Steps 1-2: generate and deposit; optionally cached on disk by content."""
     key = deposit_key(test)
+    path = None if cache_dir is None else Path(cache_dir) / f"packing-{key}.json"
     if key in _MEMORY:
+        if path is not None and not path.exists():
+            _store(path, _MEMORY[key])
         return _MEMORY[key]
-    path = None
-    if cache_dir is not None:
-        path = Path(cache_dir) / f"packing-{key}.json"
+    if path is not None:
         if path.exists():
             try:
                 packing = Packing.from_dict(json.loads(path.read_text()))
@@ -260,11 +262,16 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     packing = _packing_from_sim(sim, meta)
     _remember(key, packing)
     if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{np.random.default_rng().integers(1 << 30)}")
-            tmp.write_text(json.dumps(packing.to_dict()))
-            tmp.replace(path)
-        except OSError:
-            pass  # the cache is an optimisation only
+        _store(path, packing)
     return packing
+
+
+def _store(path: Path, packing: Packing) -> None:
+    """Write a packing atomically (safe for processes sharing the folder)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(packing.to_dict()))
+        tmp.replace(path)
+    except OSError:
+        pass  # the cache is an optimisation only

@@ -35,7 +35,7 @@ from calib.backends.dem.walls import WallSet, wall_stiffness_py
 from calib.errors import BackendError
 
 ENGINE_VERSION = "calib-dem 0.1"
-SERVO_ALPHA = 0.05  # fraction of the force error closed per step by the plate's contact stiffness
+SERVO_ALPHA = 0.3  # fraction of the force error closed per step by the plate's contact stiffness
 LOAD_TOLERANCE = 0.02  # |F - F0| / F0 that ends loading
 LOAD_UNBALANCED = 0.02  # unbalanced force that ends loading
 SHEAR_BAND_DIAMETERS = 10.0  # shear-band thickness used in the inertial number
@@ -195,7 +195,7 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     # Step 5: shear the lower box
     t0 = time.perf_counter()
     s_load = sim.steps
-    sim.servo[S_VMAX] = 2.0 * v_shear
+    sim.servo[S_VMAX] = 5.0 * v_shear
     sim.gvel[G_LOWER, 0] = v_shear
     n_samples = max(1, int(round(fid.shear_distance_mm / fid.sample_interval_mm)))
     per_sample = max(1, int(round(fid.sample_interval_mm * 1e-3 / (v_shear * dt))))
