@@ -217,3 +217,19 @@ def test_old_schema_is_refused_until_calib_db_upgrade(tmp_path):
     assert current_revision(url) == head_revision()
     cur = calib("db", "current", "--storage", url, cwd=tmp_path)
     assert "up to date" in cur.stdout
+
+
+@pytest.mark.slow
+def test_same_candidates_whatever_the_executor_and_worker_count(tmp_path):
+    """Issue 5, reproducibility: fixed seed and batch size -> the same trials on 1 or 2 local workers and on Dask."""
+    tables = {}
+    for label, executor in (("local1", {"kind": "local", "workers": 1}), ("local2", {"kind": "local", "workers": 2}),
+                            ("dask2", {"kind": "dask", "workers": 2})):
+        doc = study_doc(budget=5, sleep_s=0.05)
+        doc["executor"] = executor
+        path = write_study(tmp_path / label, doc)
+        r = calib("run", str(path), "-q", cwd=path.parent, timeout=300)
+        assert r.returncode == 0, r.stderr
+        tables[label] = trials(path.parent / "study.db")[0]
+    assert tables["local1"] == tables["local2"] == tables["dask2"]
+    assert len(tables["local1"]) == 10
