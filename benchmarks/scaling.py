@@ -62,7 +62,7 @@ from calib.study import Study, load_study  # noqa: E402
 
 STUDY = ROOT / "studies" / "quick.yaml"
 THROUGHPUT_FIDELITY = {"preset": "smoke", "deposit_unbalanced": 0.5, "deposit_max_steps": 50_000}
-WARMUP_FIDELITY = {"preset": "smoke", "deposit_unbalanced": 10.0, "deposit_max_steps": 2_000, "shear_distance_mm": 0.05}
+WARMUP_FIDELITY = {**THROUGHPUT_FIDELITY, "shear_distance_mm": 0.05}  # a whole deposit, a short shear
 
 
 def _load() -> str:
@@ -102,9 +102,10 @@ def measure_throughput(kind: str, workers: int, budget: int, moistures: int) -> 
         executor: Executor = LocalExecutor(workers=workers) if kind == "local" else DaskExecutor(workers=workers)
         with executor:
             warm_s = warm_up(executor)
+            metered = _Metered(executor)
             cpu0 = _worker_cpu_s()
             t0 = time.perf_counter()
-            run_study(study, executor=executor)
+            run_study(study, executor=metered)
             elapsed = time.perf_counter() - t0
             cpu_s = _worker_cpu_s() - cpu0
         with TrialStore(url) as store:
@@ -128,12 +129,47 @@ def measure_throughput(kind: str, workers: int, budget: int, moistures: int) -> 
             "runs_per_hour": n_runs / elapsed * 3600.0,
             "shear_busy_s": busy,
             "worker_cpu_s": cpu_s,
+            "job_wall_s": metered.job_wall_s,
+            "occupancy": metered.job_wall_s / (elapsed * workers),
+            "cpu_share": cpu_s / (elapsed * workers),
+            "runs_per_cpu_s": n_runs / cpu_s if cpu_s > 0 else float("nan"),
             "candidates": sorted(
                 (t.moisture_pct, t.number, tuple(sorted((k, round(float(v), 12)) for k, v in t.params.items())))
                 for t in trials
             ),
             "load": f"{load_before} -> {_load()}",
         }
+
+
+class _Metered:
+    """Passes everything to an executor and adds up the wall time each job reports.
+
+    Every job of the calibrator (deposit or shear run) returns a dict with its
+    own ``wall_s``; their sum over wall time x workers is the slot occupancy.
+    """
+
+    def __init__(self, inner: Executor) -> None:
+        self.inner = inner
+        self.job_wall_s = 0.0
+
+    @property
+    def slots(self) -> int:
+        return self.inner.slots
+
+    def submit(self, key: str, fn: Any, /, *args: Any, **kwargs: Any) -> Any:
+        return self.inner.submit(key, fn, *args, **kwargs)
+
+    def wait(self, jobs: Any, timeout: float | None = None) -> Any:
+        return self.inner.wait(jobs, timeout)
+
+    def result(self, job: Any) -> Any:
+        out = self.inner.result(job)
+        if isinstance(out, dict):
+            self.job_wall_s += float(out.get("wall_s") or 0.0)
+        return out
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 def _worker_cpu_s() -> float:
@@ -286,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("scaling.txt"))
     ap.add_argument("--json", type=Path, default=None, help="also write the raw figures here")
+    ap.add_argument("--note", default="", help="a line about the code measured (commit, snapshot)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
 
@@ -295,8 +332,10 @@ def main(argv: list[str] | None = None) -> int:
         f"--overhead-trials {args.overhead_trials})",
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; shared with others "
         "(load average 1/5 min shown)",
-        "",
     ]
+    if args.note:
+        lines.append(f"code: {args.note}")
+    lines.append("")
 
     def emit(line: str) -> None:
         print(line, flush=True)
@@ -310,26 +349,32 @@ def main(argv: list[str] | None = None) -> int:
         emit(f"1. throughput: {STUDY.relative_to(ROOT)}, first {args.moistures} moisture contents x {args.budget} trials "
              f"x 3 loads + 1 deposit each; fidelity {json.dumps(THROUGHPUT_FIDELITY)}; {args.repeat} rounds")
         emit(f"   {'executor':<8} {'workers':>7} {'runs':>5} {'failed':>6} {'wall s':>8} {'runs/h':>8} "
-             f"{'busy':>6} {'cpu share':>9}  load")
+             f"{'occupancy':>9} {'cpu share':>9} {'runs/cpu s':>10}  load")
         results: dict[tuple[str, int], list[dict[str, Any]]] = {}
         for rnd in range(args.repeat):
             order = [(k, w) for k in ("local", "dask") for w in (1, 2)]
             for kind, workers in order if rnd % 2 == 0 else order[::-1]:
                 r = measure_throughput(kind, workers, args.budget, args.moistures)
                 results.setdefault((kind, workers), []).append(r)
-                busy = r["shear_busy_s"] / (r["elapsed_s"] * workers)
-                share = r["worker_cpu_s"] / (r["elapsed_s"] * workers)
                 emit(f"   {kind:<8} {workers:>7} {r['runs']:>5} {r['shear_runs_failed'] + (args.moistures - r['deposits']):>6} "
-                     f"{r['elapsed_s']:>8.1f} {r['runs_per_hour']:>8.0f} {busy:>6.2f} {share:>9.2f}  {r['load']}")
-        emit("   busy: summed backend wall time of the shear runs / (wall x workers), deposits not counted;")
-        emit("   cpu share: CPU seconds the workers got / (wall x workers): 1.0 = a whole core each")
-        emit("   best of the rounds (highest runs/h):")
-        best = {cfg: max(rs, key=lambda r: r["runs_per_hour"]) for cfg, rs in results.items()}
+                     f"{r['elapsed_s']:>8.1f} {r['runs_per_hour']:>8.0f} {r['occupancy']:>9.2f} {r['cpu_share']:>9.2f} "
+                     f"{r['runs_per_cpu_s']:>10.3f}  {r['load']}")
+        emit("   occupancy: wall time the jobs report / (wall x workers), i.e. how full the executor kept its slots;")
+        emit("   cpu share: CPU seconds the workers got / (wall x workers), 1.0 = a whole core each;")
+        emit("   runs/cpu s: runs per CPU second of the workers (the cost of a run, whatever the machine's load)")
+
+        def mean(cfg: tuple[str, int], field: str) -> float:
+            return float(np.mean([r[field] for r in results[cfg]]))
+
         for kind in ("local", "dask"):
-            one, two = best[(kind, 1)], best[(kind, 2)]
-            emit(f"   {kind:<6} 1 worker {one['runs_per_hour']:6.0f} runs/h, 2 workers {two['runs_per_hour']:6.0f} runs/h: "
-                 f"speed-up {two['runs_per_hour'] / one['runs_per_hour']:.2f}x (target >= 1.8x); "
-                 f"per CPU second of the workers: {one['runs'] / one['worker_cpu_s']:.3f} vs {two['runs'] / two['worker_cpu_s']:.3f} runs")
+            one, two = (kind, 1), (kind, 2)
+            measured = mean(two, "runs_per_hour") / mean(one, "runs_per_hour")
+            estimate = 2.0 * (mean(two, "runs_per_cpu_s") / mean(one, "runs_per_cpu_s")) * (
+                mean(two, "occupancy") / mean(one, "occupancy"))
+            emit(f"   {kind:<6} mean runs/h {mean(one, 'runs_per_hour'):5.0f} at 1 worker, {mean(two, 'runs_per_hour'):5.0f} at 2: "
+                 f"measured speed-up {measured:.2f}x with cpu share {mean(one, 'cpu_share'):.2f} vs {mean(two, 'cpu_share'):.2f}; "
+                 f"estimate for two free cores {estimate:.2f}x (target >= 1.8x)")
+        emit("   estimate = 2 x (runs/cpu s at 2 / at 1) x (occupancy at 2 / at 1): the speed-up if each worker had a core")
         cands = [r["candidates"] for rs in results.values() for r in rs]
         emit(f"   same candidates in every configuration: {'yes' if all(c == cands[0] for c in cands) else 'NO'} "
              f"({len(cands[0])} trials)")

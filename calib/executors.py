@@ -352,6 +352,7 @@ class LocalExecutor(Executor):
         self._fatal: str | None = None
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)  # a full pipe already means "wake up"
         self._slots = [_Slot(self._ctx) for _ in range(workers)]
         self._manager = threading.Thread(target=self._manage, name="calib-local-executor", daemon=True)
         self._manager.start()
@@ -362,6 +363,8 @@ class LocalExecutor(Executor):
 
     def worker_pids(self) -> list[int]:
         """Process ids of the current workers (for diagnostics)."""
+        if self._closed:
+            return []
         return [s.process.pid for s in list(self._slots) if s.process.pid is not None]
 
     # ------------------------------------------------------------------ caller side

@@ -147,6 +147,8 @@ def test_worker_killed_once_is_resubmitted_and_nothing_is_lost(executor, tmp_pat
     assert victim.attempts == 2
     assert (tmp_path / "marker").read_text() == "died once"
     assert [executor.result(job) for job in others] == ["o0", "o1", "o2"]
+    # same values *and* same worker pids: finished results were not recomputed
+    # (Dask keeps results on workers; the executor must have fetched them home)
     assert [executor.result(job) for job in before] == before_values
 
 
