@@ -44,7 +44,8 @@ MM = 1e-3  # m per mm
 
 # These mirror the in-house engine (calib/backends/dem/shearbox.py, sample.py)
 # so that both backends run the same procedure; keep them in step.
-SERVO_ALPHA = 0.05  # fraction of the force error closed per step by the plate's contact stiffness
+SERVO_ALPHA = 0.3  # fraction of the force error closed per step by the plate's contact stiffness
+SHEAR_SPEED_CAP = 5.0  # the plate's speed limit while shearing, in shear speeds
 LOAD_TOLERANCE = 0.02  # |mean plate force - target| / target that ends loading ...
 LOAD_UNBALANCED = 0.02  # ... together with this unbalanced force, three chunks in a row
 PACKING_FRACTION = 0.5993  # spheres generated: this solid fraction of the whole box
@@ -453,7 +454,7 @@ class ShearBox:
 
         # Step 5: shear the lower box
         t0 = time.perf_counter()
-        self.vmax = 2.0 * v_shear
+        self.vmax = SHEAR_SPEED_CAP * v_shear
         for i in self.walls["lower"]:
             O.bodies[i].state.vel = (v_shear, 0.0, 0.0)
         self.lower_x0 = O.bodies[self.walls["lower"][0]].state.pos[0]
