@@ -6,8 +6,8 @@ not depend on the thread count), its wall forces and gravity are summed,
 then
 
 * linear:  a = F / m',  a_k <- a_k (1 - lambda sgn(a_k (v_k + a_k dt / 2)))   (Eq. 24)
-* angular: alpha = T / I', alpha_k <- alpha_k (1 - lambda sgn(alpha_k w_k))
-  (Yade damps angular accelerations with its first-order form)
+* angular: alpha = T / I', alpha_k <- alpha_k (1 - lambda sgn(alpha_k (w_k + alpha_k dt / 2)))
+  (the same form: Yade's NewtonIntegrator uses cundallDamp2nd for spheres' spins)
 * v += a dt, x += v dt, w += alpha dt.
 
 A particle with inv_m = inv_i = 0 is kinematic (tests drive it).
@@ -25,7 +25,7 @@ from numba import njit, prange
 
 from calib.backends.dem.config import CACHE, PARALLEL
 
-from calib.backends.dem.contact import P_DAMP, P_DT, P_GX, P_GZ, sgn
+from calib.backends.dem.contact import P_DAMP, P_DT, P_GX, P_GZ, sgn  # noqa: F401
 
 
 def critical_timestep(radii_m: np.ndarray, density_kg_m3: float, young_pa: float) -> float:
@@ -90,12 +90,9 @@ def integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, 
         w0 = angvel[i, 0]
         w1 = angvel[i, 1]
         w2 = angvel[i, 2]
-        b0 = t0 * ii
-        b1 = t1 * ii
-        b2 = t2 * ii
-        b0 *= 1.0 - lam * sgn(b0 * w0)
-        b1 *= 1.0 - lam * sgn(b1 * w1)
-        b2 *= 1.0 - lam * sgn(b2 * w2)
+        b0 = cundall_damp(t0 * ii, w0, dt, lam)  # Eq. 24 on the angular acceleration
+        b1 = cundall_damp(t1 * ii, w1, dt, lam)
+        b2 = cundall_damp(t2 * ii, w2, dt, lam)
         w0 += b0 * dt
         w1 += b1 * dt
         w2 += b2 * dt

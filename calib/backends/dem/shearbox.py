@@ -224,7 +224,10 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     contacts = sim.contacts_pp() + int(sim.wsum[1])
     intact = sim.bonds_intact()
     formed = sim.bonds_formed()
+    z_top = float(sim.goff[G_PLATE, 2])
+    outside = (sim.pos[:, 2] < -1e-4) | (sim.pos[:, 2] > z_top + 1e-4) | (sim.pos[:, 1] < -1e-4) | (sim.pos[:, 1] > W + 1e-4)
     diag = {
+        "escaped_spheres": float(outside.sum()),
         "dt_s": dt,
         "mass_scale": float(fid.mass_scale),
         "inertial_number": inertial_number(test, 2.0 * float(rad.mean())),
