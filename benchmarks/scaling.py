@@ -27,7 +27,8 @@ recorded with it.
 
 Usage (from the repository root)::
 
-    python benchmarks/scaling.py [--budget 3] [--moistures 2] [--overhead-trials 200] [--out PATH]
+    python benchmarks/scaling.py [--sections 1,2,3] [--budget 3] [--moistures 2] [--repeat 2]
+        [--overhead-trials 200] [--out PATH] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -319,16 +320,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--moistures", type=int, default=2, help="moisture contents in the throughput study")
     ap.add_argument("--overhead-trials", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=2, help="rounds of the four throughput configurations")
-    ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--sections", default="1,2,3", help="which measurements to run, e.g. 1 or 2,3")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("scaling.txt"))
     ap.add_argument("--json", type=Path, default=None, help="also write the raw figures here")
     ap.add_argument("--note", default="", help="a line about the code measured (commit, snapshot)")
     args = ap.parse_args(argv)
+    sections = {int(x) for x in args.sections.split(",") if x.strip()}
     logging.basicConfig(level=logging.ERROR)
 
     lines = [
         "calib executor scaling  (python benchmarks/scaling.py "
-        f"--budget {args.budget} --moistures {args.moistures} --repeat {args.repeat} "
+        f"--sections {args.sections} --budget {args.budget} --moistures {args.moistures} --repeat {args.repeat} "
         f"--overhead-trials {args.overhead_trials})",
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; shared with others "
         "(load average 1/5 min shown)",
@@ -345,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     raw: dict[str, Any] = {}
 
-    if not args.skip_throughput:
+    if 1 in sections:
         emit(f"1. throughput: {STUDY.relative_to(ROOT)}, first {args.moistures} moisture contents x {args.budget} trials "
              f"x 3 loads + 1 deposit each; fidelity {json.dumps(THROUGHPUT_FIDELITY)}; {args.repeat} rounds")
         emit(f"   {'executor':<8} {'workers':>7} {'runs':>5} {'failed':>6} {'wall s':>8} {'runs/h':>8} "
@@ -382,21 +384,24 @@ def main(argv: list[str] | None = None) -> int:
                              for (k, w), rs in results.items()}
         emit("")
 
-    o = measure_overhead(args.overhead_trials)
-    raw["overhead"] = o
-    emit(f"2. service overhead per trial (ask + store), {o['trials']} trials, one moisture content, "
-         "BENCHMARK DOUBLE backend 'bench-null' run inline (no simulation):")
-    emit(f"   per trial: {o['per_trial_s']:.3f} s mean (first 20: {o['first20_per_trial_s']:.3f} s, "
-         f"last 20: {o['last20_per_trial_s']:.3f} s); ask alone {o['ask_mean_s']:.3f} s mean, "
-         f"{o['ask_last20_s']:.3f} s over the last 20; store + scoring + the rest {o['rest_per_trial_s']:.3f} s;  "
-         f"load {o['load']}")
-    emit("")
+    if 2 in sections:
+        o = measure_overhead(args.overhead_trials)
+        raw["overhead"] = o
+        emit(f"2. service overhead per trial (ask + store), {o['trials']} trials, one moisture content, "
+             "BENCHMARK DOUBLE backend 'bench-null' run inline (no simulation):")
+        emit(f"   per trial: {o['per_trial_s']:.3f} s mean (first 20: {o['first20_per_trial_s']:.3f} s, "
+             f"last 20: {o['last20_per_trial_s']:.3f} s); ask alone {o['ask_mean_s']:.3f} s mean, "
+             f"{o['ask_last20_s']:.3f} s over the last 20; store + scoring + the rest {o['rest_per_trial_s']:.3f} s;  "
+             f"load {o['load']}")
+        emit("")
 
-    emit("3. executor round trip of a no-op job (transport only), 2 workers:")
-    for kind in ("local", "dask"):
-        t = measure_round_trip(kind)
-        raw[f"round_trip_{kind}"] = t
-        emit(f"   {kind:<6} one at a time {t['sequential_s'] * 1e3:7.2f} ms/job;  200 at once {t['batched_s'] * 1e3:7.2f} ms/job")
+    if 3 in sections:
+        emit("3. executor round trip of a no-op job (transport only), 2 workers:")
+        for kind in ("local", "dask"):
+            t = measure_round_trip(kind)
+            raw[f"round_trip_{kind}"] = t
+            emit(f"   {kind:<6} one at a time {t['sequential_s'] * 1e3:7.2f} ms/job;  200 at once "
+                 f"{t['batched_s'] * 1e3:7.2f} ms/job")
 
     args.out.write_text("\n".join(lines) + "\n")
     if args.json:
