@@ -17,26 +17,35 @@ Writes beside itself: backend_parity[-MATERIAL].txt (this output),
 backend_parity[-MATERIAL].json (every number) and backend_parity[-MATERIAL].png
 (both sets of curves). Target: agreement within 5 % and within the spread.
 
-Recorded (smoke fidelity, ~265 spheres, 3 seeds, samples from ``yade-fast``
-because the in-house deposition did not yet settle below its threshold):
+Recorded (samples deposited by the in-house engine; servo alpha 0.3 in both;
+the fidelity presets as of this commit; all inside the seed-to-seed spread):
 
-* frictional (eta = 0.05, no bonds): the paired same-sample difference of
-  tau_max is -2.6 to -3.0 kPa (Yade lower) at every load, 4-6 % of the mean,
-  well inside the seed-to-seed spread (8-19 kPa); the curves overlap.
-  Displacements at the peak mostly sit at the end of the 2 mm window (the
-  curves still rise), so their comparison means little at this fidelity.
-* cohesive (sigma_coh = tau_coh = 20 kPa): Yade is 7-8 % stronger on the same
-  samples (paired +3.5 to +5 kPa), still inside the spread. Likely cause: the
-  in-house law follows a newer Yade (bonds also carry rolling and twisting
-  adhesion and break when a moment exceeds it); Yade 2023.02a's CohFrictPhys
-  has neither, its bonds break only in tension or shear.
-* frictional at the quick fidelity (``--fidelity quick``, ~645 spheres,
-  backend_parity-quick.*): tau_max agrees within +0.4 %, +3.0 %, -0.8 %
-  and the displacement at the peak within +3.7 %, +1.8 %, +5.3 % at
-  11.96, 19.61, 29.42 kPa, all inside the spread: 5 of 6 within the target.
-* in-house speed-up: about 2.4x in particle-steps/s (Yade pays a Python
-  PyRunner per step for the servo and the force sums), about 3.8x in whole
-  run() time (plus Yade's process start).
+* backend_parity.txt, frictional (eta = 0.05, no bonds), smoke (~250
+  spheres), 5 seeds: tau_max -7.5 %, +6.1 %, +9.4 % at 11.96, 19.61, 29.42
+  kPa (paired -1.0, +1.3, +2.7 kPa against spreads of 2.5-7.6 kPa); the mean
+  stress over the whole curve -3.2 %, -4.5 %, +3.8 %. The peaks mostly sit at
+  the end of the 2 mm window (the curves still rise), so tau_max there is the
+  noisy end of a rising curve.
+* backend_parity-quick.txt, frictional, quick (~710 spheres), 3 seeds:
+  tau_max -16.7 %, +3.1 %, -1.0 %, displacement at the peak -15.3 %, +2.3 %,
+  +0.7 %; the mean stress over the curve -3.7 %, -1.5 %, -2.2 %. 4 of 6
+  comparisons meet the target; the two that miss (11.96 kPa) are inside the
+  spread.
+* backend_parity-cohesive.txt, sigma_coh = tau_coh = 20 kPa, smoke, 3 seeds:
+  tau_max +12.0 %, +5.5 %, -13.8 %; mean stress over the curve +6.5 %,
+  -2.2 %, -13.1 % (paired -2.5 +- 1.2 kPa at 29.42 kPa). Likely cause of the
+  larger gap with bonds: the in-house law follows a newer Yade (bonds carry
+  rolling and twisting adhesion, 0.25 sigma r^3 and 0.5 tau r^3, and break
+  when a moment exceeds it); Yade 2023.02a's CohFrictPhys has neither: its
+  moment limit is eta R |Fn| bonded or not and its bonds break only in
+  tension or shear (checked on two bonded spheres).
+* speed: the in-house engine runs 5.2-6.6x more particle-steps per second
+  than Yade (single thread each), 7-10x in whole run() time (Yade's process
+  start, and a Python PyRunner per step for the servo and force sums that
+  costs about 100 us a step, a quarter of Yade's step at 260 spheres).
+
+Earlier recordings (commit cd2a0cb, samples deposited by Yade frictionless at
+10 g, servo alpha 0.05 in both): quick tau_max within +0.4 %, +3.0 %, -0.8 %.
 """
 
 from __future__ import annotations
@@ -88,6 +97,12 @@ def phase_speed(res: ShearResult) -> tuple[float, float]:
     steps = sum(res.steps.get(p, 0) for p in phases)
     secs = sum(res.wall_s.get(p, 0.0) for p in phases)
     return float(steps * res.counts.get("spheres", 0)), float(secs)
+
+
+def curve_mean(res: ShearResult) -> float:
+    """Mean shear stress over the whole shear distance (trapezoids): a robust summary of the curve."""
+    d, t = np.asarray(res.displacement_mm), np.asarray(res.shear_stress_kpa)
+    return float(np.sum(0.5 * (t[1:] + t[:-1]) * np.diff(d)) / (d[-1] - d[0]))
 
 
 def summary(values: list[float]) -> tuple[float, float]:
@@ -157,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
                 runs.append({
                     "backend": name, "seed": seed, "load_kpa": load,
                     "tau_max_kpa": res.tau_max_kpa, "displacement_at_peak_mm": res.displacement_at_peak_mm,
+                    "tau_mean_kpa": curve_mean(res),
                     "particle_steps": ps, "phase_s": secs, "total_s": res.wall_s.get("total", float("nan")),
                     "steps": dict(res.steps), "counts": dict(res.counts),
                     "mean_normal_kpa": float(np.mean(res.normal_stress_kpa)),
@@ -198,6 +214,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{b[0]:5.2f} ± {b[1]:5.2f} {b[2]:5.2f} ± {b[3]:5.2f} {b[4]:+8.1%} {'yes' if b[7] else 'no':>3}")
     say("(ok: |rel diff| <= 5 % and |difference of means| <= pooled seed-to-seed std; "
         "paired: yade - dem on the same sample, mean ± std)")
+    say("")
+    say("## per load: mean shear stress over the whole curve (not part of the verdict; robust to where the peak falls)")
+    for load in LOADS_KPA:
+        d = [r["tau_mean_kpa"] for r in runs if r["backend"] == "dem" and r["load_kpa"] == load]
+        y = [r["tau_mean_kpa"] for r in runs if r["backend"] == "yade" and r["load_kpa"] == load]
+        (md, sd), (my, sy) = summary(d), summary(y)
+        pm, ps = summary([b - a for a, b in zip(d, y)])
+        say(f"{load:6.2f} | dem {md:6.2f} ± {sd:5.2f}  yade {my:6.2f} ± {sy:5.2f}  rel diff {(my - md) / md:+6.1%}  paired {pm:+6.2f} ± {ps:5.2f}")
 
     speed = {}
     for name in ("dem", "yade"):
