@@ -51,6 +51,27 @@ def _random_state(seed: int, moisture_pct: float) -> int:
     return int.from_bytes(hashlib.sha256(blob).digest()[:4], "little") & 0x7FFFFFFF
 
 
+#: candidates scored by the acquisition function per proposal. Sampling (rather
+#: than L-BFGS on the acquisition) keeps a proposal well under a second; the
+#: simulated objective is chaotic to a few per cent, so a finer optimum of the
+#: acquisition buys nothing (measured in benchmarks/scaling.py).
+ACQ_POINTS = 2000
+
+
+def _gp(dims, random_state: int):
+    """skopt's GP (Matern 5/2, fitted noise) with one hyper-parameter fit per proposal.
+
+    skopt restarts the kernel fit twice by default; the fit on a history is
+    redone at every proposal anyway, so one start is enough and three times cheaper.
+    """
+    from skopt.space import Space
+    from skopt.utils import cook_estimator
+
+    gp = cook_estimator("GP", space=Space(dims), random_state=random_state)
+    gp.set_params(n_restarts_optimizer=0)
+    return gp
+
+
 def _dimensions(space: ParameterSpace):
     from skopt.space import Real
 
@@ -114,12 +135,15 @@ class CandidateOptimizer:
         if not self.ready(history):
             raise ValueError("proposal requested before the batch window allows it")
         names = self.space.names
+        dims = _dimensions(self.space)
         opt = Optimizer(
-            _dimensions(self.space),
-            base_estimator="GP",
+            dims,
+            base_estimator=_gp(dims, self.random_state),
             n_initial_points=self.spec.initial_points,
             initial_point_generator=self.spec.initial_point_generator,
             acq_func=self.spec.acquisition,
+            acq_optimizer="sampling",
+            acq_optimizer_kwargs={"n_points": ACQ_POINTS},
             random_state=self.random_state,
         )
         if history:
