@@ -196,9 +196,10 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     t0 = time.perf_counter()
     s_load = sim.steps
     sim.servo[S_VMAX] = 5.0 * v_shear
-    sim.gvel[G_LOWER, 0] = v_shear
     n_samples = max(1, int(round(fid.shear_distance_mm / fid.sample_interval_mm)))
     per_sample = max(1, int(round(fid.sample_interval_mm * 1e-3 / (v_shear * dt))))
+    # the box speed is trimmed (by < 1 / (2 per_sample)) so samples fall on the interval grid
+    sim.gvel[G_LOWER, 0] = fid.sample_interval_mm * 1e-3 / (per_sample * dt)
     disp = [0.0]
     force = [sim.acc[A_UPPER_X] / max(sim.acc[A_STEPS], 1.0)]
     normal = [f_mean / area]
