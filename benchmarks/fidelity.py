@@ -43,7 +43,8 @@ def one(args: tuple[str, int, float]) -> dict:
     from calib.backends.dem import DemBackend
 
     fid = fidelity_of(name)
-    # the deposition does not depend on speed or mass scaling: ref shares quick's sample
+    # the deposition does not depend on speed or mass scaling, but it does on the time-step
+    # factor (ref: 0.6, quick: 0.5), so ref and quick stand on different samples of one seed
     test = ShearTest(particle=ParticleMaterial(), normal_stress_kpa=load, fidelity=fid, seed=seed)
     backend = DemBackend()
     t0 = time.perf_counter()
