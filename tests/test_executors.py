@@ -249,6 +249,20 @@ def test_wait_refuses_foreign_jobs():
         assert a.result(job)[0] == 1
 
 
+def test_dask_executor_uses_an_existing_cluster_and_leaves_it_running():
+    import distributed
+
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+        scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+    ) as cluster:
+        with make_executor("dask", address=cluster.scheduler_address) as ex:
+            assert ex.slots == 1
+            assert ex.result(ex.submit("remote", sum_of_squares, 4))[0] == 14
+        with distributed.Client(cluster, set_as_default=False) as client:  # still up after close()
+            assert sum(client.nthreads().values()) == 1
+
+
 # --------------------------------------------------------------------------- registry and options
 
 
