@@ -549,7 +549,9 @@ class DaskExecutor(Executor):
 
     With ``address`` it connects to a running scheduler (``tcp://host:8786``);
     that cluster's own ``distributed.scheduler.allowed-failures`` then decides
-    how often a job may lose its worker, and ``max_retries`` is not applied.
+    how often a job may lose its worker, and ``max_retries`` is not applied;
+    its own threads per worker and ``worker-saturation`` decide how many jobs
+    a dying worker takes with it (each of them is charged an attempt).
     Without it, it starts and owns a :class:`distributed.LocalCluster` of
     ``workers`` single-threaded worker processes (each under a nanny that
     restarts it if it dies) whose scheduler has ``allowed-failures =
@@ -562,6 +564,10 @@ class DaskExecutor(Executor):
     task is then released on the cluster: Dask keeps results in worker memory,
     and a worker that dies would otherwise take finished results with it
     (the scheduler would silently run those jobs again).
+
+    Dask runs each job in a thread of its worker, not in the main thread, so
+    a job cannot use signal-based time limits there (``SIGALRM``); the
+    coordinator has to enforce them.
 
     Args:
         address: scheduler address of an existing cluster, or None.
