@@ -20,6 +20,24 @@ PARALLEL = os.environ.get("CALIB_DEM_PARALLEL", "0") == "1"
 CACHE = not PARALLEL
 
 
+def source_digest() -> str:
+    """Hash of the engine's sources: keys caches that must not outlive a code change."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in ("config.py", "contact.py", "walls.py", "integrate.py", "neighbours.py", "engine.py", "sample.py", "shearbox.py"):
+        try:
+            h.update((here / name).read_bytes())
+        except OSError:
+            pass
+    return h.hexdigest()
+
+
+SOURCE_DIGEST = source_digest()
+
+
 def _drop_stale_cache() -> None:
     """Delete Numba's cached kernels when any kernel source changed.
 

@@ -9,14 +9,15 @@ moments, ``always_use_moment_law=True``):
   apart). The force on i is ``-(Fn n + Fs)``, on j its opposite.
 * A contact is created when ``un > 0`` (shear force and moments start at
   zero). An unbonded (or broken) contact is removed as soon as ``Fn < 0``.
-* A bond (``bonded = 1``) has normal, shear, rolling and twisting adhesions.
-  It breaks (fragile) when the tension exceeds the normal adhesion, when
-  ``|Fs| > shear adhesion + Fn tan(phi)``, or when a bending/twisting moment
-  exceeds its adhesion plus its frictional limit; the contact is then
-  re-evaluated as unbonded within the same step (Yade's recursive
-  ``checkPlasticity``).
-* Rolling and twisting adhesion of a bond are Yade's defaults
-  ``0.25 sigma_coh r^3`` and ``0.5 tau_coh r^3`` (r = min radius).
+* A bond (``bonded = 1``) has a normal and a shear adhesion (Eqs. 10-11).
+  It breaks (fragile) when the tension exceeds the normal adhesion or when
+  ``|Fs| > shear adhesion + Fn tan(phi)``; the contact is then re-evaluated
+  as unbonded within the same step (the shear limit drops to Fn tan(phi)).
+* Bending and twisting moments are limited by ``eta_r min(R) |Fn|`` and
+  ``eta_tw min(R) |Fn|`` (Eqs. 19-22), bonded or not. Yade 2023.02a (the
+  version the Yade backend runs, and the one checked here) has no rolling or
+  twisting adhesion on a bond and never breaks a bond by a moment; the
+  adhesion slots stay in the state at 0 for a later Yade's semantics.
 
 Everything is SI. Kernels are pure functions over arrays; the only state they
 touch is the pair state passed in.
@@ -92,8 +93,10 @@ def adhesions(Ri, Rj, Fn, scoh, tcoh, consol):
 
     normal = sigma_coh r^2 + c max(Fn, 0), shear = tau_coh r^2 + c max(Fn, 0)
     (consolidation cohesion: the bond's strengths grow by c times the contact
-    pressure Fn / r^2 at bonding), rolling = 0.25 normal r, twisting = 0.5 shear r
-    (Yade's rollingAdhesion and twistingAdhesion with their default cohesions).
+    pressure Fn / r^2 at bonding). Yade 2023.02a's CohFrictPhys has no rolling
+    or twisting adhesion (those came in later Yade versions): a bond resists
+    bending and twisting only through the frictional limits of Eqs. 19-20, so
+    both are returned as 0 and a moment never breaks a bond.
     A bond without any strength is not made.
     """
     r = min(Ri, Rj)
@@ -102,7 +105,7 @@ def adhesions(Ri, Rj, Fn, scoh, tcoh, consol):
     as_ = tcoh * r * r + gain  # Eq. 11
     if an <= 0.0 and as_ <= 0.0:
         return False, 0.0, 0.0, 0.0, 0.0
-    return True, an, as_, 0.25 * an * r, 0.5 * as_ * r
+    return True, an, as_, 0.0, 0.0
 
 
 @njit(cache=CACHE)
@@ -272,11 +275,13 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                     ar = adh[p, 2]
                     at = adh[p, 3]
                 maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
-                maxroll = max(0.0, ar + rollpl * Fn)  # Eq. 19 plus rolling adhesion
+                # Eqs. 19-20 with |Fn| (Yade 2023.02a: maxRollPl * normalForce.norm(), so a
+                # bonded contact in tension keeps a bending limit of eta_r R |Fn|)
+                maxroll = ar + rollpl * abs(Fn)
                 if twist_shear:
-                    maxtwist = max(0.0, at + twistpl * min(math.sqrt(fs2), maxfs))  # ref. [12]: eta_tw R |Fs|
+                    maxtwist = at + twistpl * min(math.sqrt(fs2), maxfs)  # ref. [12]: eta_tw R |Fs|
                 else:
-                    maxtwist = max(0.0, at + twistpl * Fn)  # Eq. 20 plus twisting adhesion
+                    maxtwist = at + twistpl * abs(Fn)
                 if bonded[p] == 1:
                     breaks = (-Fn > an) or (fs2 > maxfs * maxfs)
                     if kr > 0.0 and ar > 0.0 and mb2 > maxroll * maxroll:

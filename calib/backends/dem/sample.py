@@ -35,7 +35,7 @@ from numba import njit
 
 from calib.backends.base import Packing, ShearTest
 from calib.backends.dem.shearbox import ENGINE_VERSION, build_walls, geometry_m, make_params, timestep
-from calib.backends.dem.config import CACHE
+from calib.backends.dem.config import CACHE, SOURCE_DIGEST
 from calib.backends.dem.contact import P_DAMP
 from calib.backends.dem.engine import Simulation
 from calib.errors import BackendError
@@ -64,6 +64,7 @@ def deposit_key(test: ShearTest) -> str:
     f = test.fidelity
     d = {
         "engine": ENGINE_VERSION,
+        "sources": SOURCE_DIGEST[:16],  # a packing cached by older code is not reused
         "particle": [p.diameter_mm, p.diameter_std_mm, p.young_pa, p.stiffness_ratio, p.density_kg_m3, p.friction_deg, p.alpha_kr, p.alpha_ktw],
         "wall": [test.wall.young_pa, test.wall.stiffness_ratio, test.wall.friction_deg, test.wall.density_kg_m3],
         "box": [test.box.length_mm, test.box.width_mm, test.box.lower_height_mm, test.box.upper_height_mm],
