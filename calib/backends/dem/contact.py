@@ -89,23 +89,21 @@ def pair_stiffness(Ri, Rj, P):
 
 @njit(cache=CACHE)
 def adhesions(Ri, Rj, Fn, scoh, tcoh, consol):
-    """Adhesions of a new bond (Eqs. 10-11): (exists, normal, shear, rolling, twisting).
+    """Adhesions of a new bond (Eqs. 10-11): (exists, normal, shear).
 
     normal = sigma_coh r^2 + c max(Fn, 0), shear = tau_coh r^2 + c max(Fn, 0)
     (consolidation cohesion: the bond's strengths grow by c times the contact
-    pressure Fn / r^2 at bonding). Yade 2023.02a's CohFrictPhys has no rolling
-    or twisting adhesion (those came in later Yade versions): a bond resists
-    bending and twisting only through the frictional limits of Eqs. 19-20, so
-    both are returned as 0 and a moment never breaks a bond.
-    A bond without any strength is not made.
+    pressure Fn / r^2 at bonding). Yade 2023.02a's CohFrictPhys has no
+    rolling or twisting adhesion: a bond's moments are limited by eta R |Fn|
+    like any contact's. A bond without any strength is not made.
     """
     r = min(Ri, Rj)
     gain = consol * max(Fn, 0.0)
     an = scoh * r * r + gain  # Eq. 10
     as_ = tcoh * r * r + gain  # Eq. 11
     if an <= 0.0 and as_ <= 0.0:
-        return False, 0.0, 0.0, 0.0, 0.0
-    return True, an, as_, 0.0, 0.0
+        return False, 0.0, 0.0
+    return True, an, as_
 
 
 @njit(cache=CACHE)
@@ -186,14 +184,12 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                 nprev[p, 1] = ny
                 nprev[p, 2] = nz
                 if reform:  # setCohesionOnNewContacts
-                    made, an, as_, ar, at = adhesions(Ri, Rj, kn * un, scoh, tcoh, consol)
+                    made, an, as_ = adhesions(Ri, Rj, kn * un, scoh, tcoh, consol)
                     if made:
                         bonded[p] = 1
                         nform[p] += 1
                         adh[p, 0] = an
                         adh[p, 1] = as_
-                        adh[p, 2] = ar
-                        adh[p, 3] = at
             # Eq. 6 (ScGeom): carry the stored shear force and moments into the
             # new tangent plane and turn them with the mean spin about the normal
             px = nprev[p, 0]
@@ -259,7 +255,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
             rmin = min(Ri, Rj)
             rollpl = etar * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
             twistpl = etatw * rmin  # Eq. 20
-            # failure (Yade's checkPlasticity): a broken bond re-evaluates the contact unbonded
+            # failure (Yade 2023.02a's law): a broken bond re-evaluates the contact unbonded
             for _attempt in range(2):
                 if bonded[p] == 0:
                     if Fn < 0.0:  # no tension without a bond: the contact is lost
@@ -267,31 +263,20 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                         break
                     an = 0.0
                     as_ = 0.0
-                    ar = 0.0
-                    at = 0.0
                 else:
                     an = adh[p, 0]
                     as_ = adh[p, 1]
-                    ar = adh[p, 2]
-                    at = adh[p, 3]
                 maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
-                # Eqs. 19-20 with |Fn| (Yade 2023.02a: maxRollPl * normalForce.norm(), so a
-                # bonded contact in tension keeps a bending limit of eta_r R |Fn|)
-                maxroll = ar + rollpl * abs(Fn)
-                if twist_shear:
-                    maxtwist = at + twistpl * min(math.sqrt(fs2), maxfs)  # ref. [12]: eta_tw R |Fs|
-                else:
-                    maxtwist = at + twistpl * abs(Fn)
-                if bonded[p] == 1:
-                    breaks = (-Fn > an) or (fs2 > maxfs * maxfs)
-                    if kr > 0.0 and ar > 0.0 and mb2 > maxroll * maxroll:
-                        breaks = True
-                    if ktw > 0.0 and at > 0.0 and mt2 > maxtwist * maxtwist:
-                        breaks = True
-                    if breaks:  # fragile bond: gone for good
-                        bonded[p] = 0
-                        continue
+                if bonded[p] == 1 and (-Fn > an or fs2 > maxfs * maxfs):  # fragile bond: gone for good
+                    bonded[p] = 0
+                    continue
                 break
+            afn = abs(Fn)
+            maxroll = rollpl * afn  # Eq. 19: eta_r min(R) |Fn|
+            if twist_shear:
+                maxtwist = twistpl * min(math.sqrt(fs2), maxfs)  # ref. [12]: eta_tw min(R) |Fs|
+            else:
+                maxtwist = twistpl * afn  # Eq. 20: eta_tw min(R) |Fn|
         if not alive:  # no contact (or one lost this step): nothing stored, no force
             active[p] = 0
             bonded[p] = 0
@@ -353,15 +338,13 @@ def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
         un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
         if active[p] == 1 and un > 0.0:
             kn, ks, kr, ktw = pair_stiffness(rad[i], rad[j], P)
-            ok, an, as_, ar, at = adhesions(rad[i], rad[j], kn * un, P[P_SCOH], P[P_TCOH], P[P_CONSOL])
+            ok, an, as_ = adhesions(rad[i], rad[j], kn * un, P[P_SCOH], P[P_TCOH], P[P_CONSOL])
             if ok:
                 if bonded[p] == 0:
                     nform[p] += 1
                 bonded[p] = 1
                 adh[p, 0] = an
                 adh[p, 1] = as_
-                adh[p, 2] = ar
-                adh[p, 3] = at
                 made += 1
     return made
 
