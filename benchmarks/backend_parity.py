@@ -21,25 +21,24 @@ Recorded (samples deposited by the in-house engine; servo alpha 0.3 in both;
 the fidelity presets as of this commit; all inside the seed-to-seed spread):
 
 * backend_parity.txt, frictional (eta = 0.05, no bonds), smoke (~250
-  spheres), 5 seeds: tau_max -7.5 %, +6.1 %, +9.4 % at 11.96, 19.61, 29.42
-  kPa (paired -1.0, +1.3, +2.7 kPa against spreads of 2.5-7.6 kPa); the mean
-  stress over the whole curve -3.2 %, -4.5 %, +3.8 %. The peaks mostly sit at
-  the end of the 2 mm window (the curves still rise), so tau_max there is the
-  noisy end of a rising curve.
-* backend_parity-quick.txt, frictional, quick (~710 spheres), 3 seeds:
+  spheres), 6 seeds, final engine (Yade 2023.02a bond semantics, commit
+  1cd887b): tau_max -16.9 %, -3.9 %, -0.7 % at 11.96, 19.61, 29.42 kPa
+  (paired -2.6 +- 2.6, -0.8 +- 2.1, -0.2 +- 5.2 kPa); displacement at the
+  peak -5.0 %, -1.4 %, +3.4 %; 4 of 6 comparisons meet the target.
+* backend_parity-quick.txt, frictional, quick (~710 spheres), 3 seeds (before
+  the final angular-damping and bond changes of the in-house engine):
   tau_max -16.7 %, +3.1 %, -1.0 %, displacement at the peak -15.3 %, +2.3 %,
   +0.7 %; the mean stress over the curve -3.7 %, -1.5 %, -2.2 %. 4 of 6
   comparisons meet the target; the two that miss (11.96 kPa) are inside the
   spread.
-* backend_parity-cohesive.txt, sigma_coh = tau_coh = 20 kPa, smoke, 3 seeds:
-  tau_max +12.0 %, +5.5 %, -13.8 %; mean stress over the curve +6.5 %,
-  -2.2 %, -13.1 % (paired -2.5 +- 1.2 kPa at 29.42 kPa). Likely cause of the
-  larger gap with bonds: the in-house law follows a newer Yade (bonds carry
-  rolling and twisting adhesion, 0.25 sigma r^3 and 0.5 tau r^3, and break
-  when a moment exceeds it); Yade 2023.02a's CohFrictPhys has neither: its
-  moment limit is eta R |Fn| bonded or not and its bonds break only in
-  tension or shear (checked on two bonded spheres).
-* speed: the in-house engine runs 5.2-6.6x more particle-steps per second
+* backend_parity-cohesive.txt, sigma_coh = tau_coh = 20 kPa, smoke, 6 seeds,
+  final engine (both laws now Yade 2023.02a's: no moment strength on a bond,
+  bonds break in tension or shear only): tau_max +5.5 %, +3.9 %, -15.0 %
+  (paired +0.8 +- 4.0, +0.8 +- 3.4, -4.6 +- 6.4 kPa); the mean stress over
+  the curve +1.5 %, -3.1 %, -4.3 %. Before the bond change the cohesive gap
+  was +12.0 %, +5.5 %, -13.8 % over 3 seeds; the remaining gap at 29.42 kPa
+  is within one seed-to-seed spread (6.4-7.4 kPa) but not within 5 %.
+* speed: the in-house engine runs 5.1-6.6x more particle-steps per second
   than Yade (single thread each), 7-10x in whole run() time (Yade's process
   start, and a Python PyRunner per step for the servo and force sums that
   costs about 100 us a step, a quarter of Yade's step at 260 spheres).
