@@ -23,6 +23,7 @@ are reused and only the missing loads are run again.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -122,9 +123,7 @@ def deposit_test(study: Study, case: MoistureCase) -> ShearTest:
     """
     values = {d.name: d.low for d in study.parameters.dimensions}
     test = study.shear_test(case, case.points[0].normal_stress_kpa, values)
-    particle = test.particle.__class__(
-        **{**test.particle.__dict__, "cohesion_normal_pa": 0.0, "cohesion_shear_pa": 0.0, "eta_roll": 0.0, "eta_twist": 0.0}
-    )
+    particle = dataclasses.replace(test.particle, cohesion_normal_pa=0.0, cohesion_shear_pa=0.0, eta_roll=0.0, eta_twist=0.0)
     return test.replace(particle=particle)
 
 
