@@ -74,10 +74,7 @@ class _Case:
     depositing: bool = False
 
     def history(self) -> list[Observation]:
-        return [
-            Observation(dict(t.params), t.objective if t.state == "COMPLETE" else None, t.state in FINISHED)
-            for t in self.trials
-        ]
+        return observations(self.trials)
 
 
 @dataclass(frozen=True)
@@ -93,13 +90,24 @@ class MoistureSummary:
     sample_error: str | None = None
 
 
+def observations(trials) -> list[Observation]:
+    """Stored trials (in number order) as the optimiser sees them."""
+    return [Observation(dict(t.params), t.objective if t.state == "COMPLETE" else None, t.state in FINISHED)
+            for t in trials]
+
+
+def best_trial(trials):
+    """The COMPLETE trial with the lowest objective (the earliest on a tie), or None."""
+    done = [t for t in trials if t.state == "COMPLETE" and t.objective is not None]
+    return min(done, key=lambda t: (t.objective, t.number)) if done else None
+
+
 def summarize(moisture_pct: float, trials, budget: int, sample_error: str | None = None) -> MoistureSummary:
     """Counts and best trial of one moisture content."""
-    done = [t for t in trials if t.state == "COMPLETE" and t.objective is not None]
-    best = min(done, key=lambda t: (t.objective, t.number)) if done else None
+    best = best_trial(trials)
     return MoistureSummary(
         moisture_pct,
-        complete=len(done),
+        complete=sum(t.state == "COMPLETE" and t.objective is not None for t in trials),
         failed=sum(t.state == "FAILED" for t in trials),
         running=sum(t.state == "RUNNING" for t in trials),
         budget=budget,

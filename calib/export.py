@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from calib.calibrator import best_trial
 from calib.envelope import fit_envelope, polyfit_vs_moisture
 from calib.errors import StoreError
 from calib.store import TrialStore
@@ -50,17 +51,16 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
     best_ids: dict[float, int] = {}
     for case in study.moistures:
         trials = store.trials(study_id, case.moisture_pct)
-        complete = [t for t in trials if t.state == "COMPLETE" and t.objective is not None]
+        best = best_trial(trials)
         used = sum(t.state in ("COMPLETE", "FAILED") for t in trials)
         loads = [p.normal_stress_kpa for p in case.points]
         lab = fit_envelope(np.array(loads), np.array([p.tau_kpa for p in case.points]))
         row: dict[str, Any] = {"moisture_pct": case.moisture_pct}
-        if not complete:
+        if best is None:
             row.update({c: np.nan for c in PARAMETER_COLUMNS})
             row.update(trials_used=used, trials_failed=sum(t.state == "FAILED" for t in trials), best_trial=None)
             rows.append(row)
             continue
-        best = min(complete, key=lambda t: (t.objective, t.number))
         best_ids[case.moisture_pct] = best.id
         material = study.parameters.material_overrides(dict(best.params))
         row.update({c: float(material[c]) for c in PARAMETER_COLUMNS})

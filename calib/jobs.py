@@ -13,10 +13,10 @@ import signal
 import threading
 import time
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
-from calib.backends.base import Packing, ShearTest, get_backend
-from calib.errors import BackendError, BackendTimeout
+from calib.backends.base import ShearTest, get_backend
+from calib.errors import BackendTimeout
 
 
 @contextmanager
@@ -43,33 +43,26 @@ def _time_limit(seconds: float | None) -> Iterator[None]:
         signal.signal(signal.SIGALRM, previous)
 
 
-def _failure(exc: BaseException, t0: float) -> dict[str, Any]:
-    return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
+def _guarded(field: str, call: Callable[[], Any], timeout_s: float | None) -> dict[str, Any]:
+    """Run ``call`` under the time limit; its value (``.to_dict()``) under ``field``, or the error as a record.
+
+    Every exception comes back as a value: a backend error, but also a bug or a
+    numeric blow-up, so that the coordinator records it instead of losing it.
+    """
+    t0 = time.perf_counter()
+    try:
+        with _time_limit(timeout_s):
+            value = call().to_dict()
+    except Exception as exc:
+        return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
+    return {"ok": True, field: value, "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
 
 
 def run_shear(backend_name: str, options: dict[str, Any], test: dict[str, Any], timeout_s: float | None) -> dict[str, Any]:
     """Run one shear test; return ``{"ok": True, "result": ShearResult dict}`` or the error."""
-    t0 = time.perf_counter()
-    try:
-        backend = get_backend(backend_name, **options)
-        with _time_limit(timeout_s):
-            result = backend.run(ShearTest.from_dict(test))
-    except BackendError as exc:
-        return _failure(exc, t0)
-    except Exception as exc:  # a bug or a numeric blow-up must still come back as a record
-        return _failure(exc, t0)
-    return {"ok": True, "result": result.to_dict(), "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
+    return _guarded("result", lambda: get_backend(backend_name, **options).run(ShearTest.from_dict(test)), timeout_s)
 
 
 def deposit(backend_name: str, options: dict[str, Any], test: dict[str, Any], timeout_s: float | None) -> dict[str, Any]:
-    """Deposit the shared sample of one moisture content; return the packing or the error."""
-    t0 = time.perf_counter()
-    try:
-        backend = get_backend(backend_name, **options)
-        with _time_limit(timeout_s):
-            packing: Packing = backend.deposit(ShearTest.from_dict(test))
-    except BackendError as exc:
-        return _failure(exc, t0)
-    except Exception as exc:
-        return _failure(exc, t0)
-    return {"ok": True, "packing": packing.to_dict(), "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
+    """Deposit the shared sample of one moisture content; return ``{"ok": True, "packing": Packing dict}`` or the error."""
+    return _guarded("packing", lambda: get_backend(backend_name, **options).deposit(ShearTest.from_dict(test)), timeout_s)

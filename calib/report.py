@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.export import Calibration, calibration, open_results, render
-from calib.optimizer import Observation, objective_trace
+from calib.calibrator import observations
+from calib.optimizer import objective_trace
 from calib.study import Study
 
 
@@ -68,8 +69,7 @@ def _convergence(plt, study: Study, store, study_id: int, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for case in study.moistures:
         trials = store.trials(study_id, case.moisture_pct)
-        hist = [Observation(dict(t.params), t.objective if t.state == "COMPLETE" else None,
-                            t.state in ("COMPLETE", "FAILED")) for t in trials]
+        hist = observations(trials)
         if hist:
             ax.plot(np.arange(len(hist)), objective_trace(hist), marker=".", label=f"{case.moisture_pct:g} %")
     ax.set_xlabel("trial")
