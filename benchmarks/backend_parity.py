@@ -66,7 +66,7 @@ ROOT = HERE.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from calib.backends.base import Packing, ParticleMaterial, ShearResult, ShearTest, WallMaterial  # noqa: E402
+from calib.shear import Packing, ParticleMaterial, ShearResult, ShearTest, WallMaterial  # noqa: E402
 from calib.errors import BackendError  # noqa: E402
 from calib.fidelity import resolve  # noqa: E402
 

@@ -37,7 +37,7 @@ CACHE = Path(os.environ.get("CALIB_DEM_BENCH_CACHE", "/tmp/calib-dem-bench-cache
 def packings(tiles: int):
     import numpy as np
 
-    from calib.backends.base import BoxGeometry, Packing, ParticleMaterial, ShearTest
+    from calib.shear import BoxGeometry, Packing, ParticleMaterial, ShearTest
     from calib.backends.dem import DemBackend
     from calib.fidelity import PRESETS
 

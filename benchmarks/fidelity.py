@@ -27,7 +27,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from calib.backends.base import ParticleMaterial, ShearTest  # noqa: E402
+from calib.shear import ParticleMaterial, ShearTest  # noqa: E402
 from calib.fidelity import PRESETS  # noqa: E402
 
 REFERENCE = dataclasses.replace(PRESETS["quick"], name="ref", shear_speed_mm_s=1.0, mass_scale=1.0, timestep_factor=0.6)

@@ -54,7 +54,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from calib import jobs  # noqa: E402
-from calib.backends.base import BACKENDS, Backend, Packing, ShearResult, ShearTest  # noqa: E402
+from calib.backends import registry  # noqa: E402
+from calib.backends.base import Backend  # noqa: E402
+from calib.shear import Packing, ShearResult, ShearTest  # noqa: E402
 from calib.calibrator import run_study  # noqa: E402
 from calib.executors import DaskExecutor, Executor, LocalExecutor  # noqa: E402
 from calib.optimizer import CandidateOptimizer  # noqa: E402
@@ -252,7 +254,7 @@ class InlineExecutor:
 
 
 def measure_overhead(n_trials: int) -> dict[str, Any]:
-    BACKENDS["bench-null"] = lambda: NullBackend
+    unregister = registry.register("bench-null", lambda: NullBackend)
     ask_s: list[float] = []
     original = CandidateOptimizer.propose
 
@@ -278,7 +280,7 @@ def measure_overhead(n_trials: int) -> dict[str, Any]:
             elapsed = time.perf_counter() - t0
     finally:
         CandidateOptimizer.propose = original  # type: ignore[method-assign]
-        BACKENDS.pop("bench-null", None)
+        unregister()
     gaps = np.diff([t0] + stamps)
     return {
         "trials": len(stamps),

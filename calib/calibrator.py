@@ -36,7 +36,7 @@ from typing import Any, Callable
 import numpy as np
 
 from calib import jobs
-from calib.backends.base import Packing, ShearResult, ShearTest
+from calib.shear import Packing, ShearResult, ShearTest
 from calib.envelope import fit_envelope, objective, relative_errors_pct
 from calib.errors import CalibError, ExecutorError, StoreError
 from calib.optimizer import CandidateOptimizer, Observation

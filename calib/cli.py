@@ -129,7 +129,7 @@ def cmd_report(args) -> int:
 def cmd_simulate(args) -> int:
     import time
 
-    from calib.backends.base import get_backend
+    from calib.backends.registry import get_backend
     from calib.fidelity import resolve
 
     study = _load(args)

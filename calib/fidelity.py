@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from calib.backends.base import Fidelity
+from calib.shear import Fidelity
 from calib.errors import StudyError
 
 PRESETS: dict[str, Fidelity] = {

@@ -15,7 +15,8 @@ import time
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
-from calib.backends.base import ShearTest, get_backend
+from calib.backends.registry import get_backend
+from calib.shear import ShearTest
 from calib.errors import BackendTimeout
 
 

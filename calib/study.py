@@ -29,17 +29,8 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from calib import fidelity as fidelity_mod
-from calib.backends.base import (
-    BACKENDS,
-    available_backends,
-    BoxGeometry,
-    Effects,
-    Fidelity,
-    Packing,
-    ParticleMaterial,
-    ShearTest,
-    WallMaterial,
-)
+from calib.backends.registry import available_backends
+from calib.shear import BoxGeometry, Effects, Fidelity, Packing, ParticleMaterial, ShearTest, WallMaterial
 from calib.envelope import OBJECTIVES
 from calib.errors import StudyError
 from calib.lab import (
@@ -193,7 +184,7 @@ class BackendSpec:
     of Eq. 23 sets it (with mass scaling, a larger stable step).
     """
 
-    name: str = "dem"  # a key of calib.backends.base.BACKENDS
+    name: str = "dem"  # a name in calib.backends.registry
     fidelity: Fidelity = field(default_factory=_default_fidelity)
     options: dict = field(default_factory=dict)  # passed to the backend constructor (e.g. cache_dir)
     timeout_s: float = 3600.0

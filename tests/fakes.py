@@ -20,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from calib.backends.base import BACKENDS, Backend, ShearResult, ShearTest
+from calib.backends import registry
+from calib.backends.base import Backend
+from calib.shear import ShearResult, ShearTest
 from calib.errors import BackendError
 
 CALLS: list[str] = []
@@ -64,7 +66,7 @@ class AnalyticBackend(Backend):
         )
 
     def deposit(self, test: ShearTest):
-        from calib.backends.base import Packing
+        from calib.shear import Packing
 
         rng = np.random.default_rng(test.seed)
         return Packing(rng.uniform(0, 10, (4, 3)), np.full(4, 0.9), {"unbalanced_force": 0.0, "coordination": 0.0})
@@ -103,5 +105,4 @@ class InlineExecutor:
 
 def register_analytic():
     """Put AnalyticBackend in the registry; returns an undo callable."""
-    BACKENDS["analytic"] = lambda: AnalyticBackend
-    return lambda: BACKENDS.pop("analytic", None)
+    return registry.register("analytic", lambda: AnalyticBackend)

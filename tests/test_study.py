@@ -12,7 +12,7 @@ from typing import Any, Callable
 import pytest
 import yaml
 
-from calib.backends.base import Effects, ShearTest
+from calib.shear import Effects, ShearTest
 from calib.errors import StudyError
 from calib.fidelity import PRESETS
 from calib.study import (

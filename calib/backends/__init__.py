@@ -1,29 +1,11 @@
-"""Simulation backends behind one contract (see :mod:`calib.backends.base`)."""
+"""Simulation backends behind one contract.
 
-from calib.backends.base import (
-    BACKENDS,
-    Backend,
-    BoxGeometry,
-    Effects,
-    Fidelity,
-    Packing,
-    ParticleMaterial,
-    ShearResult,
-    ShearTest,
-    WallMaterial,
-    get_backend,
-)
+:mod:`calib.backends.base` is the contract (:class:`Backend`),
+:mod:`calib.backends.registry` finds implementations by name; the model of a
+shear test they exchange lives in :mod:`calib.shear`.
+"""
 
-__all__ = [
-    "BACKENDS",
-    "Backend",
-    "BoxGeometry",
-    "Effects",
-    "Fidelity",
-    "Packing",
-    "ParticleMaterial",
-    "ShearResult",
-    "ShearTest",
-    "WallMaterial",
-    "get_backend",
-]
+from calib.backends.base import Backend
+from calib.backends.registry import available_backends, get_backend
+
+__all__ = ["Backend", "available_backends", "get_backend"]

@@ -1,8 +1,11 @@
 """Backend contract: one direct shear box test in, one result out.
 
-A backend turns a :class:`ShearTest` (plain, JSON-serialisable, hashable data)
-into a :class:`ShearResult`. Units are in the field names at this boundary
-(mm, kPa, Pa, N, s); every backend converts to SI inside.
+A backend turns a :class:`~calib.shear.ShearTest` (plain, JSON-serialisable,
+hashable data) into a :class:`~calib.shear.ShearResult`. Units are in the
+field names at this boundary (mm, kPa, Pa, N, s); every backend converts to
+SI inside. This module is the contract only: implementations live in
+``calib.backends.dem`` and ``calib.backends.yade`` (and in plugins) and are
+found by name through :mod:`calib.backends.registry`.
 
 Contract of :meth:`Backend.run` (template method):
 
@@ -19,318 +22,14 @@ Contract of :meth:`Backend.run` (template method):
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import math
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-import numpy as np
-
 from calib.errors import BackendError
-
-# --------------------------------------------------------------------------- materials
-
-
-@dataclass(frozen=True)
-class ParticleMaterial:
-    """CohFrictMat parameters of the spheres (paper section 2.3, Table 1)."""
-
-    diameter_mm: float = 1.8
-    diameter_std_mm: float = 0.1
-    young_pa: float = 20e6
-    stiffness_ratio: float = 0.2  # ks / kn (the paper's nu)
-    density_kg_m3: float = 1393.0
-    friction_deg: float = 41.6  # interparticle friction angle phi'
-    cohesion_normal_pa: float = 0.0  # sigma_coh
-    cohesion_shear_pa: float = 0.0  # tau_coh
-    eta_roll: float = 0.0  # eta_r
-    eta_twist: float = 0.0  # eta_tw
-    alpha_kr: float = 2.0  # Eq. 15
-    alpha_ktw: float = 2.0  # Eq. 16
-
-
-@dataclass(frozen=True)
-class WallMaterial:
-    """The box walls: the paper's steel (section 2.4)."""
-
-    density_kg_m3: float = 7750.0
-    young_pa: float = 200e9
-    stiffness_ratio: float = 0.3
-    friction_deg: float = 40.1
-
-
-@dataclass(frozen=True)
-class BoxGeometry:
-    """Inner size of the shear box; the shear plane is at ``lower_height_mm``."""
-
-    length_mm: float = 60.0  # along the shear direction x
-    width_mm: float = 60.0
-    lower_height_mm: float = 15.0
-    upper_height_mm: float = 15.0
-
-    @property
-    def height_mm(self) -> float:
-        return self.lower_height_mm + self.upper_height_mm
-
-    @property
-    def area_mm2(self) -> float:
-        return self.length_mm * self.width_mm
-
-    def scaled(self, factor: float) -> "BoxGeometry":
-        return BoxGeometry(
-            self.length_mm * factor,
-            self.width_mm * factor,
-            self.lower_height_mm * factor,
-            self.upper_height_mm * factor,
-        )
-
-
-@dataclass(frozen=True)
-class Fidelity:
-    """How much physics is paid for. Presets live with the in-house engine.
-
-    box_scale: linear scale of the box (particle count goes with its cube).
-    timestep_factor: dt = factor * min R sqrt(rho/E) (Eq. 23) when the test
-        gives no explicit ``timestep_s``.
-    mass_scale: density multiplier for inertia only (gravity force unscaled).
-    deposit_unbalanced: unbalanced-force ratio that ends deposition.
-    """
-
-    name: str = "custom"
-    box_scale: float = 1.0
-    shear_speed_mm_s: float = 1.0
-    shear_distance_mm: float = 6.0
-    timestep_factor: float = 0.6
-    mass_scale: float = 1.0
-    deposit_unbalanced: float = 1e-3
-    deposit_max_steps: int = 2_000_000
-    sample_interval_mm: float = 0.1
-
-
-@dataclass(frozen=True)
-class Effects:
-    """Physical effects beyond the paper's model; all off by default."""
-
-    bond_reformation: bool = False  # Yade setCohesionOnNewContacts
-    rolling_stiffness_basis: str = "ks"  # "ks" (Eq. 15) or "kn" (ref. [12])
-    twist_limit_basis: str = "normal"  # "normal" (Eq. 20) or "shear" (ref. [12])
-    wall_friction_deg: float | None = None  # None: the steel's friction angle
-    consolidation_cohesion: float = 0.0  # bond strength gain per Pa of normal stress at bonding [-]
-
-    def active(self) -> list[str]:
-        """Names of the effects that differ from the paper's model."""
-        default = Effects()
-        return [f.name for f in dataclasses.fields(self) if getattr(self, f.name) != getattr(default, f.name)]
-
-
-# --------------------------------------------------------------------------- packing
-
-
-@dataclass(frozen=True, eq=False)
-class Packing:
-    """A deposited sample: sphere centres and radii in mm, box frame.
-
-    The origin is the lower box's inner bottom corner; x is the shear
-    direction, z points up. Exchanged between backends so that both can start
-    from the very same sample.
-    """
-
-    positions_mm: np.ndarray  # (n, 3)
-    radii_mm: np.ndarray  # (n,)
-    meta: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        pos = np.ascontiguousarray(self.positions_mm, dtype=np.float64)
-        rad = np.ascontiguousarray(self.radii_mm, dtype=np.float64)
-        if pos.ndim != 2 or pos.shape[1] != 3 or rad.shape != (pos.shape[0],):
-            raise ValueError(f"packing needs (n,3) positions and (n,) radii, got {pos.shape} and {rad.shape}")
-        object.__setattr__(self, "positions_mm", pos)
-        object.__setattr__(self, "radii_mm", rad)
-
-    @property
-    def count(self) -> int:
-        return int(self.radii_mm.shape[0])
-
-    def digest(self) -> str:
-        h = hashlib.sha256()
-        h.update(self.positions_mm.tobytes())
-        h.update(self.radii_mm.tobytes())
-        return h.hexdigest()[:16]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"positions_mm": self.positions_mm.tolist(), "radii_mm": self.radii_mm.tolist(), "meta": dict(self.meta)}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Packing":
-        return cls(np.asarray(d["positions_mm"], float).reshape(-1, 3), np.asarray(d["radii_mm"], float), dict(d.get("meta", {})))
-
-
-# --------------------------------------------------------------------------- test and result
-
-
-@dataclass(frozen=True)
-class ShearTest:
-    """Everything a backend needs for one shear-box run at one normal load."""
-
-    particle: ParticleMaterial
-    normal_stress_kpa: float
-    wall: WallMaterial = WallMaterial()
-    box: BoxGeometry = BoxGeometry()
-    fidelity: Fidelity = Fidelity()
-    effects: Effects = Effects()
-    damping: float = 0.5  # Cundall lambda_d (Eq. 24)
-    timestep_s: float | None = None  # explicit dt (Table 1); None: fidelity factor x Eq. 23
-    gravity_m_s2: float = 9.81
-    seed: int = 0
-    threads: int = 1
-    packing: Packing | None = None  # start from this deposited sample if given
-
-    # ------------------------------------------------------------------ serialisation
-    def to_dict(self) -> dict[str, Any]:
-        d = {
-            "particle": dataclasses.asdict(self.particle),
-            "normal_stress_kpa": self.normal_stress_kpa,
-            "wall": dataclasses.asdict(self.wall),
-            "box": dataclasses.asdict(self.box),
-            "fidelity": dataclasses.asdict(self.fidelity),
-            "effects": dataclasses.asdict(self.effects),
-            "damping": self.damping,
-            "timestep_s": self.timestep_s,
-            "gravity_m_s2": self.gravity_m_s2,
-            "seed": self.seed,
-            "threads": self.threads,
-            "packing": None if self.packing is None else self.packing.to_dict(),
-        }
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ShearTest":
-        return cls(
-            particle=ParticleMaterial(**d["particle"]),
-            normal_stress_kpa=float(d["normal_stress_kpa"]),
-            wall=WallMaterial(**d.get("wall", {})),
-            box=BoxGeometry(**d.get("box", {})),
-            fidelity=Fidelity(**d.get("fidelity", {})),
-            effects=Effects(**d.get("effects", {})),
-            damping=float(d.get("damping", 0.5)),
-            timestep_s=d.get("timestep_s"),
-            gravity_m_s2=float(d.get("gravity_m_s2", 9.81)),
-            seed=int(d.get("seed", 0)),
-            threads=int(d.get("threads", 1)),
-            packing=None if d.get("packing") is None else Packing.from_dict(d["packing"]),
-        )
-
-    def key(self) -> str:
-        """Stable hash of the exact test; the store keys finished runs by it.
-
-        ``threads`` is excluded: results must not depend on it. The packing
-        enters through its digest.
-        """
-        d = self.to_dict()
-        d.pop("threads")
-        d["packing"] = None if self.packing is None else self.packing.digest()
-        blob = json.dumps(d, sort_keys=True, separators=(",", ":"), default=float)
-        return hashlib.sha256(blob.encode()).hexdigest()[:32]
-
-    def replace(self, **changes: Any) -> "ShearTest":
-        return dataclasses.replace(self, **changes)
-
-
-@dataclass
-class ShearResult:
-    """The outcome of one shear test.
-
-    Curves are sampled along the shear displacement. ``tau_max_kpa`` is the
-    peak of ``shear_stress_kpa`` (Eq. 2) and ``displacement_at_peak_mm`` where
-    it occurs. ``counts`` holds spheres, contacts, bonds_intact, bonds_broken;
-    ``steps`` and ``wall_s`` are per phase (deposit, bond, load, shear).
-    """
-
-    displacement_mm: np.ndarray
-    shear_force_n: np.ndarray
-    shear_stress_kpa: np.ndarray
-    plate_z_mm: np.ndarray
-    normal_stress_kpa: np.ndarray
-    tau_max_kpa: float
-    displacement_at_peak_mm: float
-    counts: dict[str, int] = field(default_factory=dict)
-    steps: dict[str, int] = field(default_factory=dict)
-    wall_s: dict[str, float] = field(default_factory=dict)
-    backend: str = ""
-    backend_version: str = ""
-    diagnostics: dict[str, float] = field(default_factory=dict)
-    packing: Packing | None = None  # the sample this run deposited (if it deposited one)
-
-    ARRAYS: ClassVar[tuple[str, ...]] = (
-        "displacement_mm",
-        "shear_force_n",
-        "shear_stress_kpa",
-        "plate_z_mm",
-        "normal_stress_kpa",
-    )
-
-    @staticmethod
-    def peak(displacement_mm: np.ndarray, stress_kpa: np.ndarray) -> tuple[float, float]:
-        """(tau_max, displacement at the peak) of a sampled curve (Eq. 2)."""
-        i = int(np.argmax(stress_kpa))
-        return float(stress_kpa[i]), float(displacement_mm[i])
-
-    def check(self) -> None:
-        """Raise BackendError unless the result is finite and complete."""
-        n = len(self.displacement_mm)
-        if n < 2:
-            raise BackendError(f"{self.backend}: the shear curve has {n} samples; it needs at least 2")
-        for name in self.ARRAYS:
-            a = np.asarray(getattr(self, name), dtype=float)
-            if a.shape != (n,):
-                raise BackendError(f"{self.backend}: {name} has shape {a.shape}, expected ({n},)")
-            bad = ~np.isfinite(a)
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise BackendError(
-                    f"{self.backend}: {name} is not finite at sample {i} "
-                    f"(displacement {self.displacement_mm[i]:.3f} mm)"
-                )
-        if not (math.isfinite(self.tau_max_kpa) and math.isfinite(self.displacement_at_peak_mm)):
-            raise BackendError(f"{self.backend}: tau_max is not finite ({self.tau_max_kpa})")
-
-    def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {name: np.asarray(getattr(self, name), float).tolist() for name in self.ARRAYS}
-        d.update(
-            tau_max_kpa=self.tau_max_kpa,
-            displacement_at_peak_mm=self.displacement_at_peak_mm,
-            counts=dict(self.counts),
-            steps=dict(self.steps),
-            wall_s=dict(self.wall_s),
-            backend=self.backend,
-            backend_version=self.backend_version,
-            diagnostics=dict(self.diagnostics),
-            packing=None if self.packing is None else self.packing.to_dict(),
-        )
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ShearResult":
-        arrays = {name: np.asarray(d[name], dtype=float) for name in cls.ARRAYS}
-        return cls(
-            **arrays,
-            tau_max_kpa=float(d["tau_max_kpa"]),
-            displacement_at_peak_mm=float(d["displacement_at_peak_mm"]),
-            counts={k: int(v) for k, v in d.get("counts", {}).items()},
-            steps={k: int(v) for k, v in d.get("steps", {}).items()},
-            wall_s={k: float(v) for k, v in d.get("wall_s", {}).items()},
-            backend=d.get("backend", ""),
-            backend_version=d.get("backend_version", ""),
-            diagnostics={k: float(v) for k, v in d.get("diagnostics", {}).items()},
-            packing=None if d.get("packing") is None else Packing.from_dict(d["packing"]),
-        )
-
+from calib.shear import IncompleteResult, Packing, ShearResult, ShearTest
 
 # --------------------------------------------------------------------------- backend
 
@@ -401,7 +100,10 @@ class Backend:
         result.backend = result.backend or self.name
         result.wall_s = dict(result.wall_s)
         result.wall_s["total"] = time.perf_counter() - t0
-        result.check()
+        try:
+            result.check()
+        except IncompleteResult as exc:
+            raise BackendError(str(exc)) from None
         return result
 
     def deposit(self, test: ShearTest) -> Packing:
@@ -432,49 +134,3 @@ class Backend:
             BackendError: with a message a user can act on.
         """
         raise NotImplementedError
-
-
-# --------------------------------------------------------------------------- registry
-
-
-def _dem() -> type[Backend]:
-    from calib.backends.dem import DemBackend
-
-    return DemBackend
-
-
-def _yade() -> type[Backend]:
-    from calib.backends.yade import YadeBackend
-
-    return YadeBackend
-
-
-#: Backend names resolve through this explicit table (no getattr on config strings).
-BACKENDS: dict[str, Any] = {"dem": _dem, "yade": _yade}
-
-#: Third-party backends register a ``Backend`` subclass under this entry-point group.
-ENTRY_POINT_GROUP = "calib.backends"
-
-
-def available_backends() -> dict[str, Any]:
-    """Built-in backends plus those installed as ``calib.backends`` entry points."""
-    from importlib.metadata import entry_points
-
-    found: dict[str, Any] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep.load)
-    found.update(BACKENDS)  # built-in names cannot be shadowed by a plugin
-    return found
-
-
-def get_backend(name: str, **options: Any) -> Backend:
-    """Instantiate the backend registered as ``name``."""
-    registry = available_backends()
-    try:
-        factory = registry[name]
-    except KeyError:
-        raise BackendError(f"unknown backend '{name}'; expected one of {', '.join(sorted(registry))}") from None
-    cls = factory()
-    if not (isinstance(cls, type) and issubclass(cls, Backend)):
-        raise BackendError(f"backend '{name}' does not resolve to a Backend subclass (got {cls!r})")
-    return cls(**options)

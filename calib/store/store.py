@@ -39,7 +39,7 @@ from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 import calib
-from calib.backends.base import Packing, ShearResult
+from calib.shear import Packing, ShearResult
 from calib.errors import SchemaOutdated, StoreError, StudyConflict
 from calib.store import migrate
 from calib.store.engine import make_engine, safe_url, sqlite_path

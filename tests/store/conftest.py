@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib.backends.base import Packing, ShearResult
+from calib.shear import Packing, ShearResult
 from calib.store import TrialStore
 
 BOX_AREA_MM2 = 3600.0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from sqlalchemy.exc import SQLAlchemyError
 
-from calib.backends.base import Packing, ShearResult
+from calib.shear import Packing, ShearResult
 from calib.errors import StoreError, StudyConflict
 from calib.store import TrialStore
 

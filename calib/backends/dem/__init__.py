@@ -24,7 +24,8 @@ from typing import Any, ClassVar
 
 import numba
 
-from calib.backends.base import Backend, Packing, ShearResult, ShearTest
+from calib.backends.base import Backend
+from calib.shear import Packing, ShearResult, ShearTest
 from calib.errors import BackendError
 
 __all__ = ["DemBackend"]

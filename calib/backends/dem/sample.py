@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from calib.backends.base import Packing, ShearTest
+from calib.shear import Packing, ShearTest
 from calib.backends.dem.shearbox import ENGINE_VERSION, build_walls, geometry_m, make_params, timestep
 from calib.backends.dem.config import CACHE, SOURCE_DIGEST
 from calib.backends.dem.contact import P_DAMP

@@ -28,7 +28,7 @@ import time
 import numba
 import numpy as np
 
-from calib.backends.base import Packing, ShearResult, ShearTest
+from calib.shear import Packing, ShearResult, ShearTest
 from calib.backends.dem import contact as C
 from calib.backends.dem.engine import A_PLATE_Z, A_STEPS, A_UPPER_X, G_FRAME, G_LOWER, G_PLATE, G_UPPER, S_ALPHA, S_KREF, S_ON, S_TARGET, S_VMAX, Simulation
 from calib.backends.dem.walls import WallSet, wall_stiffness_py

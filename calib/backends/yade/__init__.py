@@ -54,7 +54,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, ClassVar
 
-from calib.backends.base import Backend, Packing, ShearResult, ShearTest
+from calib.backends.base import Backend
+from calib.shear import Packing, ShearResult, ShearTest
 from calib.backends.yade import driver
 from calib.errors import BackendCrashed, BackendError
 
@@ -148,9 +149,9 @@ class YadeBackend(Backend):
             BackendError: Yade is missing, crashed, or timed out.
         """
         if self.deposit_with == "dem":
-            from calib.backends.dem import DemBackend
+            from calib.backends.registry import get_backend
 
-            return DemBackend().deposit(test.replace(packing=None))
+            return get_backend("dem").deposit(test.replace(packing=None))
         self.validate(test.replace(packing=None))
         root = None if self.workdir_root is None else str(self.workdir_root)
         if root is not None:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from calib.backends.base import Effects, ParticleMaterial, ShearTest
+from calib.shear import Effects, ParticleMaterial, ShearTest
 from calib.backends.dem import DemBackend
 from calib.backends.dem import contact as C
 from calib.backends.dem.shearbox import make_params

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from dem_helpers import E, R, RHO, make_params, mass
 
-from calib.backends.base import Fidelity, ParticleMaterial, ShearTest
+from calib.shear import Fidelity, ParticleMaterial, ShearTest
 from calib.backends.dem import contact as C
 from calib.backends.dem.engine import Simulation
 from calib.backends.dem.integrate import critical_timestep, cundall_damp

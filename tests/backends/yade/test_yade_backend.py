@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib.backends.base import Effects, Packing, ParticleMaterial, ShearTest, WallMaterial, get_backend
+from calib.backends.registry import get_backend
+from calib.shear import Effects, Packing, ParticleMaterial, ShearTest, WallMaterial
 from calib.backends.yade import YadeBackend, driver
 from calib.errors import BackendCrashed, BackendError, BackendTimeout, BackendUnavailable
 from calib.fidelity import resolve
