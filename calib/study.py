@@ -30,7 +30,7 @@ import yaml
 
 from calib import fidelity as fidelity_mod
 from calib.backends.registry import available_backends
-from calib.shear import BoxGeometry, Effects, Fidelity, Packing, ParticleMaterial, ShearTest, WallMaterial
+from calib.shear import CONTACT_MODEL, BoxGeometry, Effects, Fidelity, Packing, ParticleMaterial, ShearTest, WallMaterial
 from calib.envelope import OBJECTIVES
 from calib.errors import StudyError
 from calib.lab import (
@@ -334,6 +334,7 @@ class Study:
                 "timestep": self.backend.timestep,
             },
             "effects": dataclasses.asdict(self.effects),
+            "model": CONTACT_MODEL,
             "young_modulus_moisture": None
             if self.young_modulus_moisture is None
             else dataclasses.asdict(self.young_modulus_moisture),
@@ -729,6 +730,8 @@ def _parse_effects(ctx: _Ctx, node: Any) -> tuple[Effects, YoungModulusMoisture 
     kw: dict[str, Any] = {}
     if e.get("bond_reformation") is not None:
         kw["bond_reformation"] = _bool(ctx, e["bond_reformation"], f"{p}.bond_reformation")
+    if e.get("rolling_resistance_unbonded") is not None:
+        kw["rolling_resistance_unbonded"] = _bool(ctx, e["rolling_resistance_unbonded"], f"{p}.rolling_resistance_unbonded")
     if e.get("rolling_stiffness_basis") is not None:
         kw["rolling_stiffness_basis"] = _choice(ctx, e["rolling_stiffness_basis"], f"{p}.rolling_stiffness_basis", ("ks", "kn"))
     if e.get("twist_limit_basis") is not None:

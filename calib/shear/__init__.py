@@ -10,6 +10,7 @@ arithmetic of the paper's procedure that every engine shares
 
 from calib.shear.keys import load_key, load_label, moisture_key
 from calib.shear.model import (
+    CONTACT_MODEL,
     BoxGeometry,
     Effects,
     Fidelity,
@@ -22,6 +23,7 @@ from calib.shear.model import (
 )
 
 __all__ = [
+    "CONTACT_MODEL",
     "BoxGeometry",
     "Effects",
     "Fidelity",

@@ -22,6 +22,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 
+#: The contact model every backend implements by default. Part of a study's stored spec, so
+#: that trials computed under another model are never mixed with new ones. History:
+#: (none) moments on every contact (always_use_moment_law=True), before this identifier existed;
+#: "cohfrict-2023.02a-bonded-moments": Yade 2023.02a's defaults, moments on bonded contacts only.
+CONTACT_MODEL = "cohfrict-2023.02a-bonded-moments"
+
+
 class IncompleteResult(ValueError):
     """A ShearResult that is not finite or not complete (see ShearResult.check)."""
 
@@ -114,6 +121,10 @@ class Effects:
     twist_limit_basis: str = "normal"  # "normal" (Eq. 20) or "shear" (ref. [12])
     wall_friction_deg: float | None = None  # None: the steel's friction angle
     consolidation_cohesion: float = 0.0  # bond strength gain per Pa of normal stress at bonding [-]
+    # Yade always_use_moment_law=True: rolling/twisting resistance on unbonded contacts too
+    # (grain shape resists rolling whether or not a liquid bridge holds); the paper's model
+    # and Yade's default keep the moments on bonded contacts only
+    rolling_resistance_unbonded: bool = False
 
     def active(self) -> list[str]:
         """Names of the effects that differ from the paper's model."""
