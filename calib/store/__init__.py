@@ -8,6 +8,7 @@ contract and :mod:`calib.store.migrate` for ``calib db upgrade``.
 """
 
 from calib.store.migrate import current_revision, head_revision, upgrade
+from calib.store.models import TrialState
 from calib.store.store import (
     ALL_SCOPES,
     LockRecord,
@@ -24,6 +25,7 @@ __all__ = [
     "RunRecord",
     "StudyRecord",
     "TrialRecord",
+    "TrialState",
     "TrialStore",
     "current_revision",
     "head_revision",

@@ -11,6 +11,8 @@ the write lock from its first read, and read-modify-write is atomic.
 
 from __future__ import annotations
 
+import os
+import sqlite3
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
@@ -43,8 +45,13 @@ def sqlite_path(url: str) -> Path | None:
     return Path(db)
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, readonly: bool = False) -> Engine:
     """An Engine for ``url`` with calib's per-dialect settings.
+
+    With ``readonly``, a SQLite file is opened with ``mode=ro`` (nothing can be
+    written through it), and as ``immutable`` when this process cannot write
+    to its folder: WAL readers need to create the ``-shm`` file, which a
+    read-only folder refuses, and nobody can be writing a file there anyway.
 
     Raises:
         StoreError: the URL cannot be parsed or its driver is not installed.
@@ -57,8 +64,16 @@ def make_engine(url: str) -> Engine:
     is_sqlite = u.get_backend_name() == "sqlite"
     if is_sqlite:
         kwargs["connect_args"] = {"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000, "check_same_thread": False}
-        if sqlite_path(url) is None:  # in-memory: one shared connection
+        path = sqlite_path(url)
+        if path is None:  # in-memory: one shared connection
             kwargs["poolclass"] = StaticPool
+        elif readonly:
+            uri = path.resolve().as_uri() + "?mode=ro"
+            if not os.access(path.parent, os.W_OK):
+                uri += "&immutable=1"
+            kwargs["creator"] = lambda: sqlite3.connect(uri, uri=True, timeout=SQLITE_BUSY_TIMEOUT_MS / 1000,
+                                                        check_same_thread=False)
+            del kwargs["connect_args"]
     else:
         kwargs["pool_pre_ping"] = True
     try:
@@ -66,19 +81,20 @@ def make_engine(url: str) -> Engine:
     except (ArgumentError, ImportError) as exc:
         raise StoreError(f"cannot open storage {safe_url(url)}: {type(exc).__name__}: {exc}") from exc
     if is_sqlite:
-        _configure_sqlite(engine)
+        _configure_sqlite(engine, readonly)
     return engine
 
 
-def _configure_sqlite(engine: Engine) -> None:
+def _configure_sqlite(engine: Engine, readonly: bool = False) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record) -> None:  # pragma: no branch
         dbapi_conn.isolation_level = None  # autocommit; BEGIN comes from _on_begin
         cur = dbapi_conn.cursor()
         try:
             cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
-            cur.execute("PRAGMA journal_mode=WAL")
-            cur.execute("PRAGMA synchronous=NORMAL")
+            if not readonly:  # the journal mode is a write (the file keeps it)
+                cur.execute("PRAGMA journal_mode=WAL")
+                cur.execute("PRAGMA synchronous=NORMAL")
             cur.execute("PRAGMA foreign_keys=ON")
         finally:
             cur.close()

@@ -16,12 +16,12 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from alembic.util.exc import CommandError
-from sqlalchemy import Connection
+from sqlalchemy import Connection, inspect
 from sqlalchemy.exc import SQLAlchemyError
 
 import calib.migrations
 from calib.errors import StoreError
-from calib.store.engine import make_engine, safe_url
+from calib.store.engine import make_engine, safe_url, sqlite_path
 
 
 #: Alembic runs env.py through a module-global proxy (``alembic.context``), so two
@@ -66,20 +66,48 @@ def revision_of(connection: Connection) -> str | None:
     return MigrationContext.configure(connection).get_current_revision()
 
 
-def current_revision(url: str) -> str | None:
-    """The revision of the database at ``url``; None when it has no schema yet.
-
-    Raises:
-        StoreError: the database cannot be reached.
-    """
-    engine = make_engine(url)
+def _inspect(url: str) -> tuple[str | None, list[str]]:
+    """(revision, tables other than alembic_version) of the database at ``url``; reads only."""
+    path = sqlite_path(url)
+    if path is not None and not path.exists():
+        raise StoreError(f"storage file {path} does not exist; check the URL (nothing was created)")
+    engine = make_engine(url, readonly=path is not None)
     try:
         with engine.connect() as conn:
-            return revision_of(conn)
+            return revision_of(conn), [t for t in inspect(conn).get_table_names() if t != "alembic_version"]
     except SQLAlchemyError as exc:
         raise StoreError(f"cannot read the schema revision of {safe_url(url)}: {_one_line(exc)}") from exc
     finally:
         engine.dispose()
+
+
+def current_revision(url: str) -> str | None:
+    """The revision of the database at ``url``; None when it has no schema yet. Creates nothing.
+
+    Raises:
+        StoreError: the database cannot be reached (a SQLite file that does not exist).
+    """
+    return _inspect(url)[0]
+
+
+def schema_state(url: str) -> tuple[str | None, str, bool]:
+    """``(revision, what it means, usable as is)`` of the database at ``url``, for ``calib db current``.
+
+    Raises:
+        StoreError: the database cannot be reached.
+    """
+    rev, tables = _inspect(url)
+    head = head_revision()
+    if rev == head:
+        return rev, "up to date", True
+    if rev is None and tables:
+        shown = ", ".join(sorted(tables)[:5])
+        return rev, f"not a calib trial store (it holds tables {shown}); use another storage URL", False
+    if rev is None:
+        return rev, f"empty: `calib run` creates the schema, or run `calib db upgrade --storage {safe_url(url)}`", False
+    if rev in known_revisions():
+        return rev, f"outdated: back it up and run `calib db upgrade --storage {safe_url(url)}`", False
+    return rev, f"newer than this calib (head {head}): upgrade calib to read it (pip install -U calib)", False
 
 
 def upgrade(url: str, revision: str = "head", *, connection: Connection | None = None) -> str | None:
@@ -94,6 +122,8 @@ def upgrade(url: str, revision: str = "head", *, connection: Connection | None =
     Raises:
         StoreError: the revision is unknown or the migration failed (it is rolled back).
     """
+    if connection is None:
+        _refuse_foreign(url)
     cfg = alembic_config(url, connection)
     try:
         with _LOCK:
@@ -105,6 +135,21 @@ def upgrade(url: str, revision: str = "head", *, connection: Connection | None =
     if connection is not None:
         return revision_of(connection)
     return current_revision(url)
+
+
+def _refuse_foreign(url: str) -> None:
+    """Refuse to write calib's tables into a database that holds other tables and no calib schema."""
+    path = sqlite_path(url)
+    if path is not None and not path.exists():
+        if not path.parent.is_dir():
+            raise StoreError(f"cannot create storage file {path}: directory {path.parent} does not exist")
+        return  # a new file: nothing of anybody else's in it
+    rev, tables = _inspect(url)
+    if rev is None and tables:
+        raise StoreError(
+            f"storage {safe_url(url)} holds tables ({', '.join(sorted(tables)[:5])}) but no calib schema; "
+            f"it is not a calib trial store: nothing was written, use another storage URL"
+        )
 
 
 def _one_line(exc: BaseException) -> str:

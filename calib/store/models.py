@@ -9,21 +9,25 @@ Conventions:
 
 * Timestamps are UTC (``DateTime(timezone=True)``); SQLite gives them back
   naive and the store re-attaches UTC.
-* ``moisture_pct`` is rounded to 3 decimals and ``normal_stress_kpa`` to 4
-  before they are written or compared, so that equal loads compare equal on
-  every database.
+* ``moisture_pct`` and ``normal_stress_kpa`` are written and compared as their
+  canonical keys (:func:`calib.shear.keys.moisture_key`, :func:`~calib.shear.keys.load_key`),
+  so that equal loads compare equal on every database and in every module.
+* ``trials.state`` holds a :class:`TrialState` as its string value (a
+  non-native SQLAlchemy Enum over the VARCHAR(16) of revision 0001: no data migration).
 * JSON columns hold plain JSON: non-finite floats are written as the strings
   ``"NaN"``, ``"Infinity"`` and ``"-Infinity"`` (``float()`` reads them back).
 """
 
 from __future__ import annotations
 
+import enum
 from datetime import datetime
 from typing import Any
 
 from sqlalchemy import (
     JSON,
     DateTime,
+    Enum,
     Float,
     ForeignKey,
     Integer,
@@ -34,8 +38,25 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-#: Trial states. RUNNING until the coordinator finishes it.
-TRIAL_STATES = ("RUNNING", "COMPLETE", "FAILED", "PRUNED")
+
+class TrialState(enum.StrEnum):
+    """The state of a trial (as optuna's TrialState): RUNNING until the coordinator finishes it.
+
+    A StrEnum, so that its value is the string stored in the database.
+    """
+
+    RUNNING = "RUNNING"
+    COMPLETE = "COMPLETE"
+    FAILED = "FAILED"
+    PRUNED = "PRUNED"
+
+    def is_finished(self) -> bool:
+        """True for COMPLETE, FAILED and PRUNED: the trial will not change again."""
+        return self is not TrialState.RUNNING
+
+
+#: Trial states, as stored.
+TRIAL_STATES = tuple(s.value for s in TrialState)
 #: Run states: a run row is written only once the backend call has ended.
 RUN_STATES = ("COMPLETE", "FAILED")
 
@@ -67,7 +88,11 @@ class TrialRow(Base):
     moisture_pct: Mapped[float] = mapped_column(Float, nullable=False)
     number: Mapped[int] = mapped_column(Integer, nullable=False)
     params_json: Mapped[dict[str, Any]] = mapped_column(JSON, nullable=False)
-    state: Mapped[str] = mapped_column(String(16), nullable=False)
+    state: Mapped[TrialState] = mapped_column(
+        Enum(TrialState, native_enum=False, length=16, create_constraint=False, validate_strings=True,
+             values_callable=lambda states: [x.value for x in states]),
+        nullable=False,
+    )
     objective: Mapped[float | None] = mapped_column(Float, nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     details_json: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
@@ -111,6 +136,19 @@ class SampleRow(Base):
     count: Mapped[int] = mapped_column(Integer, nullable=False)
     packing: Mapped[bytes] = mapped_column(LargeBinary, nullable=False)  # np.savez_compressed bytes
     meta_json: Mapped[dict[str, Any]] = mapped_column(JSON, nullable=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+
+
+class DepositFailureRow(Base):
+    """Why the sample of one moisture could not be deposited (the last failure; cleared by a success)."""
+
+    __tablename__ = "deposit_failures"
+
+    key: Mapped[str] = mapped_column(String(128), primary_key=True)  # the sample key that failed
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", name="fk_deposit_failures_study"), nullable=False,
+                                          index=True)
+    moisture_pct: Mapped[float] = mapped_column(Float, nullable=False)
+    error: Mapped[str] = mapped_column(Text, nullable=False)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
 
 

@@ -14,9 +14,10 @@ Contract:
   across coordinators. The unique constraints back this up, and an insert that
   still collides is retried.
 * Records handed out are frozen dataclasses, detached from any session.
-* ``moisture_pct`` is rounded to 3 decimals and ``normal_stress_kpa`` to 4
-  everywhere (writes and filters), so that 12.3 and 12.300000000000001 are the
-  same moisture.
+* ``moisture_pct`` and ``normal_stress_kpa`` are written and filtered as their
+  canonical keys (:mod:`calib.shear.keys`), the same keys the study, the
+  coordinator and the export use: 12.3 and 12.300000000000001 are one moisture.
+* Trial states are :class:`~calib.store.models.TrialState` members.
 """
 
 from __future__ import annotations
@@ -39,16 +40,14 @@ from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 import calib
-from calib.shear import Packing, ShearResult
 from calib.errors import SchemaOutdated, StoreError, StudyConflict
+from calib.shear import Packing, ShearResult, load_key, moisture_key
 from calib.store import migrate
 from calib.store.engine import make_engine, safe_url, sqlite_path
-from calib.store.models import RUN_STATES, TRIAL_STATES, LockRow, RunRow, SampleRow, StudyRow, TrialRow
+from calib.store.models import RUN_STATES, TRIAL_STATES, DepositFailureRow, LockRow, RunRow, SampleRow, StudyRow, TrialRow, TrialState
 
 log = logging.getLogger(__name__)
 
-MOISTURE_DECIMALS = 3
-LOAD_DECIMALS = 4
 #: The lock scope that covers every moisture of a study.
 ALL_SCOPES = "*"
 _INSERT_ATTEMPTS = 5
@@ -74,7 +73,7 @@ class TrialRecord:
     moisture_pct: float
     number: int
     params: dict[str, Any]
-    state: str
+    state: TrialState
     objective: float | None
     error: str | None
     details: dict[str, Any] | None
@@ -142,12 +141,11 @@ def _aware(dt: datetime | None) -> datetime | None:
     return dt.astimezone(timezone.utc)
 
 
-def _moisture(m: float) -> float:
-    return round(float(m), MOISTURE_DECIMALS)
-
-
-def _load(kpa: float) -> float:
-    return round(float(kpa), LOAD_DECIMALS)
+def _state(state: TrialState | str, where: str) -> TrialState:
+    try:
+        return TrialState(state)
+    except ValueError:
+        raise StoreError(f"{where}: unknown trial state {state!r}; expected one of {', '.join(TRIAL_STATES)}") from None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -237,7 +235,7 @@ def _trial_record(r: TrialRow) -> TrialRecord:
         moisture_pct=r.moisture_pct,
         number=r.number,
         params=dict(r.params_json or {}),
-        state=r.state,
+        state=TrialState(r.state),
         objective=r.objective,
         error=r.error,
         details=None if r.details_json is None else dict(r.details_json),
@@ -289,6 +287,9 @@ class TrialStore:
         url: any SQLAlchemy URL (``sqlite:///study.db``, ``postgresql+psycopg2://...``).
         create: create the schema in a new or empty database. With False, a
             SQLite file that does not exist is an error.
+        readonly: open for reading only (status, export, report): nothing is
+            written, and a SQLite file in a folder this process cannot write
+            to is opened as immutable (a finished study can be read there).
     Raises:
         SchemaOutdated: the database was made by an older calib; the message
             names ``calib db upgrade --storage URL``.
@@ -296,16 +297,17 @@ class TrialStore:
             newer than this calib.
     """
 
-    def __init__(self, url: str, *, create: bool = True) -> None:
+    def __init__(self, url: str, *, create: bool = True, readonly: bool = False) -> None:
         self.url = url
         self._safe = safe_url(url)
+        create = create and not readonly
         path = sqlite_path(url)
         if path is not None and not path.exists():
             if not create:
                 raise StoreError(f"storage file {path} does not exist; check --storage, or start the study with `calib run`")
             if not path.parent.is_dir():
                 raise StoreError(f"cannot create storage file {path}: directory {path.parent} does not exist")
-        self._engine = make_engine(url)
+        self._engine = make_engine(url, readonly=readonly)
         self._is_pg = self._engine.dialect.name == "postgresql"
         try:
             self._prepare_schema(create)
@@ -437,10 +439,24 @@ class TrialStore:
             f"use a new study name or a new storage file, or revert the change"
         )
 
-    def find_study(self, name: str) -> StudyRecord | None:
+    def find_study(self, name: str, spec: dict[str, Any] | None = None, spec_hash: str | None = None) -> StudyRecord | None:
+        """The study called ``name``, or None.
+
+        With ``spec_hash`` (and ``spec``), a study stored with another spec is
+        refused exactly as :meth:`get_or_create_study` refuses it, so that
+        readers (status, export, report) never mix a stored study with an
+        edited study file.
+
+        Raises:
+            StudyConflict: the stored spec hash differs; the message names the changed fields.
+        """
         with self._session() as s:
             row = s.scalar(select(StudyRow).where(StudyRow.name == name))
-            return None if row is None else _study_record(row)
+            if row is None:
+                return None
+            if spec_hash is not None and row.spec_hash != spec_hash:
+                raise StudyConflict(self._conflict_message(name, row.spec_json, to_json(spec or {}, "spec")))
+            return _study_record(row)
 
     # ------------------------------------------------------------------ locks
     def acquire_lock(self, study_id: int, scope: str, owner: str, stale_after_s: float = 60) -> None:
@@ -535,7 +551,7 @@ class TrialStore:
         Raises:
             StoreError: the study does not exist, or ``number`` is taken.
         """
-        m = _moisture(moisture_pct)
+        m = moisture_key(moisture_pct)
         params_json = to_json(params, "params")
         for _ in range(_INSERT_ATTEMPTS):
             try:
@@ -553,7 +569,7 @@ class TrialStore:
                         moisture_pct=m,
                         number=int(n),
                         params_json=params_json,
-                        state="RUNNING",
+                        state=TrialState.RUNNING,
                         created_at=now,
                         heartbeat_at=now,
                     )
@@ -571,12 +587,12 @@ class TrialStore:
         if not ids:
             return
         with self._session(write=True) as s:
-            s.execute(update(TrialRow).where(TrialRow.id.in_(ids), TrialRow.state == "RUNNING").values(heartbeat_at=_now()))
+            s.execute(update(TrialRow).where(TrialRow.id.in_(ids), TrialRow.state == TrialState.RUNNING).values(heartbeat_at=_now()))
 
     def finish_trial(
         self,
         trial_id: int,
-        state: str,
+        state: TrialState | str,
         objective: float | None = None,
         error: str | None = None,
         details: dict[str, Any] | None = None,
@@ -589,10 +605,12 @@ class TrialStore:
         Raises:
             StoreError: unknown trial or state, trial not RUNNING, or COMPLETE without a finite objective.
         """
-        if state not in TRIAL_STATES or state == "RUNNING":
-            raise StoreError(f"finish_trial: state must be COMPLETE, FAILED or PRUNED, got {state!r}")
+        requested = state
+        state = _state(state, "finish_trial")
+        if not state.is_finished():
+            raise StoreError(f"finish_trial: state must be COMPLETE, FAILED or PRUNED, got {requested!r}")
         obj = None if objective is None else float(objective)
-        if state == "COMPLETE" and (obj is None or not math.isfinite(obj)):
+        if state is TrialState.COMPLETE and (obj is None or not math.isfinite(obj)):
             raise StoreError(f"trial {trial_id}: a COMPLETE trial needs a finite objective, got {objective!r}; mark it FAILED with the reason")
         if obj is not None and not math.isfinite(obj):
             obj = None
@@ -601,8 +619,8 @@ class TrialStore:
             row = s.get(TrialRow, trial_id, with_for_update=True)
             if row is None:
                 raise StoreError(f"no trial with id {trial_id} in {self._safe}")
-            if row.state != "RUNNING":
-                raise StoreError(f"trial {trial_id} is already {row.state}; a finished trial is not finished again")
+            if row.state is not TrialState.RUNNING:
+                raise StoreError(f"trial {trial_id} is already {row.state.value}; a finished trial is not finished again")
             now = _now()
             row.state = state
             row.objective = obj
@@ -612,17 +630,14 @@ class TrialStore:
             row.heartbeat_at = now
 
     def trials(
-        self, study_id: int, moisture_pct: float | None = None, states: tuple[str, ...] | None = None
+        self, study_id: int, moisture_pct: float | None = None, states: tuple[TrialState | str, ...] | None = None
     ) -> list[TrialRecord]:
         """Trials of a study, ordered by moisture then number."""
         q = select(TrialRow).where(TrialRow.study_id == study_id)
         if moisture_pct is not None:
-            q = q.where(TrialRow.moisture_pct == _moisture(moisture_pct))
+            q = q.where(TrialRow.moisture_pct == moisture_key(moisture_pct))
         if states is not None:
-            bad = [x for x in states if x not in TRIAL_STATES]
-            if bad:
-                raise StoreError(f"unknown trial state(s) {bad}; expected some of {', '.join(TRIAL_STATES)}")
-            q = q.where(TrialRow.state.in_(tuple(states)))
+            q = q.where(TrialRow.state.in_(tuple(_state(x, "trials") for x in states)))
         with self._session() as s:
             return [_trial_record(r) for r in s.scalars(q.order_by(TrialRow.moisture_pct, TrialRow.number)).all()]
 
@@ -658,7 +673,7 @@ class TrialStore:
             raise StoreError(f"add_run: status must be COMPLETE or FAILED, got {status!r}")
         if status == "COMPLETE" and result is None:
             raise StoreError(f"add_run: a COMPLETE run of trial {trial_id} at {normal_stress_kpa} kPa needs its result")
-        load = _load(normal_stress_kpa)
+        load = load_key(normal_stress_kpa)
         result_json = tau = disp = None
         if result is not None:
             d = result.to_dict()
@@ -730,6 +745,7 @@ class TrialStore:
             try:
                 with self._session(write=True) as s:
                     row = s.get(SampleRow, key)
+                    s.execute(delete(DepositFailureRow).where(DepositFailureRow.key == key))
                     if row is not None:
                         if row.digest != digest:
                             raise StoreError(
@@ -741,7 +757,7 @@ class TrialStore:
                         SampleRow(
                             key=key,
                             study_id=study_id,
-                            moisture_pct=_moisture(moisture_pct),
+                            moisture_pct=moisture_key(moisture_pct),
                             digest=digest,
                             count=packing.count,
                             packing=blob,
@@ -754,6 +770,23 @@ class TrialStore:
             except _Collision as exc:  # a concurrent save of the same key, or no such study
                 last = exc
         raise StoreError(f"could not save sample {key!r} of study {study_id}: {last}")
+
+    def record_deposit_failure(self, key: str, study_id: int, moisture_pct: float, error: str) -> None:
+        """Keep why sample ``key`` could not be deposited (replaces an earlier failure; a saved sample clears it)."""
+        with self._session(write=True) as s:
+            row = s.get(DepositFailureRow, key)
+            if row is None:
+                s.add(DepositFailureRow(key=key, study_id=study_id, moisture_pct=moisture_key(moisture_pct),
+                                        error=str(error), created_at=_now()))
+            else:
+                row.error, row.created_at = str(error), _now()
+
+    def deposit_failures(self, study_id: int) -> dict[float, str]:
+        """Moisture key -> why its sample could not be deposited, for moistures that have no sample."""
+        with self._session() as s:
+            rows = s.scalars(select(DepositFailureRow).where(DepositFailureRow.study_id == study_id)
+                             .order_by(DepositFailureRow.created_at)).all()
+            return {moisture_key(r.moisture_pct): r.error for r in rows}
 
     def load_sample(self, key: str) -> Packing | None:
         with self._session() as s:

@@ -16,8 +16,8 @@ from calib.store.models import Base
 
 
 def test_revisions_form_one_line():
-    assert known_revisions() == ["0001", "0002"]
-    assert head_revision() == "0002"
+    assert known_revisions() == ["0001", "0002", "0003"]
+    assert head_revision() == "0003"
 
 
 def test_0001_database_is_refused_then_upgraded_with_its_data(sqlite_url, tmp_path, monkeypatch, make_result):
@@ -58,10 +58,10 @@ def test_0001_database_is_refused_then_upgraded_with_its_data(sqlite_url, tmp_pa
     with pytest.raises(SchemaOutdated) as err:
         TrialStore(sqlite_url)
     msg = str(err.value)
-    assert f"calib db upgrade --storage {sqlite_url}" in msg and "0001" in msg and "0002" in msg
+    assert f"calib db upgrade --storage {sqlite_url}" in msg and "0001" in msg and head_revision() in msg
     assert current_revision(sqlite_url) == "0001"  # refusing changed nothing
 
-    assert upgrade(sqlite_url) == "0002"
+    assert upgrade(sqlite_url) == head_revision()
     with TrialStore(sqlite_url, create=False) as store:
         rec = store.find_study("old")
         assert rec.spec == {"name": "old"} and rec.created_at.year == 2024
@@ -93,7 +93,7 @@ def test_downgrade_path_is_reversible(sqlite_url):
     assert current_revision(sqlite_url) == "0001"
     command.downgrade(alembic_config(sqlite_url), "base")
     assert current_revision(sqlite_url) is None
-    assert upgrade(sqlite_url) == "0002"
+    assert upgrade(sqlite_url) == head_revision()
 
 
 def test_a_database_newer_than_this_calib_is_refused(sqlite_url):
