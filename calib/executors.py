@@ -755,8 +755,11 @@ def make_executor(kind: str, workers: int | None = None, address: str | None = N
     unknown = sorted(set(kw) - {"max_retries"})
     if unknown:
         raise ExecutorError(f"executor: unknown option(s) {', '.join(unknown)}; expected workers, address, max_retries")
+    from calib.addresses import executor_address_problem  # the one address check, shared with the study validator
+
+    problem = executor_address_problem(kind, address, workers)
+    if problem is not None:
+        raise ExecutorError(problem)
     if cls is DaskExecutor:
         return DaskExecutor(address=address, workers=workers, **kw)
-    if address is not None:
-        raise ExecutorError(f"executor.address applies to kind 'dask' only, got kind {kind!r} with address {address!r}")
     return cls(workers=workers, **kw)

@@ -14,6 +14,15 @@ Two CSV formats (see ``calib/data/``):
 
   Other columns (the paper's simulated values, say) are ignored.
 
+Blank lines before the header are skipped. Columns are separated by commas
+or, where the header is written with semicolons, by semicolons; only then may
+numbers carry a decimal comma (``11,96``), which a comma-separated file
+cannot hold without ambiguity. A column named twice is refused.
+
+Moistures and loads are compared by their canonical keys
+(:mod:`calib.shear.keys`): two rows whose values share a key but differ are
+refused with both values named, never merged.
+
 Every error is a one-line :class:`~calib.errors.StudyError` that names the
 file, the row and the column.
 """
@@ -22,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -29,13 +39,14 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from calib.errors import StudyError
+from calib.shear.keys import LOAD_DECIMALS, MOISTURE_DECIMALS, load_key, moisture_key
 
 MATERIALS_COLUMNS = ("moisture_pct", "particle_density_kg_m3", "particle_friction_angle_deg")
 MATERIALS_OPTIONAL = ("timestep_us",)
 SHEAR_COLUMNS = ("moisture_pct", "normal_stress_kpa", "tau_measured_kpa")
 
-#: moistures closer than this [%] are the same moisture content
-MOISTURE_TOL_PCT = 1e-6
+#: a decimal comma, accepted in semicolon-separated files only ("11,96", "-0,5", "1,5e3")
+_DECIMAL_COMMA = re.compile(r"^\s*[-+]?\d*,\d+(?:[eE][-+]?\d+)?\s*$")
 
 
 @dataclass(frozen=True)
@@ -112,38 +123,118 @@ def parse_number(
 
 
 def _fmt(x: float) -> str:
-    return f"{x:g}"
+    """Short (``%g``) unless that would hide a digit: 11.96001 stays 11.96001."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
 
 
 def same_moisture(a: float, b: float) -> bool:
-    return abs(a - b) <= MOISTURE_TOL_PCT
+    """Whether two moisture contents are one (their canonical keys are equal)."""
+    return moisture_key(a) == moisture_key(b)
+
+
+def same_load(a: float, b: float) -> bool:
+    """Whether two normal loads are one (their canonical keys are equal)."""
+    return load_key(a) == load_key(b)
+
+
+def _at(labels: Sequence[str] | None, i: int) -> str:
+    return f" ({labels[i]})" if labels is not None else ""
+
+
+def near_duplicate(kind: str, a: float, la: str, b: float, lb: str) -> str:
+    """The phrase naming two values of one moisture (``kind='moisture_pct'``) or one load that share a key."""
+    if a == b:
+        return f"{kind} {_fmt(a)} twice ({la} and {lb})"
+    decimals = MOISTURE_DECIMALS if kind == "moisture_pct" else LOAD_DECIMALS
+    return f"{kind} {_fmt(a)} ({la}) and {_fmt(b)} ({lb}), which are one value to {decimals} decimals"
 
 
 # --------------------------------------------------------------------------- CSV files
 
 
 def _read_csv(path: Path, required: Sequence[str], where: str) -> tuple[list[str], list[tuple[int, dict[str, str]]]]:
-    """Header and (line number, row) pairs of a CSV file, columns checked."""
+    """Header and (line number, row) pairs of a CSV file, columns checked.
+
+    Leading blank lines are skipped; the delimiter is ``;`` where the header
+    holds the required columns only when split at semicolons (then decimal
+    commas are turned into points), else ``,``.
+    """
     if not path.is_file():
         raise StudyError(f"{where}: CSV file {path} not found")
     try:
         with path.open(newline="", encoding="utf-8-sig") as fh:
-            reader = csv.DictReader(fh)
-            header = [h.strip() for h in (reader.fieldnames or [])]
-            reader.fieldnames = header
-            rows = [(reader.line_num, row) for row in reader]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+            lines = fh.read().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
         raise StudyError(f"{where}: cannot read CSV file {path}: {exc}") from exc
+    start = next((i for i, line in enumerate(lines) if line.strip()), len(lines))
+    head = lines[start] if start < len(lines) else ""
+    delimiter = ","
+    if ";" in head and all(c in [h.strip() for h in head.split(";")] for c in required):
+        delimiter = ";"
+    try:
+        reader = csv.reader(lines[start:], delimiter=delimiter)
+        records = [(start + reader.line_num, cells) for cells in reader]
+    except csv.Error as exc:
+        raise StudyError(f"{where}: cannot read CSV file {path}: {exc}") from exc
+    header = [h.strip() for h in records[0][1]] if records else []
+    seen: dict[str, int] = {}
+    for i, name in enumerate(header):
+        if name and name in seen:
+            raise StudyError(
+                f"{where}: CSV file {path} has column {name} twice (columns {seen[name] + 1} and {i + 1}); keep one"
+            )
+        seen[name] = i
     missing = [c for c in required if c not in header]
     if missing:
+        hint = "; columns are separated by ',' (or all by ';')" if ";" in head or "\t" in head else ""
         raise StudyError(
             f"{where}: CSV file {path} lacks column(s) {', '.join(missing)}; "
-            f"expected columns {', '.join(required)}, found {', '.join(header) or 'none'}"
+            f"expected columns {', '.join(required)}, found {', '.join(h for h in header if h) or 'none'}{hint}"
         )
-    rows = [(n, r) for n, r in rows if any((v or "").strip() for v in r.values() if isinstance(v, str))]
+    rows: list[tuple[int, dict[str, str]]] = []
+    for offset, cells in records[1:]:
+        if not any(c.strip() for c in cells):
+            continue
+        if len(cells) > len(header):
+            raise StudyError(
+                f"{where}: CSV file {path} line {offset} has {len(cells)} values but the header has {len(header)} "
+                f"columns; decimal commas need ';' between columns"
+            )
+        if delimiter == ";":
+            cells = [c.replace(",", ".") if _DECIMAL_COMMA.match(c) else c for c in cells]
+        rows.append((offset, {h: (cells[i] if i < len(cells) else None) for i, h in enumerate(header)}))
     if not rows:
         raise StudyError(f"{where}: CSV file {path} has a header but no data rows")
     return header, rows
+
+
+def read_materials(path: str | Path, where: str | None = None) -> list[tuple[int, dict[str, float | None]]]:
+    """``(line number, row)`` of each row of a materials CSV; see :func:`load_materials_csv`."""
+    path = Path(path)
+    where = where or str(path)
+    header, rows = _read_csv(path, MATERIALS_COLUMNS, where)
+    out = []
+    for line, row in rows:
+        loc = f"{where} line {line}"
+        out.append(
+            (
+                line,
+                {
+                    "moisture_pct": parse_number(row["moisture_pct"], f"{loc}: moisture_pct", nonnegative=True),
+                    "particle_density_kg_m3": parse_number(
+                        row["particle_density_kg_m3"], f"{loc}: particle_density_kg_m3", positive=True
+                    ),
+                    "particle_friction_angle_deg": parse_number(
+                        row["particle_friction_angle_deg"], f"{loc}: particle_friction_angle_deg", nonnegative=True
+                    ),
+                    "timestep_us": parse_number(
+                        row.get("timestep_us"), f"{loc}: timestep_us", positive=True, allow_none=True
+                    ),
+                },
+            )
+        )
+    return out
 
 
 def load_materials_csv(path: str | Path, where: str | None = None) -> list[dict[str, float | None]]:
@@ -155,23 +246,26 @@ def load_materials_csv(path: str | Path, where: str | None = None) -> list[dict[
     Raises:
         StudyError: missing file or column, a value that is not a positive number.
     """
+    return [row for _, row in read_materials(path, where)]
+
+
+def read_shear_strength(path: str | Path, where: str | None = None) -> list[tuple[int, dict[str, float]]]:
+    """``(line number, row)`` of each row of a shear-strength CSV; see :func:`load_shear_strength_csv`."""
     path = Path(path)
     where = where or str(path)
-    header, rows = _read_csv(path, MATERIALS_COLUMNS, where)
+    header, rows = _read_csv(path, SHEAR_COLUMNS, where)
     out = []
     for line, row in rows:
         loc = f"{where} line {line}"
         out.append(
-            {
-                "moisture_pct": parse_number(row["moisture_pct"], f"{loc}: moisture_pct", nonnegative=True),
-                "particle_density_kg_m3": parse_number(
-                    row["particle_density_kg_m3"], f"{loc}: particle_density_kg_m3", positive=True
-                ),
-                "particle_friction_angle_deg": parse_number(
-                    row["particle_friction_angle_deg"], f"{loc}: particle_friction_angle_deg", nonnegative=True
-                ),
-                "timestep_us": parse_number(row.get("timestep_us"), f"{loc}: timestep_us", positive=True, allow_none=True),
-            }
+            (
+                line,
+                {
+                    "moisture_pct": parse_number(row["moisture_pct"], f"{loc}: moisture_pct", nonnegative=True),
+                    "normal_stress_kpa": parse_number(row["normal_stress_kpa"], f"{loc}: normal_stress_kpa", positive=True),
+                    "tau_kpa": parse_number(row["tau_measured_kpa"], f"{loc}: tau_measured_kpa", positive=True),
+                },
+            )
         )
     return out
 
@@ -182,49 +276,91 @@ def load_shear_strength_csv(path: str | Path, where: str | None = None) -> list[
     Raises:
         StudyError: missing file or column, a load or tau that is not > 0.
     """
-    path = Path(path)
-    where = where or str(path)
-    header, rows = _read_csv(path, SHEAR_COLUMNS, where)
-    out = []
-    for line, row in rows:
-        loc = f"{where} line {line}"
-        out.append(
-            {
-                "moisture_pct": parse_number(row["moisture_pct"], f"{loc}: moisture_pct", nonnegative=True),
-                "normal_stress_kpa": parse_number(row["normal_stress_kpa"], f"{loc}: normal_stress_kpa", positive=True),
-                "tau_kpa": parse_number(row["tau_measured_kpa"], f"{loc}: tau_measured_kpa", positive=True),
-            }
-        )
-    return out
+    return [row for _, row in read_shear_strength(path, where)]
+
+
+#: one moisture's rows: (moisture, [(sigma, tau)], [label of each row])
+Group = tuple[float, list[tuple[float, float]], list[str]]
+
+
+def group_rows(rows: Sequence[Mapping[str, float]], where: str, labels: Sequence[str] | None = None) -> list[Group]:
+    """Shear-strength rows grouped by moisture key, file order, with each row's label.
+
+    Raises:
+        StudyError: two rows give moistures that differ but share a key
+            (18.7 and 18.7004): one of them is a typo, and merging them would
+            calibrate one moisture against the other's data.
+    """
+    labels = list(labels) if labels is not None else [f"row {i + 1}" for i in range(len(rows))]
+    groups: list[Group] = []
+    first: dict[float, str] = {}
+    for r, label in zip(rows, labels):
+        m = r["moisture_pct"]
+        for g_m, pts, lbls in groups:
+            if same_moisture(g_m, m):
+                if g_m != m:
+                    raise StudyError(
+                        f"{where} gives {near_duplicate('moisture_pct', g_m, first[moisture_key(g_m)], m, label)}; "
+                        f"write one moisture content the same way on every row"
+                    )
+                pts.append((r["normal_stress_kpa"], r["tau_kpa"]))
+                lbls.append(label)
+                break
+        else:
+            groups.append((m, [(r["normal_stress_kpa"], r["tau_kpa"])], [label]))
+            first[moisture_key(m)] = label
+    return groups
 
 
 def group_points(
     rows: Iterable[Mapping[str, float]], where: str
 ) -> list[tuple[float, list[tuple[float, float]]]]:
     """Shear-strength rows grouped by moisture: ``[(moisture, [(sigma, tau), ...])]``, file order."""
-    groups: list[tuple[float, list[tuple[float, float]]]] = []
-    for r in rows:
-        for m, pts in groups:
-            if same_moisture(m, r["moisture_pct"]):
-                pts.append((r["normal_stress_kpa"], r["tau_kpa"]))
-                break
-        else:
-            groups.append((r["moisture_pct"], [(r["normal_stress_kpa"], r["tau_kpa"])]))
-    return groups
+    return [(m, pts) for m, pts, _ in group_rows(list(rows), where)]
 
 
-def make_points(pairs: Iterable[tuple[float, float]], where: str) -> tuple[LabPoint, ...]:
-    """LabPoints sorted by normal stress; two points at one load are an error."""
-    pts = sorted((LabPoint(float(s), float(t)) for s, t in pairs), key=lambda p: p.normal_stress_kpa)
-    if not pts:
+def make_points(
+    pairs: Iterable[tuple[float, float]], where: str, labels: Sequence[str] | None = None
+) -> tuple[LabPoint, ...]:
+    """LabPoints sorted by normal stress; two points at one load (one load key) are an error.
+
+    Args:
+        pairs: ``(normal_stress_kpa, tau_kpa)`` in input order.
+        where: the file and field, for messages.
+        labels: where each pair comes from (``"[2]"``, ``"line 7"``), for messages.
+    """
+    items = [(LabPoint(float(s), float(t)), i) for i, (s, t) in enumerate(pairs)]
+    if not items:
         raise StudyError(f"{where} must hold at least one measured point, got none")
-    for a, b in zip(pts, pts[1:]):
-        if abs(a.normal_stress_kpa - b.normal_stress_kpa) <= 1e-9:
+    items.sort(key=lambda item: (load_key(item[0].normal_stress_kpa), item[0].normal_stress_kpa))
+    for (a, i), (b, j) in zip(items, items[1:]):
+        if same_load(a.normal_stress_kpa, b.normal_stress_kpa):
+            la = labels[i] if labels is not None else f"point {i + 1}"
+            lb = labels[j] if labels is not None else f"point {j + 1}"
+            if j < i:
+                (a, la), (b, lb) = (b, lb), (a, la)
+            x, y = a.normal_stress_kpa, b.normal_stress_kpa
+            same = "" if x == y else f", which are one load to {LOAD_DECIMALS} decimals"
             raise StudyError(
-                f"{where} has two points at normal_stress_kpa {_fmt(a.normal_stress_kpa)}; "
+                f"{where} has two points at normal_stress_kpa {_fmt(x)} ({la}) and {_fmt(y)} ({lb}){same}; "
                 f"give one (averaged) peak stress per load"
             )
-    return tuple(pts)
+    return tuple(p for p, _ in items)
+
+
+#: the failure envelope (Eq. 1) is a line through the (sigma, tau_max) points: two loads at least
+MIN_LOADS = 2
+
+
+def envelope_problem(points: Sequence[LabPoint]) -> str | None:
+    """Why ``points`` cannot give a failure envelope (fewer than MIN_LOADS distinct loads), or None."""
+    if len(points) >= MIN_LOADS:
+        return None
+    loads = ", ".join(f"{_fmt(p.normal_stress_kpa)} kPa" for p in points) or "none"
+    return (
+        f"has {len(points)} normal load ({loads}); the failure envelope (Eq. 1) is fitted through at least "
+        f"{MIN_LOADS} distinct normal loads per moisture content"
+    )
 
 
 # --------------------------------------------------------------------------- raw curves

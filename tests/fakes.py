@@ -38,6 +38,7 @@ def analytic_tau_kpa(normal_stress_kpa: float, cohesion_pa: float, eta: float) -
 class AnalyticBackend(Backend):
     name = "analytic"
     supported_effects = frozenset()
+    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa"}
 
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
         p = test.particle

@@ -401,7 +401,7 @@ MALFORMED = [
     ("threads-zero", _set("backend.threads", 0), ["backend.threads must be >= 1, got 0"]),
     ("timeout-zero", _set("backend.timeout_s", 0), ["backend.timeout_s must be > 0, got 0"]),
     ("executor-kind", _set("executor.kind", "slurm"), ["executor.kind must be one of local, dask, got 'slurm'"]),
-    ("address-local", _set("executor.address", "tcp://h:8786"), ["executor.address is only used with kind: dask"]),
+    ("address-local", _set("executor.address", "tcp://h:8786"), ["executor.address applies to kind 'dask' only", "remove address or set kind: dask"]),
     ("storage-url", _set("storage", "not a url"), ["storage must be an SQLAlchemy URL"]),
     ("name-chars", _set("name", "my study/1"), ["name must hold only letters"]),
     ("damping-1", _set("apparatus.damping", 1.0), ["apparatus.damping must be in [0, 1)"]),

@@ -47,6 +47,8 @@ class Backend:
     name: ClassVar[str] = "base"
     supported_effects: ClassVar[frozenset[str]] = frozenset()
     accepts_packing: ClassVar[bool] = True
+    #: constructor options a study may give under backend.options (checked when the study is read)
+    option_names: ClassVar[frozenset[str]] = frozenset({"keep_workdir", "workdir_root"})
 
     def __init__(self, keep_workdir: bool = False, workdir_root: str | Path | None = None, **options: Any) -> None:
         self.keep_workdir = keep_workdir

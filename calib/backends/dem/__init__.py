@@ -44,6 +44,7 @@ class DemBackend(Backend):
         {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis", "wall_friction_deg", "consolidation_cohesion"}
     )
     accepts_packing: ClassVar[bool] = True
+    option_names: ClassVar[frozenset[str]] = Backend.option_names | {"cache_dir"}
 
     def __init__(self, keep_workdir: bool = False, workdir_root: str | Path | None = None, cache_dir: str | Path | None = None, **options: Any) -> None:
         super().__init__(keep_workdir=keep_workdir, workdir_root=workdir_root, **options)

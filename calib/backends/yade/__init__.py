@@ -78,6 +78,7 @@ class YadeBackend(Backend):
     name: ClassVar[str] = "yade"
     supported_effects: ClassVar[frozenset[str]] = frozenset({"bond_reformation", "wall_friction_deg"})
     accepts_packing: ClassVar[bool] = True
+    option_names: ClassVar[frozenset[str]] = Backend.option_names | {"yade_executable", "timeout_s", "deposit_with"}
 
     def __init__(
         self,
