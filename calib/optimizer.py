@@ -18,17 +18,35 @@ order, every earlier trial. That makes three promises easy to keep:
   among the trials before it, or :data:`FAILED_PENALTY` if none has finished.
   That steers the search away from regions where the simulation breaks without
   inventing a value better than anything observed.
+
+The surrogate's kernel hyper-parameters (amplitude, one length scale per
+parameter, noise level) are what made a proposal slow: maximising the
+marginal likelihood costs O(n^3) per iteration. They are fitted afresh at every
+proposal only while the history is short (fewer than :data:`REFIT_EVERY_BELOW`
+trials); after that they are fitted at fixed *checkpoints* (history lengths
+24, 32, 48, 64, 96, 128, 192, ...; see :func:`checkpoint`) on the trials
+before the checkpoint, told as proposal ``checkpoint`` would tell them, and
+every proposal until the next checkpoint reuses them, recomputing only the
+GP posterior on the whole history. A checkpoint's fit starts from the
+default kernel and from the previous checkpoint's optimum and keeps the one of
+higher likelihood. All of it is a function of the trial history alone: fits
+are cached in the process only under the exact data they were computed from,
+so a resumed study (empty cache) proposes what an uninterrupted one did.
 """
 
 from __future__ import annotations
 
+import copy
+import functools
 import hashlib
 import math
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from calib.study import OptimizerSpec, ParameterSpace
 
@@ -58,18 +76,134 @@ def _random_state(seed: int, moisture_pct: float) -> int:
 ACQ_POINTS = 2000
 
 
-def _gp(dims, random_state: int):
-    """skopt's GP (Matern 5/2, fitted noise) with one hyper-parameter fit per proposal.
+#: below this many trials in the history the kernel hyper-parameters are fitted
+#: afresh at every proposal, as skopt does (cheap for short histories): a study
+#: of at most this many trials per moisture content proposes as it did before
+#: checkpoints existed (checked: the same 23 proposals with the old code).
+REFIT_EVERY_BELOW = 24
 
-    skopt restarts the kernel fit twice by default; the fit on a history is
-    redone at every proposal anyway, so one start is enough and three times cheaper.
+#: bounds of the kernel hyper-parameters in the fit (skopt's own, cook_estimator)
+_AMPLITUDE_BOUNDS = (0.01, 1000.0)
+_LENGTH_SCALE_BOUNDS = (0.01, 100.0)
+_NOISE_BOUNDS = (1e-5, 1e5)
+
+#: checkpoint fits kept in memory per optimiser (the newest ones)
+_FIT_CACHE_SIZE = 16
+
+
+def checkpoint(n: int) -> int:
+    """The history length whose fit gives the hyper-parameters of the proposal after ``n`` trials.
+
+    ``n`` itself below :data:`REFIT_EVERY_BELOW`; from there the largest number
+    ``<= n`` of the form 2^j or 3 * 2^j (24, 32, 48, 64, 96, 128, 192, 256, ...):
+    the hyper-parameters are refitted each time the history has grown by a
+    third or a half, so their cost per proposal stays bounded as the history grows.
+    """
+    if n < REFIT_EVERY_BELOW:
+        return n
+    p = 1 << (n.bit_length() - 1)  # the largest power of two <= n
+    return 3 * p // 2 if 3 * p // 2 <= n else p
+
+
+def _previous_checkpoint(c: int) -> int | None:
+    """The checkpoint before checkpoint ``c`` (None for the first)."""
+    if c <= REFIT_EVERY_BELOW:
+        return None
+    return checkpoint(c - 1)
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """A fitted GP kernel: ``amplitude * Matern52(length_scales) + WhiteKernel(noise)``.
+
+    In skopt's frame: parameters mapped to [0, 1] (log scale where the study
+    says so), objective normalised to zero mean and unit variance.
+    """
+
+    amplitude: float
+    length_scales: tuple[float, ...]
+    noise: float
+    log_marginal_likelihood: float
+
+    def kernel(self, fixed: bool):
+        """The kernel with these values: as a start of a fit, or ``fixed`` for a posterior."""
+        from skopt.learning.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+        n = len(self.length_scales)
+        return ConstantKernel(self.amplitude, "fixed" if fixed else _AMPLITUDE_BOUNDS) * Matern(
+            length_scale=np.array(self.length_scales),
+            length_scale_bounds="fixed" if fixed else [_LENGTH_SCALE_BOUNDS] * n,
+            nu=2.5,
+        ) + WhiteKernel(self.noise, "fixed" if fixed else _NOISE_BOUNDS)
+
+
+def _gp(dims, random_state: int, start: Hyperparameters | None = None):
+    """skopt's GP (Matern 5/2, fitted noise) with one hyper-parameter fit per ``fit``.
+
+    skopt restarts the kernel fit twice by default; one start is enough here:
+    short histories are refitted at every proposal anyway, and a checkpoint fit
+    also starts from the previous checkpoint's optimum. ``start``: begin the fit
+    there instead of skopt's default kernel.
     """
     from skopt.space import Space
     from skopt.utils import cook_estimator
 
     gp = cook_estimator("GP", space=Space(dims), random_state=random_state)
     gp.set_params(n_restarts_optimizer=0)
+    if start is not None:
+        gp.set_params(kernel=start.kernel(fixed=False))
     return gp
+
+
+def _fitted(gp) -> Hyperparameters:
+    """The hyper-parameters a fitted skopt GP ended with."""
+    product = gp.kernel_.k1  # ConstantKernel * Matern; k2 is the WhiteKernel skopt zeroes after the fit
+    return Hyperparameters(
+        amplitude=float(product.k1.constant_value),
+        length_scales=tuple(float(v) for v in np.atleast_1d(product.k2.length_scale)),
+        noise=float(gp.noise_),
+        log_marginal_likelihood=float(gp.log_marginal_likelihood_value_),
+    )
+
+
+def _posterior_gp(hp: Hyperparameters):
+    """A GP with the kernel of ``hp`` held fixed: ``fit`` is one Cholesky factorisation."""
+    return _fixed_gp_class()(kernel=hp.kernel(fixed=True), normalize_y=True, noise="gaussian", optimizer=None)
+
+
+@functools.cache
+def _fixed_gp_class():
+    from skopt.learning import GaussianProcessRegressor
+
+    class FixedKernelGP(_FastStdMixin, GaussianProcessRegressor):
+        """skopt's GP, fitted with the kernel it is given (``optimizer=None``), predicting through BLAS."""
+
+    return FixedKernelGP
+
+
+class _FastStdMixin:
+    """skopt's ``predict(X, return_std=True)`` with the variance by one triangular solve.
+
+    skopt evaluates ``einsum('ki,kj,ij->k', K*, K*, K^-1)``, a loop of
+    O(points x n^2) without BLAS (0.1 s per call at 200 trials, three calls per
+    proposal under gp_hedge); ``v = L^-1 K*^T`` and ``var = k** - |v|^2`` is
+    the same quantity (Rasmussen & Williams, Algorithm 2.1) through BLAS.
+    """
+
+    def predict(self, X, return_std=False, return_cov=False, return_mean_grad=False, return_std_grad=False):
+        if not return_std or return_cov or return_mean_grad or return_std_grad or not hasattr(self, "X_train_"):
+            return super().predict(X, return_std=return_std, return_cov=return_cov,  # type: ignore[misc]
+                                   return_mean_grad=return_mean_grad, return_std_grad=return_std_grad)
+        from scipy.linalg import solve_triangular
+        from sklearn.utils import check_array
+
+        X = check_array(X)
+        k_trans = self.kernel_(X, self.X_train_)
+        mean = self.y_train_std_ * (k_trans @ self.alpha_) + self.y_train_mean_
+        v = solve_triangular(self.L_, k_trans.T, lower=True, check_finite=False)
+        var = self.kernel_.diag(X) - np.einsum("ij,ij->j", v, v)
+        var = np.maximum(var, 0.0) * self.y_train_std_**2
+        return mean, np.sqrt(var)
 
 
 def _dimensions(space: ParameterSpace):
@@ -95,6 +229,9 @@ class CandidateOptimizer:
         self.spec = spec
         self.moisture_pct = moisture_pct
         self.random_state = _random_state(spec.seed, moisture_pct)
+        self._pristine = None  # skopt Optimizer with its initial design drawn, copied per proposal
+        # checkpoint fits, keyed by the exact data they were fitted on (a cache, never a source of truth)
+        self._fits: OrderedDict[bytes, Hyperparameters] = OrderedDict()
 
     # ------------------------------------------------------------------ the rule
     def ready(self, history: Sequence[Observation]) -> bool:
@@ -130,41 +267,109 @@ class CandidateOptimizer:
         Raises:
             ValueError: if :meth:`ready` is false for this history.
         """
-        from skopt import Optimizer
-
         if not self.ready(history):
             raise ValueError("proposal requested before the batch window allows it")
         names = self.space.names
-        dims = _dimensions(self.space)
-        opt = Optimizer(
-            dims,
-            base_estimator=_gp(dims, self.random_state),
-            n_initial_points=self.spec.initial_points,
-            initial_point_generator=self.spec.initial_point_generator,
-            acq_func=self.spec.acquisition,
-            acq_optimizer="sampling",
-            acq_optimizer_kwargs={"n_points": ACQ_POINTS},
-            random_state=self.random_state,
-        )
-        if history:
-            xs = [[float(h.values[n]) for n in names] for h in history]
-            ys = self.told(history)
+        # one BLAS thread: the proposal's matrices are small, and on a machine whose
+        # cores run simulations extra threads only fight them (and round differently)
+        with threadpool_limits(limits=1, user_api="blas"):
+            hp = self.hyperparameters(history)
+            opt = self._optimizer(None if hp is None else _posterior_gp(hp))
+            if history:
+                xs = [[float(h.values[n]) for n in names] for h in history]
+                ys = self.told(history)
+                try:
+                    self._tell(opt, xs, ys)
+                except np.linalg.LinAlgError:
+                    # the checkpoint's kernel is singular on this history: fit this one afresh
+                    opt = self._optimizer(None)
+                    self._tell(opt, xs, ys)
             with warnings.catch_warnings():
-                # skopt warns when GP proposes a point it already has; it then
-                # picks a random one itself, which is what we want.
                 warnings.simplefilter("ignore")
-                opt.tell(xs, ys)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            x = opt.ask()
+                x = opt.ask()
         return {n: float(v) for n, v in zip(names, x)}
 
-    def best(self, history: Sequence[Observation]) -> tuple[int, Observation] | None:
-        """(index, observation) of the best finished trial, or None."""
-        scored = [(i, h) for i, h in enumerate(history) if h.finished and h.objective is not None]
-        if not scored:
+    def hyperparameters(self, history: Sequence[Observation]) -> Hyperparameters | None:
+        """The fixed kernel of proposal ``len(history)``; None if it fits its own (or fits no GP).
+
+        From :data:`REFIT_EVERY_BELOW` trials on (and once the initial design is
+        told) this is the fit at :func:`checkpoint` of ``len(history)``: a
+        function of ``history[:checkpoint]`` only.
+        """
+        k = len(history)
+        if k < REFIT_EVERY_BELOW or k < self.spec.initial_points:
             return None
-        return min(scored, key=lambda p: (p[1].objective, p[0]))
+        return self._checkpoint_fit(history, checkpoint(k))
+
+    # ------------------------------------------------------------------ internals
+    def _optimizer(self, estimator):
+        """A fresh skopt Optimizer (initial design drawn, nothing told), with ``estimator`` if given.
+
+        Building one draws the Latin hypercube (1000 maximin iterations, 0.1 s),
+        so the first is kept and copied: a copy is in the same state, random
+        generator included, as a newly built one.
+        """
+        if self._pristine is None:
+            from skopt import Optimizer
+
+            dims = _dimensions(self.space)
+            self._pristine = Optimizer(
+                dims,
+                base_estimator=_gp(dims, self.random_state),
+                n_initial_points=self.spec.initial_points,
+                initial_point_generator=self.spec.initial_point_generator,
+                acq_func=self.spec.acquisition,
+                acq_optimizer="sampling",
+                acq_optimizer_kwargs={"n_points": ACQ_POINTS},
+                random_state=self.random_state,
+            )
+        opt = copy.deepcopy(self._pristine)
+        if estimator is not None:
+            opt.base_estimator_ = estimator  # both are skopt GPs: the space's normalisation is the same
+        return opt
+
+    @staticmethod
+    def _tell(opt, xs, ys) -> None:
+        with warnings.catch_warnings():
+            # skopt warns when GP proposes a point it already has; it then
+            # picks a random one itself, which is what we want.
+            warnings.simplefilter("ignore")
+            opt.tell(xs, ys)
+
+    def _checkpoint_fit(self, history: Sequence[Observation], c: int) -> Hyperparameters:
+        """Hyper-parameters fitted on the first ``c`` trials, told as proposal ``c`` tells them.
+
+        Two starts, skopt's default kernel and the previous checkpoint's
+        optimum (itself a function of the trials before it); the higher
+        marginal likelihood wins, the default start on a tie.
+        """
+        names = self.space.names
+        xs = np.array([[float(h.values[n]) for n in names] for h in history[:c]], dtype=float)
+        ys = np.array(self.told(history[:c]), dtype=float)
+        key = hashlib.sha256(np.int64(c).tobytes() + xs.tobytes() + ys.tobytes()).digest()
+        if key in self._fits:
+            self._fits.move_to_end(key)
+            return self._fits[key]
+        prev = _previous_checkpoint(c)
+        starts: list[Hyperparameters | None] = [None]
+        if prev is not None:
+            starts.append(self._checkpoint_fit(history, prev))
+        dims = _dimensions(self.space)
+        xt = self._optimizer(None).space.transform(xs.tolist())
+        best: Hyperparameters | None = None
+        for start in starts:
+            gp = _gp(dims, self.random_state, start)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # ConvergenceWarning at a bound is skopt's usual
+                gp.fit(xt, ys)
+            hp = _fitted(gp)
+            if best is None or hp.log_marginal_likelihood > best.log_marginal_likelihood:
+                best = hp
+        assert best is not None
+        self._fits[key] = best
+        while len(self._fits) > _FIT_CACHE_SIZE:
+            self._fits.popitem(last=False)
+        return best
 
 
 def objective_trace(history: Sequence[Observation]) -> np.ndarray:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
 
-from calib.optimizer import FAILED_PENALTY, CandidateOptimizer, Observation
+import calib.optimizer as optimizer_mod
+from calib.optimizer import FAILED_PENALTY, REFIT_EVERY_BELOW, CandidateOptimizer, Observation, checkpoint
 from calib.study import Dimension, OptimizerSpec, ParameterSpace
 
 SPACE = ParameterSpace((Dimension("cohesion_pa", 1e3, 1e6, "log"), Dimension("eta", 0.0, 0.3, "linear")))
@@ -99,3 +101,121 @@ def test_batch_proposals_are_distinct():
         history.append(Observation(opt.propose(history), None, False))
     pts = np.array([[h.values["cohesion_pa"], h.values["eta"]] for h in history])
     assert len({tuple(p) for p in pts}) == 3
+
+
+# --------------------------------------------------------------------------- kernel fits at checkpoints
+
+LONG = OptimizerSpec(initial_points=5, budget=50, acquisition="gp_hedge", seed=2, batch_size=2)
+
+
+@pytest.fixture(scope="module")
+def long_run() -> list[Observation]:
+    """50 trials proposed by one optimiser, its cache of checkpoint fits warm throughout."""
+    return drive(CandidateOptimizer(SPACE, LONG, 14.3), 50)
+
+
+def with_objective(history: list[Observation], i: int, objective: float | None) -> list[Observation]:
+    out = list(history)
+    out[i] = Observation(out[i].values, objective, True)
+    return out
+
+
+def test_checkpoints_are_every_length_then_powers_of_two_and_their_halves():
+    assert [checkpoint(n) for n in range(REFIT_EVERY_BELOW)] == list(range(REFIT_EVERY_BELOW))
+    assert REFIT_EVERY_BELOW == 24
+    expected = {24: 24, 31: 24, 32: 32, 47: 32, 48: 48, 63: 48, 64: 64, 95: 64, 96: 96, 127: 96,
+                128: 128, 191: 128, 192: 192, 200: 192, 255: 192, 256: 256, 384: 384, 1000: 768}
+    assert {n: checkpoint(n) for n in expected} == expected
+    for n in range(REFIT_EVERY_BELOW, 2000):
+        c = checkpoint(n)
+        assert c <= n < 1.5 * c and checkpoint(c) == c  # refitted once the history grows by half at most
+
+
+def test_short_histories_fit_their_own_kernel(long_run):
+    opt = CandidateOptimizer(SPACE, LONG, 14.3)
+    assert all(opt.hyperparameters(long_run[:k]) is None for k in range(REFIT_EVERY_BELOW))
+    assert opt.hyperparameters(long_run[:REFIT_EVERY_BELOW]) is not None
+
+
+def test_kernel_between_checkpoints_is_the_checkpoint_fit(long_run):
+    opt = CandidateOptimizer(SPACE, LONG, 14.3)
+    at_24 = opt.hyperparameters(long_run[:24])
+    assert all(opt.hyperparameters(long_run[:k]) == at_24 for k in range(25, 32))
+    assert opt.hyperparameters(long_run[:32]) != at_24
+    assert len(at_24.length_scales) == 2 and at_24.amplitude > 0 and at_24.noise > 0
+    # a function of the trials before the checkpoint only: trial 27 moves the proposal (to near it), not the kernel
+    moved = with_objective(long_run[:30], 27, 0.0)  # a new best
+    assert opt.hyperparameters(moved) == at_24
+    assert opt.propose(moved) != opt.propose(long_run[:30])
+    # ... while trial 3 is one of them
+    assert opt.hyperparameters(with_objective(long_run[:30], 3, 80.0)) != at_24
+
+
+def test_checkpoint_fit_tells_what_proposal_checkpoint_told(long_run):
+    """With batch_size 2, trial 23 is a constant lie at proposal 24, so its real value never enters that fit."""
+    opt = CandidateOptimizer(SPACE, LONG, 14.3)
+    at_24 = opt.hyperparameters(long_run[:30])
+    assert opt.hyperparameters(with_objective(long_run[:30], 23, 80.0)) == at_24
+    assert opt.hyperparameters(with_objective(long_run[:30], 22, 80.0)) != at_24
+
+
+def test_checkpoint_fit_is_no_worse_than_skopts_own_fit(long_run):
+    """The default start is one of the two starts, so the likelihood is at least skopt's (one start)."""
+    opt = CandidateOptimizer(SPACE, LONG, 14.3)
+    hp = opt.hyperparameters(long_run[:48])
+    dims = optimizer_mod._dimensions(SPACE)
+    gp = optimizer_mod._gp(dims, opt.random_state)
+    xs = [[h.values[n] for n in SPACE.names] for h in long_run[:48]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gp.fit(opt._optimizer(None).space.transform(xs), opt.told(long_run[:48]))
+    assert hp.log_marginal_likelihood >= gp.log_marginal_likelihood_value_ - 1e-9
+
+
+def test_resumed_optimiser_with_nothing_cached_proposes_the_same(long_run):
+    """The run's proposals were made with a warm cache; a fresh optimiser per proposal makes them again."""
+    for k in (5, 23, 24, 33, 47, 48, 49):
+        assert CandidateOptimizer(SPACE, LONG, 14.3).propose(long_run[:k]) == long_run[k].values
+
+
+def test_failed_trials_before_a_checkpoint_are_told_the_worst_seen(long_run):
+    opt = CandidateOptimizer(SPACE, LONG, 14.3)
+    h = with_objective(with_objective(long_run[:30], 10, None), 20, math.nan)
+    ys = opt.told(h[:24])
+    assert ys[10] == max(ys[:10]) and ys[20] == max(ys[:20]) and all(math.isfinite(y) for y in ys)
+    hp = opt.hyperparameters(h)
+    assert all(math.isfinite(v) for v in (hp.amplitude, hp.noise, hp.log_marginal_likelihood, *hp.length_scales))
+    v = opt.propose(h)
+    assert 1e3 <= v["cohesion_pa"] <= 1e6 and 0.0 <= v["eta"] <= 0.3
+
+
+def test_singular_checkpoint_kernel_falls_back_to_a_fit_of_its_own(long_run, monkeypatch):
+    refit = CandidateOptimizer(SPACE, LONG, 14.3)
+    monkeypatch.setattr(optimizer_mod, "REFIT_EVERY_BELOW", 10**9)
+    expected = refit.propose(long_run[:30])  # every proposal fits its own kernel
+    monkeypatch.undo()
+
+    class Singular(optimizer_mod._fixed_gp_class()):
+        def fit(self, X, y):
+            raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(optimizer_mod, "_posterior_gp", lambda hp: Singular(kernel=hp.kernel(fixed=True)))
+    assert CandidateOptimizer(SPACE, LONG, 14.3).propose(long_run[:30]) == expected
+
+
+def test_fixed_kernel_gp_predicts_what_skopts_gp_predicts():
+    from skopt.learning import GaussianProcessRegressor
+
+    rng = np.random.default_rng(4)
+    X, y = rng.uniform(size=(60, 2)), rng.normal(size=60) * 7 + 20
+    hp = optimizer_mod.Hyperparameters(3.0, (0.4, 1.7), 0.05, 0.0)
+    fast = optimizer_mod._posterior_gp(hp).fit(X, y)
+    ref = GaussianProcessRegressor(kernel=hp.kernel(fixed=True), normalize_y=True, noise="gaussian",
+                                   optimizer=None).fit(X, y)
+    Xq = rng.uniform(size=(500, 2))
+    m1, s1 = fast.predict(Xq, return_std=True)
+    m2, s2 = ref.predict(Xq, return_std=True)
+    assert fast.noise_ == pytest.approx(0.05) and ref.noise_ == pytest.approx(0.05)
+    np.testing.assert_allclose(m1, m2, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(s1, s2, rtol=1e-7, atol=1e-9)
+    assert s1.min() > 0 and np.all(fast.predict(Xq) == m1)
