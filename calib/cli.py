@@ -118,11 +118,21 @@ def cmd_export(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from calib.report import write_report
+    from calib.report import watch_report, write_report
 
     study = _load(args)
-    out = write_report(study, args.output)
-    print(f"wrote report to {out}")
+    if args.every is not None and not args.watch:
+        raise CalibError("--every needs --watch (it sets how often --watch rewrites the page)")
+    if not args.watch:
+        out = write_report(study, args.output)
+        print(f"wrote {out / 'index.html'} (and the PNGs beside it)")
+        return 0
+
+    def written(out, prog) -> None:
+        print(f"{prog.written_at:%H:%M:%S} wrote {out / 'index.html'}: {prog.state}, "
+              f"{sum(prog.done.values())}/{prog.budget * len(prog.done)} trials", flush=True)
+
+    watch_report(study, args.output, every_s=args.every if args.every is not None else 10.0, on_write=written)
     return 0
 
 
@@ -218,8 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("-o", "--output", help="file to write (default: standard output)")
     sp.set_defaults(func=cmd_export)
 
-    sp = study_cmd("report", "the table plus PNG plots (convergence, envelopes, shear curves, fits)")
+    sp = study_cmd("report", "one self-contained page (index.html) with the table, the fits and per moisture the "
+                             "envelopes, convergence, shear curves and failed trials, plus the PNG plots")
     sp.add_argument("-o", "--output", help="directory (default: <study>_report beside the study file)")
+    sp.add_argument("--budget", type=int, help="budget the page counts trials against (default: the study's)")
+    sp.add_argument("--watch", action="store_true", help="rewrite the page every --every seconds until the study finishes")
+    sp.add_argument("--every", type=float, metavar="N", help="seconds between rewrites with --watch (default 10)")
     sp.set_defaults(func=cmd_report)
 
     sp = study_cmd("simulate", "run one shear test and print tau_max, the displacement at peak, counts and timings")
