@@ -198,6 +198,13 @@ def cmd_db(args) -> int:
     return 0
 
 
+def cmd_schema(args) -> int:
+    from calib.study import json_schema
+
+    print(json.dumps(json_schema(), indent=2))
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -247,6 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--threads", type=int, help="engine threads")
     sp.add_argument("--json", help="write the whole result to this JSON file")
     sp.set_defaults(func=cmd_simulate)
+
+    sp = sub.add_parser("schema", help="print the study file's JSON Schema (draft 2020-12) for editors",
+                        description="Print the JSON Schema (draft 2020-12) of a study file, for editors to check and complete it.")
+    sp.set_defaults(func=cmd_schema)
 
     db = sub.add_parser("db", help="trial store schema: upgrade | current")
     dbs = db.add_subparsers(dest="db_command", required=True)

@@ -8,6 +8,8 @@ number and the seed-to-seed spread. The numbers here are tuned there.
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import math
 from typing import Any
 
 from calib.shear import Fidelity
@@ -34,26 +36,70 @@ PRESETS: dict[str, Fidelity] = {
 }
 
 
-def resolve(spec: str | dict[str, Any] | Fidelity, where: str = "fidelity") -> Fidelity:
-    """A Fidelity from a preset name, a dict ``{preset: NAME, **overrides}``, or itself."""
-    if isinstance(spec, Fidelity):
-        return spec
-    if isinstance(spec, str):
-        spec = {"preset": spec}
-    if not isinstance(spec, dict):
-        raise StudyError(f"{where} must be a preset name or a mapping, got {type(spec).__name__}")
-    spec = dict(spec)
-    name = spec.pop("preset", "paper")
-    if name not in PRESETS:
-        raise StudyError(f"{where}: unknown preset '{name}'; expected one of {', '.join(PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(Fidelity)} - {"name"}
-    for key in spec:
-        if key not in fields:
-            import difflib
+def _checked(value: Any, where: str, integer: bool) -> float | int:
+    """A finite positive number (an integer >= 1 if ``integer``); PyYAML's ``1e6`` string is read as the number."""
+    x: float | None = None
+    if isinstance(value, str):
+        try:
+            x = float(value)
+        except ValueError:
+            x = None
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        x = float(value)
+    if x is None:
+        raise StudyError(f"{where} must be {'an integer' if integer else 'a number'}, got {_shown(value)}")
+    if not math.isfinite(x):
+        raise StudyError(f"{where} must be a finite number, got {value!r}")
+    if integer and not (x.is_integer() and x >= 1):
+        raise StudyError(f"{where} must be an integer >= 1, got {value!r}")
+    if not x > 0:
+        raise StudyError(f"{where} must be > 0, got {x:g}")
+    return int(x) if integer else x
 
-            close = difflib.get_close_matches(key, sorted(fields), n=1)
-            hint = f"; did you mean '{close[0]}'?" if close else f"; expected one of {', '.join(sorted(fields))}"
-            raise StudyError(f"{where}.{key}: unknown fidelity field{hint}")
-    base = PRESETS[name]
-    label = name if not spec else f"{name}+custom"
-    return dataclasses.replace(base, name=label, **spec)
+
+def resolve(spec: str | dict[str, Any] | Fidelity, where: str = "fidelity") -> Fidelity:
+    """A checked Fidelity from a preset name, a mapping ``{preset: NAME, **overrides}``, or itself.
+
+    Raises:
+        StudyError: one line naming ``where`` and the field: an unknown preset
+            or field ("did you mean"), a key that is not a name, an override
+            that is not a positive number (``deposit_max_steps``: an integer >= 1).
+    """
+    fields = [f.name for f in dataclasses.fields(Fidelity) if f.name != "name"]
+    if isinstance(spec, Fidelity):
+        base, overrides, label = spec, {f: getattr(spec, f) for f in fields}, spec.name
+    else:
+        if isinstance(spec, str):
+            spec = {"preset": spec}
+        if not isinstance(spec, dict):
+            raise StudyError(f"{where} must be a preset name ({', '.join(PRESETS)}) or a mapping, got {_shown(spec)}")
+        spec = dict(spec)
+        for key in spec:
+            if not isinstance(key, str):
+                raise StudyError(f"{where} has a key {key!r} that is not a name; keys are preset, {', '.join(fields)}")
+        name = spec.pop("preset", "paper")
+        if not isinstance(name, str):
+            raise StudyError(f"{where}.preset must be a preset name ({', '.join(PRESETS)}), got {_shown(name)}")
+        if name not in PRESETS:
+            close = difflib.get_close_matches(name, list(PRESETS), n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise StudyError(f"{where}: unknown preset '{name}'; expected one of {', '.join(PRESETS)}{hint}")
+        for key in spec:
+            if key not in fields:
+                close = difflib.get_close_matches(key, sorted(fields), n=1)
+                hint = f"; did you mean '{close[0]}'?" if close else f"; expected one of {', '.join(sorted(fields))}"
+                raise StudyError(f"{where}.{key}: unknown fidelity field{hint}")
+        base, overrides = PRESETS[name], spec
+        label = name if not spec else f"{name}+custom"
+    checked = {k: _checked(v, f"{where}.{k}", integer=k == "deposit_max_steps") for k, v in overrides.items()}
+    return dataclasses.replace(base, name=label, **checked)
+
+
+def _shown(value: Any) -> str:
+    if value is None:
+        return "nothing (null)"
+    if isinstance(value, list):
+        return f"a list {value!r}"
+    if isinstance(value, dict):
+        return "a mapping"
+    return f"{type(value).__name__} {value!r}"

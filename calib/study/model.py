@@ -195,7 +195,7 @@ class Study:
             elif key in self._EXECUTOR_KEYS:
                 exe[key] = value
             elif key == "fidelity":
-                fid = sections.check_fidelity(fidelity_mod.resolve(value, where="--fidelity"), "--fidelity")
+                fid = fidelity_mod.resolve(value, where="--fidelity")
                 physics.check_box(Ctx("override"), self.particle, self.box, fid, "--fidelity")
                 physics.check_timestep_factor(Ctx("override"), fid, "--fidelity")
                 backend["fidelity"] = fid

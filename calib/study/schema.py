@@ -63,11 +63,14 @@ def field_schema(f: Field, nullable: bool | None = None) -> dict[str, Any]:
     return s
 
 
-def section_schema(fields: Iterable[Field], extra: dict[str, Any] | None = None, description: str = "") -> dict[str, Any]:
+def section_schema(
+    fields: Iterable[Field], extra: dict[str, Any] | None = None, description: str = "", nullable: bool = False
+) -> dict[str, Any]:
+    """An object of ``fields`` (plus ``extra`` properties); ``nullable``: an optional section may be left empty."""
     fields = list(fields)
     props = {f.name: field_schema(f) for f in fields}
     props.update(extra or {})
-    s: dict[str, Any] = {"type": "object", "additionalProperties": False, "properties": props}
+    s: dict[str, Any] = {"type": ["object", "null"] if nullable else "object", "additionalProperties": False, "properties": props}
     required = [f.name for f in fields if f.required]
     if required:
         s["required"] = required
@@ -173,10 +176,10 @@ def json_schema() -> dict[str, Any]:
         sections.EFFECTS_FIELDS,
         {"young_modulus_moisture": {**section_schema(sections.YOUNG_FIELDS), "description": "young_pa(x) = young_pa + slope (x - reference)"}},
         "physical effects beyond the paper's model; all off by default",
+        nullable=True,
     )
     return {
         "$schema": DRAFT,
-        "$id": "https://calib.invalid/study.schema.json",
         "title": "calib study file",
         "description": "A calibration study of DEM micromechanical parameters against direct shear box tests.",
         "type": "object",
@@ -186,14 +189,14 @@ def json_schema() -> dict[str, Any]:
             "name": {"type": "string", "pattern": sections.NAME_RE.pattern, "description": "letters, digits, '.', '_', '-'"},
             "description": {"type": ["string", "null"]},
             "material": section_schema(sections.MATERIAL_FIELDS, description="the particles"),
-            "wall": section_schema(sections.WALL_FIELDS, description="the box walls (default: the paper's steel)"),
-            "apparatus": section_schema(sections.APPARATUS_FIELDS, description="the shear box (default: the paper's 60 x 60 x 30 mm)"),
+            "wall": section_schema(sections.WALL_FIELDS, description="the box walls (default: the paper's steel)", nullable=True),
+            "apparatus": section_schema(sections.APPARATUS_FIELDS, description="the shear box (default: the paper's 60 x 60 x 30 mm)", nullable=True),
             "lab": lab,
             "parameters": parameters,
             "objective": {"enum": [*OBJECTIVES, None], "description": "how the relative errors of Eq. 25 over the loads combine"},
-            "optimizer": section_schema(sections.OPTIMIZER_FIELDS, description="the Bayesian optimiser"),
+            "optimizer": section_schema(sections.OPTIMIZER_FIELDS, description="the Bayesian optimiser", nullable=True),
             "backend": backend,
-            "executor": section_schema(sections.EXECUTOR_FIELDS, description="where the simulations run"),
+            "executor": section_schema(sections.EXECUTOR_FIELDS, description="where the simulations run", nullable=True),
             "storage": {"type": "string", "minLength": 1, "description": "SQLAlchemy URL of the trial store (default sqlite:///<study>.db beside the file)"},
             "effects": effects,
         },

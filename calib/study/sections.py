@@ -20,7 +20,7 @@ from calib import fidelity as fidelity_mod
 from calib.addresses import executor_address_problem
 from calib.envelope import OBJECTIVES
 from calib.errors import BackendError, StudyError
-from calib.shear import BoxGeometry, Effects, Fidelity, ParticleMaterial, WallMaterial
+from calib.shear import BoxGeometry, Effects, ParticleMaterial, WallMaterial
 from calib.study.specs import (
     ACQUISITIONS,
     COHESION_TIED,
@@ -282,24 +282,6 @@ def check_initial_points(ctx: Ctx, spec: OptimizerSpec, p: str = "optimizer") ->
 # --------------------------------------------------------------------------- backend, executor, storage
 
 
-def check_fidelity(fid: Fidelity, where: str) -> Fidelity:
-    from calib.lab import parse_number
-
-    changes: dict[str, Any] = {}
-    for f in dataclasses.fields(Fidelity):
-        if f.name == "name":
-            continue
-        v = getattr(fid, f.name)
-        fw = f"{where}.{f.name}"
-        if f.name == "deposit_max_steps":
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer() or v < 1:
-                raise StudyError(f"{fw} must be an integer >= 1, got {v!r}")
-            changes[f.name] = int(v)
-        else:
-            changes[f.name] = parse_number(v, fw, positive=True)
-    return dataclasses.replace(fid, **changes)
-
-
 def option_names(backend: str) -> frozenset[str] | None:
     """The constructor options that backend ``backend`` takes (its class's ``option_names``), or None if unknown."""
     from calib.backends.registry import backend_class
@@ -320,7 +302,7 @@ def parse_backend(ctx: Ctx, node: Any) -> BackendSpec:
     if b.get("fidelity") is None:
         raise StudyError(f"{ctx.label}: {p}.fidelity is required but missing")
     name = choice(ctx, b.get("name", "dem"), f"{p}.name", sorted(available_backends()))
-    fid = check_fidelity(fidelity_mod.resolve(b["fidelity"], where=ctx.at(f"{p}.fidelity")), ctx.at(f"{p}.fidelity"))
+    fid = fidelity_mod.resolve(b["fidelity"], where=ctx.at(f"{p}.fidelity"))
     options = b.get("options") or {}
     if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
         raise ctx.fail(f"{p}.options", f"must be a mapping of option names to values, got {type_name(options)}")
