@@ -253,6 +253,9 @@ def _convergence_axes(ax, study: Study, trials) -> None:
     if failed:
         top = values.max() if len(values) else 1.0
         ax.plot(failed, [top] * len(failed), "x", color="tab:red", ms=7, label="failed")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("trial")
     ax.set_ylabel(f"{study.objective} relative error [%]")
     if len(values) or failed:
