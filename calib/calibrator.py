@@ -19,6 +19,15 @@ Per moisture content:
 Interrupted at any moment (SIGKILL included), the study resumes from the
 store: RUNNING trials keep their number and parameters, their finished runs
 are reused and only the missing loads are run again.
+
+Time limits come from one :class:`~calib.timeouts.Timeout` built from the
+study: the workers enforce ``run_s``, and a job that is still not back
+:attr:`~calib.timeouts.Timeout.deadline_s` after a worker *started* it (a
+stopped or stuck worker) is cancelled, its worker replaced, and only its own
+trial fails. A trial recorded as finished is never run again.
+
+Loads and moistures are indexed by their canonical keys
+(:mod:`calib.shear.keys`), the same ones the store and the export use.
 """
 
 from __future__ import annotations
@@ -26,26 +35,24 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
-import socket
 import time
-import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 
 from calib import jobs
-from calib.shear import Packing, ShearResult, ShearTest
 from calib.envelope import fit_envelope, objective, relative_errors_pct
 from calib.errors import CalibError, ExecutorError, StoreError
 from calib.optimizer import CandidateOptimizer, Observation
-from calib.store import TrialStore
+from calib.results import MoistureSummary, observations, summarize
+from calib.shear import Packing, ShearResult, ShearTest, load_key
+from calib.store import TrialState, TrialStore, make_lock_owner
 from calib.study import MoistureCase, Study
+from calib.timeouts import Timeout
 
 log = logging.getLogger(__name__)
 
-FINISHED = ("COMPLETE", "FAILED", "PRUNED")
 HEARTBEAT_S = 5.0
 
 
@@ -57,7 +64,7 @@ class Interrupted(CalibError):
 class _InFlight:
     kind: str  # "run" | "deposit"
     moisture_pct: float
-    started: float
+    submitted: float
     trial_id: int | None = None
     normal_stress_kpa: float | None = None
     test_key: str | None = None
@@ -77,51 +84,6 @@ class _Case:
         return observations(self.trials)
 
 
-@dataclass(frozen=True)
-class MoistureSummary:
-    moisture_pct: float
-    complete: int
-    failed: int
-    running: int
-    budget: int
-    best_objective: float | None
-    best_params: dict[str, float] | None
-    best_trial: int | None
-    sample_error: str | None = None
-
-
-def observations(trials) -> list[Observation]:
-    """Stored trials (in number order) as the optimiser sees them."""
-    return [Observation(dict(t.params), t.objective if t.state == "COMPLETE" else None, t.state in FINISHED)
-            for t in trials]
-
-
-def best_trial(trials):
-    """The COMPLETE trial with the lowest objective (the earliest on a tie), or None."""
-    done = [t for t in trials if t.state == "COMPLETE" and t.objective is not None]
-    return min(done, key=lambda t: (t.objective, t.number)) if done else None
-
-
-def summarize(moisture_pct: float, trials, budget: int, sample_error: str | None = None) -> MoistureSummary:
-    """Counts and best trial of one moisture content."""
-    best = best_trial(trials)
-    return MoistureSummary(
-        moisture_pct,
-        complete=sum(t.state == "COMPLETE" and t.objective is not None for t in trials),
-        failed=sum(t.state == "FAILED" for t in trials),
-        running=sum(t.state == "RUNNING" for t in trials),
-        budget=budget,
-        best_objective=None if best is None else best.objective,
-        best_params=None if best is None else dict(best.params),
-        best_trial=None if best is None else best.number,
-        sample_error=sample_error,
-    )
-
-
-def owner_id() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-
-
 def deposit_test(study: Study, case: MoistureCase) -> ShearTest:
     """The test whose deposition gives the shared sample of ``case``.
 
@@ -139,7 +101,7 @@ def score(study: Study, case: MoistureCase, tau_sim_kpa: dict[float, float]) -> 
     """Objective (Eq. 25 errors reduced by the study's objective) and the details kept with the trial."""
     loads = [p.normal_stress_kpa for p in case.points]
     tau_lab = np.array([p.tau_kpa for p in case.points])
-    tau_sim = np.array([tau_sim_kpa[load] for load in loads])
+    tau_sim = np.array([tau_sim_kpa[load_key(load)] for load in loads])
     errors = relative_errors_pct(tau_sim, tau_lab)
     value = objective(errors, study.objective)
     env = fit_envelope(np.array(loads), tau_sim)
@@ -173,7 +135,8 @@ class Calibrator:
         self.executor = executor
         self.budget = int(budget if budget is not None else study.optimizer.budget)
         self.on_trial = on_trial
-        self.owner = owner_id()
+        self.timeout = Timeout.from_study(study)
+        self.owner = make_lock_owner()
         if require_existing and store.find_study(study.name) is None:
             raise StoreError(
                 f"study '{study.name}' is not in {study.storage_url}; start it with `calib run {study.path or 'STUDY.yaml'}`"
@@ -201,9 +164,9 @@ class Calibrator:
         job = self.executor.submit(key, fn, *args)
         self.inflight[job] = info
 
-    def _backend_args(self) -> tuple[str, dict[str, Any], float]:
+    def _backend_args(self) -> tuple[str, dict[str, Any], float | None]:
         b = self.study.backend
-        return b.name, dict(b.options), float(b.timeout_s)
+        return b.name, dict(b.options), self.timeout.run_s
 
     def _submit_deposit(self, c: _Case) -> None:
         name, options, timeout_s = self._backend_args()
@@ -215,11 +178,11 @@ class Calibrator:
     def _dispatch_trial(self, c: _Case, trial) -> None:
         """Send every load of ``trial`` that has no run yet (reusing identical finished runs)."""
         name, options, timeout_s = self._backend_args()
-        have = {round(r.normal_stress_kpa, 6) for r in self.store.runs(trial_id=trial.id)}
-        busy = {round(i.normal_stress_kpa, 6) for i in self.inflight.values() if i.trial_id == trial.id}
+        have = {load_key(r.normal_stress_kpa) for r in self.store.runs(trial_id=trial.id)}
+        busy = {load_key(i.normal_stress_kpa) for i in self.inflight.values() if i.trial_id == trial.id}
         for point in c.case.points:
             load = point.normal_stress_kpa
-            if round(load, 6) in have or round(load, 6) in busy:
+            if load_key(load) in have or load_key(load) in busy:
                 continue
             test = self.study.shear_test(c.case, load, dict(trial.params), packing=c.sample)
             key = test.key()
@@ -252,18 +215,19 @@ class Calibrator:
 
     def _maybe_finish(self, c: _Case, trial) -> None:
         runs = self.store.runs(trial_id=trial.id)
-        if len({round(r.normal_stress_kpa, 6) for r in runs}) < len(c.case.points):
+        if len({load_key(r.normal_stress_kpa) for r in runs}) < len(c.case.points):
             return
         failed = [r for r in runs if r.status != "COMPLETE"]
         if failed:
             reason = "; ".join(f"{r.normal_stress_kpa:g} kPa: {r.error}" for r in failed)
-            self.store.finish_trial(trial.id, "FAILED", error=reason)
+            self.store.finish_trial(trial.id, TrialState.FAILED, error=reason)
         else:
-            value, details = score(self.study, c.case, {r.normal_stress_kpa: r.tau_max_kpa for r in runs})
+            value, details = score(self.study, c.case, {load_key(r.normal_stress_kpa): r.tau_max_kpa for r in runs})
             if math.isfinite(value):
-                self.store.finish_trial(trial.id, "COMPLETE", objective=value, details=details)
+                self.store.finish_trial(trial.id, TrialState.COMPLETE, objective=value, details=details)
             else:
-                self.store.finish_trial(trial.id, "FAILED", error=f"objective is not finite ({value})", details=details)
+                self.store.finish_trial(trial.id, TrialState.FAILED, error=f"objective is not finite ({value})",
+                                        details=details)
         c.trials = self.store.trials(self.study_id, c.case.moisture_pct)
         done = next(t for t in c.trials if t.id == trial.id)
         if self.on_trial is not None:
@@ -279,10 +243,14 @@ class Calibrator:
                 c.sample_error = None
             else:
                 c.sample_error = error or payload.get("error", "deposition failed")
+                self.store.record_deposit_failure(c.sample_key, self.study_id, c.case.moisture_pct, c.sample_error)
                 log.error("moisture %g: deposition failed: %s", c.case.moisture_pct, c.sample_error)
             return
         name = self.study.backend.name
         trial = next(t for t in c.trials if t.id == info.trial_id)
+        if trial.state.is_finished():  # recorded before (e.g. past its deadline): never again
+            log.warning("ignoring a late result for finished trial %d at %g %%", trial.number, c.case.moisture_pct)
+            return
         if payload is not None and payload.get("ok"):
             result = ShearResult.from_dict(payload["result"])
             self.store.add_run(trial.id, info.normal_stress_kpa, result.backend or name, info.test_key, "COMPLETE",
@@ -312,15 +280,30 @@ class Calibrator:
         except (KeyboardInterrupt, CalibError) as exc:  # a second Ctrl-C, or a broken executor: just stop
             log.warning("stopped without collecting finished jobs: %s", type(exc).__name__)
 
+    def _started(self, job, info: _InFlight) -> float | None:
+        """When a worker started ``job`` (an executor that cannot tell: when it was submitted)."""
+        started = getattr(self.executor, "started", None)
+        return info.submitted if started is None else started(job)
+
     def _enforce_timeouts(self) -> None:
-        """Fail jobs the workers could not stop themselves (e.g. Dask threads)."""
-        limit = float(self.study.backend.timeout_s) * 1.5 + 30.0
+        """Cancel jobs still running past their deadline (a stopped or stuck worker, a Dask thread).
+
+        The deadline counts from when a worker started the job, so jobs queued
+        behind a stuck one are not charged for its time; the stuck job is
+        cancelled (its worker replaced) and only its own trial fails.
+        """
         now = time.monotonic()
         for job, info in list(self.inflight.items()):
-            if now - info.started > limit:
-                del self.inflight[job]
-                self._record(job, info, None, f"BackendTimeout: no result after {now - info.started:.0f} s "
-                                              f"(backend.timeout_s = {self.study.backend.timeout_s:g})")
+            started = self._started(job, info)
+            if not self.timeout.expired(started, now):
+                continue
+            reason = (f"BackendTimeout: no result {now - started:.0f} s after a worker started it "
+                      f"(backend.timeout_s = {self.timeout.describe()}); the job was cancelled and its worker replaced")
+            cancel = getattr(self.executor, "cancel", None)
+            if cancel is not None:
+                cancel(job, reason)
+            del self.inflight[job]
+            self._record(job, info, None, reason)
 
     def _beat(self) -> None:
         now = time.monotonic()
@@ -328,7 +311,7 @@ class Calibrator:
             return
         self._last_beat = now
         self.store.refresh_lock(self.study_id, "*", self.owner)
-        running = [t.id for c in self.cases for t in c.trials if t.state == "RUNNING"]
+        running = [t.id for c in self.cases for t in c.trials if t.state is TrialState.RUNNING]
         if running:
             self.store.heartbeat(running)
 
@@ -364,7 +347,7 @@ class Calibrator:
                 self._submit_deposit(c)
             elif c.sample is not None:
                 for t in c.trials:  # a sample that just arrived: dispatch trials waiting for it
-                    if t.state == "RUNNING" and not any(i.trial_id == t.id for i in self.inflight.values()):
+                    if t.state is TrialState.RUNNING and not any(i.trial_id == t.id for i in self.inflight.values()):
                         self._dispatch_trial(c, t)
         progressed = True
         while progressed and self._jobs_running() < self.executor.slots:
@@ -382,18 +365,30 @@ def run_study(study: Study, *, executor=None, store: TrialStore | None = None, b
               on_trial=None, require_existing: bool = False) -> list[MoistureSummary]:
     """Create or continue ``study`` and run it to its budget; see :class:`Calibrator`."""
     from calib.executors import make_executor
+    from calib.store.engine import sqlite_path
 
     own_store = store is None
     own_executor = executor is None
-    store = store or TrialStore(study.storage_url)
+    path = sqlite_path(study.storage_url)
+    new_file = path is not None and not path.exists()
     try:
+        # An existing store is checked before the executor starts (a bad one costs no cluster start); a new
+        # SQLite file is created only once the executor runs, so a failed start (no Dask scheduler there)
+        # leaves no database behind. Resume never creates one: a study never run has none.
+        if own_store and (require_existing or not new_file):
+            store = TrialStore(study.storage_url, create=not require_existing)
+            if require_existing and store.find_study(study.name) is None:
+                raise StoreError(f"study '{study.name}' was never run in {study.storage_url} (nothing was created); "
+                                 f"start it with `calib run {study.path or 'STUDY.yaml'}`")
         if executor is None:
             spec = study.executor
             executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
+        if store is None:
+            store = TrialStore(study.storage_url)
         cal = Calibrator(study, store, executor, budget=budget, on_trial=on_trial, require_existing=require_existing)
         return cal.run()
     finally:
         if own_executor and executor is not None:
             executor.close()
-        if own_store:
+        if own_store and store is not None:
             store.close()

@@ -22,6 +22,16 @@ Contract of every :class:`Executor`:
 * **Threads.** ``submit``, ``wait`` and ``result`` may be called from any one
   coordinator thread; they do not block each other's progress (jobs run and
   results are collected in the background).
+* **Cancel.** :meth:`Executor.cancel` ends a job that must not run on (its
+  deadline passed): a queued job is dropped, a running one is stopped by
+  replacing its worker (local: the worker process is killed and a new one
+  started; an owned Dask LocalCluster: the worker is restarted). A cancelled
+  job ends in ExecutorError and is never resubmitted, whatever happens to its
+  worker afterwards. :meth:`Executor.started` says when a job's current
+  attempt started on a worker (None while it waits), which is where a
+  deadline counts from.
+* **Orphans.** A local worker whose coordinator died (``kill -9``) notices
+  within a second (its parent pid changes) and exits, even mid-job.
 * **Order.** Jobs start in submission order (a resubmitted job goes first);
   they finish in whatever order they finish. Which candidate runs on which
   worker is not recorded in results, so results do not depend on the number of
@@ -46,6 +56,7 @@ import pickle
 import signal
 import sys
 import threading
+import time
 import traceback
 from typing import Any, Callable, Iterable
 
@@ -69,15 +80,18 @@ class Job:
             (1 for a job that ran once; more after its worker was lost).
     """
 
-    __slots__ = ("key", "attempts", "_owner", "_payload", "_future", "_reasons")
+    __slots__ = ("key", "attempts", "started", "cancelled", "_owner", "_payload", "_future", "_reasons", "_task")
 
     def __init__(self, key: str, owner: "Executor", payload: bytes) -> None:
         self.key = key
         self.attempts = 0
+        self.started: float | None = None  # time.monotonic() when the current attempt started on a worker
+        self.cancelled: str | None = None  # the reason, once cancel() was called
         self._owner = owner
         self._payload = payload
         self._future: Any = None
         self._reasons: list[str] = []
+        self._task: Any = None
 
     def done(self) -> bool:
         """Whether the job has finished (with a value or an error)."""
@@ -194,6 +208,28 @@ class Executor(abc.ABC):
             raise ExecutorError(f"result() got {job!r}, which was not submitted to this executor")
         return self._result(job)
 
+    def started(self, job: Job) -> float | None:
+        """``time.monotonic()`` when the job's current attempt started on a worker; None while it waits or once done."""
+        self._check_own(job, "started")
+        return None if job.done() else self._started(job)
+
+    def cancel(self, job: Job, reason: str) -> bool:
+        """End ``job`` now: drop it if queued, stop its worker if running (the worker is replaced).
+
+        The job then fails with ExecutorError naming ``reason`` and is never run
+        again. Returns False if it had already finished (nothing to cancel).
+        """
+        self._check_own(job, "cancel")
+        if job.done():
+            return False
+        job.cancelled = reason
+        self._cancel(job, reason)
+        return True
+
+    def _check_own(self, job: Job, what: str) -> None:
+        if not isinstance(job, Job) or job._owner is not self:
+            raise ExecutorError(f"{what}() got {job!r}, which was not submitted to this executor")
+
     def close(self) -> None:
         """Stop the workers and release everything; idempotent.
 
@@ -228,6 +264,13 @@ class Executor(abc.ABC):
     def _close(self) -> None:
         """Release the workers (called once)."""
 
+    def _started(self, job: Job) -> float | None:
+        return job.started
+
+    @abc.abstractmethod
+    def _cancel(self, job: Job, reason: str) -> None:
+        """Stop ``job`` (flagged ``job.cancelled``) and fail its future with ExecutorError."""
+
 
 def _describe_exit(exitcode: int | None) -> str:
     """'killed by SIGKILL' / 'exited with code 3' for a worker's exit code."""
@@ -247,12 +290,25 @@ def _describe_exit(exitcode: int | None) -> str:
 _OK, _RAISED, _UNPICKLABLE_EXC, _UNPICKLABLE_RESULT, _ABORTED, _READY = range(6)
 
 
+#: How often a local worker checks that its coordinator is still alive.
+ORPHAN_POLL_S = 0.5
+
+
+def _exit_when_orphaned(parent_pid: int) -> None:
+    """Worker thread: exit the process once the coordinator is gone (it was reparented)."""
+    while True:
+        time.sleep(ORPHAN_POLL_S)
+        if os.getppid() != parent_pid:
+            os._exit(70)
+
+
 def _worker_main(conn: mpc.Connection) -> None:
     """Entry point of a local worker process: run payloads until told to stop.
 
     An empty message, or the coordinator's end of the pipe closing, stops it.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
+    threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), name="calib-orphan-watch", daemon=True).start()
     try:
         sys.stdout.flush()
         os.dup2(2, 1)  # keep the coordinator's stdout for the coordinator
@@ -350,6 +406,7 @@ class LocalExecutor(Executor):
         self._queue: collections.deque[Job] = collections.deque()
         self._stopping = False
         self._fatal: str | None = None
+        self._cancels: list[Job] = []
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)  # a full pipe already means "wake up"
@@ -379,6 +436,12 @@ class LocalExecutor(Executor):
 
     def _wait_any(self, jobs: list[Job], timeout: float | None) -> None:
         cf.wait([job._future for job in jobs], timeout=timeout, return_when=cf.FIRST_COMPLETED)
+
+    def _cancel(self, job: Job, reason: str) -> None:
+        with self._lock:
+            self._cancels.append(job)
+        self._wake()
+        cf.wait([job._future], timeout=30)  # the manager kills and replaces the worker, then fails the job
 
     def _result(self, job: Job) -> Any:
         status, data = job._future.result()
@@ -420,6 +483,7 @@ class LocalExecutor(Executor):
                 with self._lock:
                     if self._stopping:
                         break
+                self._apply_cancels()
                 self._dispatch()
                 listening = [s.conn for s in self._slots if s.job is not None or not s.ready]
                 ready = mpc.wait([self._wake_r] + listening + [s.process.sentinel for s in self._slots])
@@ -450,6 +514,26 @@ class LocalExecutor(Executor):
         finally:
             self._stop_workers()
 
+    def _apply_cancels(self) -> None:
+        """Drop cancelled jobs from the queue; kill and replace the workers running them."""
+        with self._lock:
+            cancels, self._cancels = self._cancels, []
+            for job in cancels:
+                if job in self._queue:
+                    self._queue.remove(job)
+        for job in cancels:
+            for i, slot in enumerate(self._slots):
+                if slot.job is job:
+                    slot.job = None
+                    slot.process.kill()  # SIGKILL also ends a stopped (SIGSTOP) process
+                    slot.process.join(timeout=5)
+                    slot.conn.close()
+                    self._slots[i] = _Slot(self._ctx)
+                    log.warning("job %r cancelled (%s); its worker was killed and replaced", job.key, job.cancelled)
+            job.started = None
+            if not job._future.done():
+                job._future.set_exception(ExecutorError(f"job {job.key!r} cancelled: {job.cancelled}"))
+
     def _dispatch(self) -> None:
         """Hand queued jobs to idle, live workers."""
         for slot in self._slots:
@@ -461,10 +545,12 @@ class LocalExecutor(Executor):
                 job = self._queue.popleft()
             job.attempts += 1
             slot.job = job
+            job.started = time.monotonic()
             try:
                 slot.conn.send_bytes(job._payload)
             except OSError:  # the worker died before taking it: not the job's fault
                 job.attempts -= 1
+                job.started = None
                 slot.job = None
                 with self._lock:
                     self._queue.appendleft(job)
@@ -499,8 +585,11 @@ class LocalExecutor(Executor):
         slot.job = None
         self._slots[i] = _Slot(self._ctx)
         if job is not None:
+            job.started = None
             job._reasons.append(reason)
-            if job.attempts > self.max_retries:
+            if job.cancelled is not None or job._future.done():
+                pass  # cancelled: never run again
+            elif job.attempts > self.max_retries:
                 job._future.set_exception(
                     ExecutorError(
                         f"job {job.key!r} failed: {reason} each of the {job.attempts} times it ran "
@@ -647,13 +736,64 @@ class DaskExecutor(Executor):
         """The ``distributed.Client`` (for diagnostics)."""
         return self._client
 
+    #: seconds between two questions to the scheduler about which tasks have started
+    STARTED_POLL_S = 1.0
+
     def _submit(self, job: Job) -> None:
         job._future = cf.Future()
         job.attempts = 1
         task = self._client.submit(_run_payload, job._payload, key=f"{job.key}-{os.urandom(6).hex()}", pure=False)
+        job._task = task
         with self._lock:
             self._pending[task.key] = job
         task.add_done_callback(functools.partial(self._collect, job))
+
+    def _started(self, job: Job) -> float | None:
+        """The first time the scheduler was seen running the task (asked at most once a second)."""
+        if job.started is None and time.monotonic() - getattr(self, "_last_poll", 0.0) >= self.STARTED_POLL_S:
+            self._last_poll = time.monotonic()
+            with self._lock:
+                waiting = {k: j for k, j in self._pending.items() if j.started is None}
+
+            def processing(dask_scheduler: Any, keys: list[str]) -> list[str]:  # runs on the scheduler
+                out = []
+                for k in keys:
+                    ts = dask_scheduler.tasks.get(k)
+                    if ts is not None and ts.state == "processing":
+                        out.append(k)
+                return out
+
+            try:
+                running = self._client.run_on_scheduler(processing, keys=list(waiting))
+            except Exception:  # diagnostics: ask again next time
+                running = []
+            now = time.monotonic()
+            for k in running:
+                waiting[k].started = now
+        return job.started
+
+    def _cancel(self, job: Job, reason: str) -> None:
+        """Cancel the task; on an owned LocalCluster restart the worker that runs it (a thread cannot be stopped)."""
+        task = job._task
+        workers: list[str] = []
+        if self._cluster is not None:
+            def worker_of(dask_scheduler: Any, key: str) -> list[str]:  # runs on the scheduler
+                ts = dask_scheduler.tasks.get(key)
+                return [ts.processing_on.address] if ts is not None and ts.processing_on is not None else []
+
+            try:
+                workers = self._client.run_on_scheduler(worker_of, key=task.key)
+            except Exception as exc:
+                log.warning("could not find the worker of cancelled job %r: %s", job.key, exc)
+        try:
+            self._client.cancel(task)
+            if workers:
+                self._client.restart_workers(workers, timeout=60)
+        except Exception as exc:
+            log.warning("cancelling job %r on the Dask cluster failed: %s", job.key, exc)
+        if workers:
+            log.warning("job %r cancelled (%s); its Dask worker was restarted", job.key, reason)
+        self._finish(job, task.key, None, ExecutorError(f"job {job.key!r} cancelled: {reason}"))
 
     def _collect(self, job: Job, task: Any) -> None:
         """Dask callback thread: bring the outcome home, then release the task."""

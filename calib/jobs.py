@@ -4,10 +4,20 @@ Workers only compute: they never touch the store. A backend failure is turned
 into a value (``{"ok": False, "error": ...}``) so that it travels back to the
 coordinator, which records it; only a lost worker surfaces as an exception
 (handled by the executor).
+
+Time limits (see :mod:`calib.timeouts`): a job gets the study's
+:class:`~calib.timeouts.Timeout` as ``timeout_s`` (its ``run_s``). A backend
+whose constructor takes ``timeout_s`` (Yade: the limit of its child process)
+is handed it, and the job wrapper keeps an alarm behind it
+(:attr:`~calib.timeouts.Timeout.backstop_s`); an in-process engine (DEM) is
+stopped by the wrapper's alarm at ``run_s``. Alarms work in a process's main
+thread only (local workers); under Dask, where jobs run in threads, the
+coordinator's deadline cancels the job and replaces its worker.
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 import signal
 import threading
@@ -15,25 +25,23 @@ import time
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
-from calib.backends.registry import get_backend
-from calib.shear import ShearTest
+from calib.backends.base import Backend
+from calib.backends.registry import backend_class
 from calib.errors import BackendTimeout
+from calib.shear import ShearTest
+from calib.timeouts import Timeout
 
 
 @contextmanager
 def _time_limit(seconds: float | None) -> Iterator[None]:
-    """Raise BackendTimeout after ``seconds`` (main thread of a process only).
-
-    Dask runs tasks in threads, where no alarm can be set; there the
-    coordinator enforces the limit instead.
-    """
+    """Raise BackendTimeout after ``seconds`` (main thread of a process only; elsewhere a no-op)."""
     usable = seconds and seconds > 0 and threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer")
     if not usable:
         yield
         return
 
     def _expired(signum, frame):  # noqa: ARG001
-        raise BackendTimeout(f"the simulation ran past its limit of {seconds:.0f} s (backend.timeout_s)")
+        raise BackendTimeout(f"the simulation ran past its limit of {seconds:g} s (backend.timeout_s)")
 
     previous = signal.signal(signal.SIGALRM, _expired)
     signal.setitimer(signal.ITIMER_REAL, float(seconds))
@@ -44,16 +52,34 @@ def _time_limit(seconds: float | None) -> Iterator[None]:
         signal.signal(signal.SIGALRM, previous)
 
 
-def _guarded(field: str, call: Callable[[], Any], timeout_s: float | None) -> dict[str, Any]:
-    """Run ``call`` under the time limit; its value (``.to_dict()``) under ``field``, or the error as a record.
+def takes_timeout(cls: type[Backend]) -> bool:
+    """Whether a backend enforces a time limit itself (its constructor takes ``timeout_s``)."""
+    try:
+        return "timeout_s" in inspect.signature(cls).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def make_backend(name: str, options: dict[str, Any], timeout: Timeout) -> tuple[Backend, float | None]:
+    """The backend ``name`` with the study's limit handed to it, and the limit the wrapper's alarm keeps."""
+    cls = backend_class(name)
+    if takes_timeout(cls):
+        return cls(**{**options, "timeout_s": timeout.run_s}), timeout.backstop_s
+    return cls(**options), timeout.run_s
+
+
+def _guarded(field: str, call: Callable[[Backend], Any], backend_name: str, options: dict[str, Any],
+             timeout_s: float | None) -> dict[str, Any]:
+    """Run ``call(backend)`` under the time limit; its value (``.to_dict()``) under ``field``, or the error as a record.
 
     Every exception comes back as a value: a backend error, but also a bug or a
     numeric blow-up, so that the coordinator records it instead of losing it.
     """
     t0 = time.perf_counter()
     try:
-        with _time_limit(timeout_s):
-            value = call().to_dict()
+        backend, alarm_s = make_backend(backend_name, options, Timeout(timeout_s))
+        with _time_limit(alarm_s):
+            value = call(backend).to_dict()
     except Exception as exc:
         return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
     return {"ok": True, field: value, "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
@@ -61,9 +87,9 @@ def _guarded(field: str, call: Callable[[], Any], timeout_s: float | None) -> di
 
 def run_shear(backend_name: str, options: dict[str, Any], test: dict[str, Any], timeout_s: float | None) -> dict[str, Any]:
     """Run one shear test; return ``{"ok": True, "result": ShearResult dict}`` or the error."""
-    return _guarded("result", lambda: get_backend(backend_name, **options).run(ShearTest.from_dict(test)), timeout_s)
+    return _guarded("result", lambda b: b.run(ShearTest.from_dict(test)), backend_name, options, timeout_s)
 
 
 def deposit(backend_name: str, options: dict[str, Any], test: dict[str, Any], timeout_s: float | None) -> dict[str, Any]:
     """Deposit the shared sample of one moisture content; return ``{"ok": True, "packing": Packing dict}`` or the error."""
-    return _guarded("packing", lambda: get_backend(backend_name, **options).deposit(ShearTest.from_dict(test)), timeout_s)
+    return _guarded("packing", lambda b: b.deposit(ShearTest.from_dict(test)), backend_name, options, timeout_s)

@@ -58,8 +58,10 @@ from calib.backends.base import Backend
 from calib.shear import Packing, ShearResult, ShearTest
 from calib.backends.yade import driver
 from calib.errors import BackendCrashed, BackendError
+from calib.timeouts import Timeout
 
-DEFAULT_TIMEOUT_S = 6 * 3600.0
+#: the limit of one Yade process when no study sets one (calib.jobs hands the study's backend.timeout_s)
+DEFAULT_TIMEOUT_S = Timeout().run_s
 #: who deposits a sample when a test brings none: Yade itself (capped at
 #: fidelity.deposit_max_steps, see the module docstring) or the in-house engine
 DEPOSIT_ENGINES = ("yade", "dem")
