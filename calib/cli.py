@@ -9,11 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
 
-from calib.errors import CalibError
+from calib.errors import CalibError, StudyError
 
 log = logging.getLogger("calib")
 
@@ -30,11 +32,25 @@ def _load(args, **overrides):
     return load_study(args.study, storage_url=getattr(args, "storage", None), budget=getattr(args, "budget", None), **overrides)
 
 
+def _not_run(s) -> str | None:
+    """Why a moisture has no calibrated parameters (None: it has)."""
+    if s.calibrated:
+        return None
+    if s.sample_error:
+        return f"did not run: its sample could not be deposited ({s.sample_error})"
+    if s.failed and not s.running:
+        return f"not calibrated: all {s.failed} trials failed"
+    if not (s.complete or s.failed or s.running):
+        return "not run yet"
+    return None  # still running
+
+
 def _print_summary(summaries) -> None:
     for s in summaries:
         best = "-" if s.best_objective is None else f"{s.best_objective:.2f} %"
         params = "" if not s.best_params else "  " + ", ".join(f"{k}={v:.4g}" for k, v in s.best_params.items())
-        extra = f"  (sample failed: {s.sample_error})" if s.sample_error else ""
+        why = _not_run(s)
+        extra = f"  {why}" if why else ""
         running = f" / {s.running} running" if s.running else ""
         print(f"  x = {s.moisture_pct:5.1f} %  trials {s.complete} done / {s.failed} failed{running} / {s.budget} budget"
               f"  best {best}{params}{extra}")
@@ -51,27 +67,53 @@ def _calibrate(args, require_existing: bool) -> int:
         progress.close()
         print(f"calib: {exc}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    progress.close()
+    finally:
+        progress.close()
     print(f"study '{study.name}' ({study.storage_url}):")
     _print_summary(summaries)
+    missing = [s for s in summaries if not s.calibrated]
+    if missing:  # a study that calibrated nothing at some moisture did not succeed
+        for s in missing:
+            print(f"calib: error: moisture {s.moisture_pct:g} % was not calibrated: {_not_run(s)}", file=sys.stderr)
+        return EXIT_ERROR
     return 0
 
 
+def _output_file(path: str, option: str) -> Path:
+    """Refuse an output file that cannot be written, before any work is done."""
+    p = Path(path)
+    if p.is_dir():
+        raise StudyError(f"{option} {path}: is a directory; name a file in it, e.g. {p / 'out'}")
+    if not p.parent.is_dir():
+        raise StudyError(f"{option} {path}: folder {p.parent} does not exist; create it or name another file")
+    if not os.access(p.parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise StudyError(f"{option} {path}: cannot write there (permission denied); name another file")
+    return p
+
+
 class _Progress:
-    """tqdm bar: trials done over the whole study, best objective per moisture."""
+    """tqdm bar: trials done over the whole study, best objective per moisture.
+
+    The bar appears with the first finished trial, so that a run refused at
+    start (a changed spec, a busy study) prints its one error line alone.
+    """
 
     def __init__(self, study, budget, enabled: bool) -> None:
         self.best: dict[float, float] = {}
         self.bar = None
-        if enabled:
-            from tqdm import tqdm
-
-            total = (budget or study.optimizer.budget) * len(study.moistures)
-            self.bar = tqdm(total=total, desc=study.name, unit="trial", file=sys.stderr, dynamic_ncols=True)
+        self.enabled = enabled
+        self.name = study.name
+        self.total = (budget or study.optimizer.budget) * len(study.moistures)
 
     def update(self, moisture_pct: float, trial) -> None:
-        if trial.state == "COMPLETE" and trial.objective is not None:
+        from calib.store import TrialState
+
+        if trial.state is TrialState.COMPLETE and trial.objective is not None:
             self.best[moisture_pct] = min(self.best.get(moisture_pct, float("inf")), trial.objective)
+        if self.enabled and self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, desc=self.name, unit="trial", file=sys.stderr, dynamic_ncols=True)
         if self.bar is not None:
             self.bar.update(1)
             self.bar.set_postfix_str(" ".join(f"{m:g}%:{v:.1f}" for m, v in sorted(self.best.items())))
@@ -90,14 +132,16 @@ def cmd_resume(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from calib.calibrator import summarize
-    from calib.export import open_results
+    from calib.results import open_results, summarize
+    from calib.shear import moisture_key
 
     study = _load(args)
     store, study_id = open_results(study)
     try:
         budget = args.budget or study.optimizer.budget
-        summaries = [summarize(c.moisture_pct, store.trials(study_id, c.moisture_pct), budget) for c in study.moistures]
+        failures = store.deposit_failures(study_id)
+        summaries = [summarize(c.moisture_pct, store.trials(study_id, c.moisture_pct), budget,
+                               failures.get(moisture_key(c.moisture_pct))) for c in study.moistures]
     finally:
         store.close()
     print(f"study '{study.name}' ({study.storage_url}), objective: {study.objective} relative error")
@@ -106,14 +150,21 @@ def cmd_status(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from calib.export import export
+    from calib.export import export, fits_path
 
     study = _load(args)
-    text = export(study, args.format, args.output)
+    if args.output is not None:
+        _output_file(args.output, "-o")
+        if args.format == "csv":
+            _output_file(str(fits_path(args.output)), "-o (its fits file)")
+    text, written = export(study, args.format, args.output)
     if args.output is None:
         sys.stdout.write(text)
+        if args.format == "csv":
+            print("calib: the fits against moisture are not in the CSV table: use -o FILE (they go to FILE.fits.csv) "
+                  "or --format json", file=sys.stderr)
     else:
-        print(f"wrote {args.output}")
+        print(f"wrote {' and '.join(str(p) for p in written)}")
     return 0
 
 
@@ -142,6 +193,15 @@ def cmd_simulate(args) -> int:
     from calib.backends.registry import get_backend
     from calib.fidelity import resolve
 
+    for option, value, low in (("--cohesion", args.cohesion, 0.0), ("--eta", args.eta, 0.0),
+                               ("--normal-stress", args.normal_stress, None)):
+        if not math.isfinite(value) or (low is not None and value < low) or (low is None and value <= 0):
+            bound = f">= {low:g}" if low is not None else "> 0"
+            raise StudyError(f"{option} {value:g}: must be a finite number {bound}")
+    if args.threads is not None and args.threads < 1:
+        raise StudyError(f"--threads {args.threads}: must be an integer >= 1")
+    if args.json:
+        _output_file(args.json, "--json")
     study = _load(args)
     case = study.moisture(args.moisture)
     values = {}
@@ -179,23 +239,24 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_db(args) -> int:
-    from calib.store.migrate import current_revision, head_revision, upgrade
+    from calib.store.engine import safe_url, sqlite_path
+    from calib.store.migrate import current_revision, head_revision, schema_state, upgrade
 
     url = args.storage
     if url is None:
         if args.study is None:
             raise CalibError("calib db needs a study file or --storage URL")
         url = _load(args).storage_url
+    shown = safe_url(url)
     if args.db_command == "upgrade":
-        before = current_revision(url)
-        upgrade(url)
-        print(f"{url}: schema {before or 'empty'} -> {current_revision(url)}")
-    else:
-        cur = current_revision(url)
-        head = head_revision()
-        state = "up to date" if cur == head else f"outdated: run `calib db upgrade --storage {url}`"
-        print(f"{url}: schema {cur or 'empty'} (head {head}) {state}")
-    return 0
+        path = sqlite_path(url)
+        before = None if path is not None and not path.exists() else current_revision(url)
+        after = upgrade(url)
+        print(f"{shown}: schema {before or 'empty'} -> {after}")
+        return 0
+    cur, state, usable = schema_state(url)
+    print(f"{shown}: schema {cur or 'empty'} (head {head_revision()}) {state}")
+    return 0 if usable else EXIT_ERROR
 
 
 def cmd_schema(args) -> int:
@@ -209,6 +270,8 @@ def cmd_schema(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from calib.export import FORMATS
+
     p = argparse.ArgumentParser(prog="calib", description="Calibrate DEM micromechanical parameters against direct shear box tests.")
     p.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     sub = p.add_subparsers(dest="command", required=True)
@@ -231,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_status)
 
     sp = study_cmd("export", "the calibrated parameter table with fits against moisture")
-    sp.add_argument("--format", choices=("csv", "json", "yaml"), default="csv")
+    sp.add_argument("--format", choices=FORMATS, default="csv",
+                    help="csv: the table alone (its fits go to FILE.fits.csv beside -o FILE); json, yaml: table and fits")
     sp.add_argument("-o", "--output", help="file to write (default: standard output)")
     sp.set_defaults(func=cmd_export)
 

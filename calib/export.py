@@ -5,6 +5,12 @@ Mohr–Coulomb envelope of its simulated points, the lab envelope, the Eq. 25
 relative error at each normal load, mean and max error, and how many trials
 were used. The fits are second-order polynomials of each calibrated parameter
 against moisture (lower order when fewer moisture contents are calibrated).
+
+Formats: ``csv`` is the table alone, a plain CSV (``pandas.read_csv`` reads
+it with numeric columns); its fits go to their own CSV beside it
+(:func:`fits_path`: ``table.csv`` -> ``table.fits.csv``). ``json`` and
+``yaml`` hold the table and the fits in one document. Load columns are named
+by :func:`calib.shear.keys.load_label` (``rel_error_11.96kpa_pct``).
 """
 
 from __future__ import annotations
@@ -12,17 +18,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
-from calib.calibrator import best_trial
 from calib.envelope import fit_envelope, polyfit_vs_moisture
-from calib.errors import StoreError
-from calib.store import TrialStore
-from calib.study import Study
+from calib.shear import load_label
 
+if TYPE_CHECKING:  # imported when a table is built: the CLI imports this module for FORMATS
+    import pandas as pd
+
+    from calib.store import TrialStore
+    from calib.study import Study
+
+#: Export formats (``calib export --format``).
 FORMATS = ("csv", "json", "yaml")
 PARAMETER_COLUMNS = ("cohesion_normal_pa", "cohesion_shear_pa", "eta_roll", "eta_twist")
 
@@ -37,28 +46,41 @@ class Calibration:
 
 
 def open_results(study: Study) -> tuple[TrialStore, int]:
-    """Open the study's store read-only-ish (never creates a database)."""
-    store = TrialStore(study.storage_url, create=False)
-    record = store.find_study(study.name)
-    if record is None:
-        store.close()
-        raise StoreError(f"study '{study.name}' has no results in {study.storage_url}; run `calib run {study.path or 'STUDY.yaml'}` first")
-    return store, record.id
+    """See :func:`calib.results.open_results` (read-only, with the spec check)."""
+    from calib.results import open_results as _open
+
+    return _open(study)
+
+
+def tau_column(kind: str, normal_stress_kpa: float) -> str:
+    """``tau_lab_11.96kpa`` / ``tau_sim_11.96kpa``: the column of a load's shear stress."""
+    return f"tau_{kind}_{load_label(normal_stress_kpa)}kpa"
+
+
+def error_column(normal_stress_kpa: float) -> str:
+    """``rel_error_11.96kpa_pct``: the column of a load's Eq. 25 error."""
+    return f"rel_error_{load_label(normal_stress_kpa)}kpa_pct"
 
 
 def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
+    import pandas as pd
+
+    from calib.results import best_trial
+    from calib.store import TrialState
+
     rows: list[dict[str, Any]] = []
     best_ids: dict[float, int] = {}
     for case in study.moistures:
         trials = store.trials(study_id, case.moisture_pct)
         best = best_trial(trials)
-        used = sum(t.state in ("COMPLETE", "FAILED") for t in trials)
+        used = sum(t.state in (TrialState.COMPLETE, TrialState.FAILED) for t in trials)
+        failed = sum(t.state is TrialState.FAILED for t in trials)
         loads = [p.normal_stress_kpa for p in case.points]
         lab = fit_envelope(np.array(loads), np.array([p.tau_kpa for p in case.points]))
         row: dict[str, Any] = {"moisture_pct": case.moisture_pct}
         if best is None:
             row.update({c: np.nan for c in PARAMETER_COLUMNS})
-            row.update(trials_used=used, trials_failed=sum(t.state == "FAILED" for t in trials), best_trial=None)
+            row.update(trials_used=used, trials_failed=failed, best_trial=None)
             rows.append(row)
             continue
         best_ids[case.moisture_pct] = best.id
@@ -73,16 +95,16 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
         )
         for load, tau_lab, tau_sim, err in zip(d.get("normal_stress_kpa", []), d.get("tau_lab_kpa", []),
                                                d.get("tau_sim_kpa", []), d.get("rel_error_pct", [])):
-            row[f"tau_lab_{load:g}kpa"] = tau_lab
-            row[f"tau_sim_{load:g}kpa"] = tau_sim
-            row[f"rel_error_{load:g}kpa_pct"] = err
+            row[tau_column("lab", load)] = tau_lab
+            row[tau_column("sim", load)] = tau_sim
+            row[error_column(load)] = err
         errors = np.asarray(d.get("rel_error_pct", [np.nan]), float)
         row.update(
             mean_error_pct=float(np.mean(errors)),
             max_error_pct=float(np.max(errors)),
             objective=best.objective,
             trials_used=used,
-            trials_failed=sum(t.state == "FAILED" for t in trials),
+            trials_failed=failed,
             best_trial=best.number,
         )
         rows.append(row)
@@ -99,6 +121,29 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
     return Calibration(table, fits, best_ids)
 
 
+def fits_table(cal: Calibration) -> pd.DataFrame:
+    """The fits as a table: one row per parameter; value = sum of ``coef_xk * moisture_pct**k``."""
+    import pandas as pd
+
+    top = max((fit["degree"] for fit in cal.fits.values()), default=0)
+    powers = list(range(top, -1, -1))
+    rows = []
+    for column, fit in cal.fits.items():
+        coeffs = list(fit["coefficients"])  # highest power first
+        row: dict[str, Any] = {"parameter": column, "versus": "moisture_pct", "degree": fit["degree"]}
+        for k in powers:
+            row[f"coef_x{k}"] = float(coeffs[len(coeffs) - 1 - k]) if k < len(coeffs) else 0.0
+        row["r2"] = fit["r2"]
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["parameter", "versus", "degree"] + [f"coef_x{k}" for k in powers] + ["r2"])
+
+
+def fits_path(table_path: str | Path) -> Path:
+    """Where the fits of a CSV table go: beside it, ``table.csv`` -> ``table.fits.csv``."""
+    p = Path(table_path)
+    return p.with_name(f"{p.stem if p.suffix.lower() == '.csv' else p.name}.fits.csv")
+
+
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
@@ -112,13 +157,9 @@ def _jsonable(value: Any) -> Any:
 
 
 def render(study: Study, cal: Calibration, fmt: str) -> str:
-    """The calibration as text in ``fmt`` (csv, json or yaml)."""
+    """The calibration as text in ``fmt``: csv (the table alone; see :func:`fits_table`), json or yaml."""
     if fmt == "csv":
-        lines = [cal.table.to_csv(index=False).rstrip("\n")]
-        for column, fit in cal.fits.items():
-            coeffs = " ".join(f"{c:.6g}" for c in fit["coefficients"])
-            lines.append(f"# fit {column} vs moisture_pct: degree {fit['degree']}, coefficients (highest first) {coeffs}, r2 {fit['r2']:.4f}")
-        return "\n".join(lines) + "\n"
+        return cal.table.to_csv(index=False)
     doc = {
         "study": study.name,
         "objective": study.objective,
@@ -134,12 +175,24 @@ def render(study: Study, cal: Calibration, fmt: str) -> str:
     raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
 
 
-def export(study: Study, fmt: str = "csv", output: str | Path | None = None) -> str:
+def export(study: Study, fmt: str = "csv", output: str | Path | None = None) -> tuple[str, list[Path]]:
+    """The calibration of ``study`` as text in ``fmt``, and the files written.
+
+    With ``output`` the text goes to that file; in csv format the fits go to
+    :func:`fits_path` beside it.
+    """
     store, study_id = open_results(study)
     try:
-        text = render(study, calibration(study, store, study_id), fmt)
+        cal = calibration(study, store, study_id)
     finally:
         store.close()
+    text = render(study, cal, fmt)
+    written: list[Path] = []
     if output is not None:
         Path(output).write_text(text)
-    return text
+        written.append(Path(output))
+        if fmt == "csv":
+            fits = fits_path(output)
+            fits.write_text(fits_table(cal).to_csv(index=False))
+            written.append(fits)
+    return text, written

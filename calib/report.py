@@ -35,9 +35,9 @@ import numpy as np
 
 import calib
 from calib.errors import CalibError, StoreError, StudyConflict
-from calib.calibrator import observations
-from calib.export import Calibration, calibration, open_results, render
+from calib.export import Calibration, calibration, render
 from calib.optimizer import objective_trace
+from calib.results import observations, open_results
 from calib.report_html import Figure, MoistureSection, Page, diagnosis_missing, format_value, render_diagnosis, render_page
 from calib.store.engine import safe_url
 from calib.study import Study

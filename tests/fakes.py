@@ -38,7 +38,7 @@ def analytic_tau_kpa(normal_stress_kpa: float, cohesion_pa: float, eta: float) -
 class AnalyticBackend(Backend):
     name = "analytic"
     supported_effects = frozenset()
-    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa"}
+    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit"}
 
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
         p = test.particle
@@ -69,6 +69,8 @@ class AnalyticBackend(Backend):
     def deposit(self, test: ShearTest):
         from calib.shear import Packing
 
+        if self.options.get("fail_deposit"):
+            raise BackendError("the sample would not settle (test double, option fail_deposit)")
         rng = np.random.default_rng(test.seed)
         return Packing(rng.uniform(0, 10, (4, 3)), np.full(4, 0.9), {"unbalanced_force": 0.0, "coordination": 0.0})
 

@@ -6,13 +6,15 @@ reused and failed. The physics of the real engine is tested beside it.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from calib.calibrator import Calibrator, Interrupted, deposit_test, run_study
 from calib.errors import StudyConflict
-from calib.export import calibration, render
+from calib.export import PARAMETER_COLUMNS, calibration, fits_table, render
 from calib.store import TrialStore
 from calib.study import study_from_dict
 from tests import fakes
@@ -172,8 +174,15 @@ def test_export_table_and_fits(tmp_path):
         assert f"rel_error_{load:g}kpa_pct" in t
     assert (t["mean_error_pct"] <= t["max_error_pct"]).all()
     assert cal.fits["cohesion_normal_pa"]["degree"] == 2
-    csv = render(study, cal, "csv")
-    assert csv.count("\n# fit ") == 4
+    # the CSV is the table alone, read back with numeric columns; the fits are a table of their own
+    back = pd.read_csv(io.StringIO(render(study, cal, "csv")))
+    assert list(back["moisture_pct"]) == [11.2, 18.7, 28.2] and back["cohesion_normal_pa"].dtype.kind == "f"
+    fits = fits_table(cal)
+    assert sorted(fits["parameter"]) == sorted(PARAMETER_COLUMNS)
+    for _, f in fits.iterrows():  # three moistures, degree 2: the fit passes through every point
+        x = t["moisture_pct"].to_numpy()
+        value = f["coef_x2"] * x**2 + f["coef_x1"] * x + f["coef_x0"]
+        assert value == pytest.approx(t[f["parameter"]].to_numpy(), rel=1e-6)
 
 
 def test_a_run_past_its_timeout_fails_its_trial_with_the_reason(tmp_path):
