@@ -110,7 +110,12 @@ class OptimizerSpec:
     """How candidates are proposed for each moisture content.
 
     If ``budget < initial_points`` the optimiser only ever uses ``budget``
-    initial (space-filling) points and never fits its surrogate.
+    initial (space-filling) points and never fits its surrogate; a later,
+    larger ``--budget`` continues the same design. Validation bounds
+    ``initial_points`` by the budget (or by
+    :data:`~calib.study.sections.INITIAL_POINTS_PLANNED_MAX` for a design
+    planned beyond a short first budget), since the whole design is built
+    up front.
     """
 
     initial_points: int = 8
