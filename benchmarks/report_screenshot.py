@@ -17,6 +17,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -85,6 +86,8 @@ class PageCheck:
     console_errors: list[str] = field(default_factory=list)
     requests: list[str] = field(default_factory=list)  # every URL the page asked for
     screenshot: Path | None = None
+    pdf: Path | None = None
+    pdf_pages: int | None = None  # pages of the printed PDF (A4 landscape by the page's print styles)
 
     @property
     def network_requests(self) -> list[str]:
@@ -148,12 +151,13 @@ def _console_errors(events: list[dict[str, Any]]) -> list[str]:
 
 
 def open_page(html: Path, screenshot: Path | None = None, *, width: int = 1400, timeout_s: float = 60.0,
-              chromium: str | None = None) -> PageCheck:
+              chromium: str | None = None, pdf: Path | None = None) -> PageCheck:
     """Load ``html`` from its file:// URL in headless Chromium and check it.
 
     Args:
         html: the page.
         screenshot: where to save a PNG of the whole page (None: no screenshot).
+        pdf: where to save the page as printed (None: not printed).
         width: viewport width in CSS pixels.
         timeout_s: limit for the browser to start and the page to load.
         chromium: the executable (default: :func:`find_chromium`).
@@ -201,6 +205,12 @@ def open_page(html: Path, screenshot: Path | None = None, *, width: int = 1400, 
                     shot = dt.call("Page.captureScreenshot", format="png", captureBeyondViewport=True)
                     Path(screenshot).write_bytes(base64.b64decode(shot["data"]))
                     check.screenshot = Path(screenshot)
+                if pdf is not None:
+                    printed = base64.b64decode(dt.call("Page.printToPDF", preferCSSPageSize=True,
+                                                       printBackground=True)["data"])
+                    Path(pdf).write_bytes(printed)
+                    check.pdf = Path(pdf)
+                    check.pdf_pages = len(re.findall(rb"/Type\s*/Page[^s]", printed))
                 dt.call("Runtime.evaluate", expression="1")  # drain events that arrived meanwhile
                 check.console_errors = _console_errors(dt.events)
                 check.requests = [e["params"]["request"]["url"] for e in dt.events if e["method"] == "Network.requestWillBeSent"]

@@ -312,6 +312,8 @@ footer { margin-top: 2em; color: #777; font-size: .85em; }
   nav.moistures { display: none; }
   section.moisture { break-before: page; page-break-before: always; }
   .figures { grid-template-columns: repeat(3, 1fr); }
+  .figures.wide { grid-template-columns: auto; }
+  .figures.wide img { width: auto; max-width: 100%; max-height: 50mm; }
   h2, h3 { break-after: avoid; page-break-after: avoid; }
   tr { break-inside: avoid; page-break-inside: avoid; }
 }

@@ -2,9 +2,10 @@
 
 For the page of a finished study and of a running one: no console error, every
 image decoded with a non-zero size, one table row per moisture holding the
-values of `calib export --format json`, nothing fetched from the network, and
-a full-page screenshot. The harness itself (benchmarks/report_screenshot.py)
-is first shown to catch each of those faults on a page made to have them.
+values of `calib export --format json`, nothing fetched from the network, a
+full-page screenshot, and a print to PDF (A4 landscape, a page per moisture).
+The harness itself (benchmarks/report_screenshot.py) is first shown to catch
+each of those faults on a page made to have them.
 
 CALIB_REPORT_SHOTS=DIR keeps the screenshots there (to look at them).
 Skips when Chromium or the websocket-client package is missing, unless
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import struct
 from pathlib import Path
 
@@ -72,7 +74,7 @@ def test_the_harness_sees_console_errors_broken_images_and_network_requests(tmp_
 
 
 def _check(html: Path, shot: Path, export_doc: dict, state: str) -> dict:
-    check = open_page(html, shot, width=1400)
+    check = open_page(html, shot, width=1400, pdf=shot.with_suffix(".pdf"))
     assert check.console_errors == []
     assert check.network_requests == [] and check.requests[0] == html.resolve().as_uri()
     images = check.probe["images"]
@@ -83,6 +85,10 @@ def _check(html: Path, shot: Path, export_doc: dict, state: str) -> dict:
     assert_table_matches_export(_rows(check.probe), export_doc)
     width, height = _png_size(shot)
     assert width == 1400 and height == check.probe["height"] > 900  # the whole page, not one screen
+    # printed: A4 landscape, the top on its own page(s) and each moisture starting a page
+    printed = check.pdf.read_bytes()
+    assert re.search(rb"/MediaBox \[0 0 841\.9\d* 594\.9\d*\]", printed)
+    assert check.pdf_pages >= 1 + len(MOISTURES)
     return check.probe
 
 
