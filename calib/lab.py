@@ -209,32 +209,33 @@ def _read_csv(path: Path, required: Sequence[str], where: str) -> tuple[list[str
     return header, rows
 
 
-def read_materials(path: str | Path, where: str | None = None) -> list[tuple[int, dict[str, float | None]]]:
-    """``(line number, row)`` of each row of a materials CSV; see :func:`load_materials_csv`."""
+#: (key in the returned row, CSV column, parse_number checks) of each file
+_MATERIALS_READ = (
+    ("moisture_pct", "moisture_pct", {"nonnegative": True}),
+    ("particle_density_kg_m3", "particle_density_kg_m3", {"positive": True}),
+    ("particle_friction_angle_deg", "particle_friction_angle_deg", {"nonnegative": True}),
+    ("timestep_us", "timestep_us", {"positive": True, "allow_none": True}),
+)
+_SHEAR_READ = (
+    ("moisture_pct", "moisture_pct", {"nonnegative": True}),
+    ("normal_stress_kpa", "normal_stress_kpa", {"positive": True}),
+    ("tau_kpa", "tau_measured_kpa", {"positive": True}),
+)
+
+
+def _read_rows(path: str | Path, where: str | None, required: Sequence[str], spec) -> list[tuple[int, dict]]:
     path = Path(path)
     where = where or str(path)
-    header, rows = _read_csv(path, MATERIALS_COLUMNS, where)
-    out = []
-    for line, row in rows:
-        loc = f"{where} line {line}"
-        out.append(
-            (
-                line,
-                {
-                    "moisture_pct": parse_number(row["moisture_pct"], f"{loc}: moisture_pct", nonnegative=True),
-                    "particle_density_kg_m3": parse_number(
-                        row["particle_density_kg_m3"], f"{loc}: particle_density_kg_m3", positive=True
-                    ),
-                    "particle_friction_angle_deg": parse_number(
-                        row["particle_friction_angle_deg"], f"{loc}: particle_friction_angle_deg", nonnegative=True
-                    ),
-                    "timestep_us": parse_number(
-                        row.get("timestep_us"), f"{loc}: timestep_us", positive=True, allow_none=True
-                    ),
-                },
-            )
-        )
-    return out
+    _, rows = _read_csv(path, required, where)
+    return [
+        (line, {key: parse_number(row.get(col), f"{where} line {line}: {col}", **kw) for key, col, kw in spec})
+        for line, row in rows
+    ]
+
+
+def read_materials(path: str | Path, where: str | None = None) -> list[tuple[int, dict[str, float | None]]]:
+    """``(line number, row)`` of each row of a materials CSV; see :func:`load_materials_csv`."""
+    return _read_rows(path, where, MATERIALS_COLUMNS, _MATERIALS_READ)
 
 
 def load_materials_csv(path: str | Path, where: str | None = None) -> list[dict[str, float | None]]:
@@ -251,23 +252,7 @@ def load_materials_csv(path: str | Path, where: str | None = None) -> list[dict[
 
 def read_shear_strength(path: str | Path, where: str | None = None) -> list[tuple[int, dict[str, float]]]:
     """``(line number, row)`` of each row of a shear-strength CSV; see :func:`load_shear_strength_csv`."""
-    path = Path(path)
-    where = where or str(path)
-    header, rows = _read_csv(path, SHEAR_COLUMNS, where)
-    out = []
-    for line, row in rows:
-        loc = f"{where} line {line}"
-        out.append(
-            (
-                line,
-                {
-                    "moisture_pct": parse_number(row["moisture_pct"], f"{loc}: moisture_pct", nonnegative=True),
-                    "normal_stress_kpa": parse_number(row["normal_stress_kpa"], f"{loc}: normal_stress_kpa", positive=True),
-                    "tau_kpa": parse_number(row["tau_measured_kpa"], f"{loc}: tau_measured_kpa", positive=True),
-                },
-            )
-        )
-    return out
+    return _read_rows(path, where, SHEAR_COLUMNS, _SHEAR_READ)
 
 
 def load_shear_strength_csv(path: str | Path, where: str | None = None) -> list[dict[str, float]]:

@@ -10,7 +10,9 @@ import pytest
 from calib.errors import StudyError
 from calib.lab import (
     LabPoint,
+    envelope_problem,
     group_points,
+    group_rows,
     load_materials_csv,
     load_shear_strength_csv,
     make_points,
@@ -105,3 +107,60 @@ def test_tau_max_first_peak_when_repeated() -> None:
 def test_tau_max_bad_input(h: list, f: list, area: float, fragment: str) -> None:
     with pytest.raises(ValueError, match=fragment):
         tau_max_from_curve(h, f, area)
+
+
+# --------------------------------------------------------------------------- canonical keys and CSV dialects (issue 12)
+
+
+def test_make_points_refuses_loads_that_share_a_key_naming_both() -> None:
+    with pytest.raises(StudyError) as err:
+        make_points([(29.42, 25.0), (11.96001, 12.0), (11.96, 12.1)], "here", ["line 2", "line 3", "line 4"])
+    assert str(err.value) == (
+        "here has two points at normal_stress_kpa 11.96001 (line 3) and 11.96 (line 4), which are one load to 4 "
+        "decimals; give one (averaged) peak stress per load"
+    )
+    # six decimals that do not share a key with another load are kept as given
+    assert make_points([(11.961234, 1.0), (11.97, 2.0)], "here")[0].normal_stress_kpa == 11.961234
+
+
+def test_group_rows_refuses_one_moisture_written_two_ways() -> None:
+    rows = [{"moisture_pct": m, "normal_stress_kpa": s, "tau_kpa": 1.0} for m, s in ((18.7, 11.96), (18.7004, 19.61))]
+    with pytest.raises(StudyError, match=r"f gives moisture_pct 18\.7 \(a\) and 18\.7004 \(b\), which are one value to 3 decimals"):
+        group_rows(rows, "f", ["a", "b"])
+
+
+def test_envelope_needs_two_loads() -> None:
+    assert envelope_problem(make_points([(11.96, 1.0), (19.61, 2.0)], "x")) is None
+    assert "has 1 normal load (11.96 kPa)" in envelope_problem(make_points([(11.96, 1.0)], "x"))
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "\n\nmoisture_pct,normal_stress_kpa,tau_measured_kpa\n18.7,11.96,12.58\n\n18.7,19.61,17.78\n",
+        "moisture_pct;normal_stress_kpa;tau_measured_kpa\n18,7;11,96;12,58\n18,7;19,61;17,78\n",
+        "moisture_pct;normal_stress_kpa;tau_measured_kpa\n18.7;11.96;12.58\n18.7;19.61;17.78\n",
+    ],
+    ids=["blank-lines", "semicolon-decimal-comma", "semicolon-decimal-point"],
+)
+def test_csv_dialects_read_the_same(tmp_path: Path, text: str) -> None:
+    path = tmp_path / "s.csv"
+    path.write_text(text)
+    assert load_shear_strength_csv(path) == [
+        {"moisture_pct": 18.7, "normal_stress_kpa": 11.96, "tau_kpa": 12.58},
+        {"moisture_pct": 18.7, "normal_stress_kpa": 19.61, "tau_kpa": 17.78},
+    ]
+
+
+def test_csv_duplicated_column_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "s.csv"
+    path.write_text("moisture_pct,normal_stress_kpa,tau_measured_kpa,tau_measured_kpa\n18.7,11.96,12.58,99\n")
+    with pytest.raises(StudyError, match=r"has column tau_measured_kpa twice \(columns 3 and 4\); keep one"):
+        load_shear_strength_csv(path)
+
+
+def test_csv_mixed_decimal_separators_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "s.csv"
+    path.write_text("moisture_pct;normal_stress_kpa;tau_measured_kpa\n18,7;1.196,5;12,58\n")
+    with pytest.raises(StudyError, match=r"line 2: normal_stress_kpa must be a number, got '1.196,5'"):
+        load_shear_strength_csv(path)
