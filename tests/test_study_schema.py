@@ -38,7 +38,15 @@ def test_shipped_studies_pass_the_schema(validator, path: Path) -> None:
 def test_the_cli_prints_the_same_schema(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "calib", "schema"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert json.loads(proc.stdout) == json_schema()
+    printed = json.loads(proc.stdout)
+    jsonschema.Draft202012Validator.check_schema(printed)
+    # the same schema, up to the backends registered in each process (tests may register doubles)
+    here = json_schema()
+    for schema in (printed, here):
+        schema["properties"].pop("backend")
+    assert printed == here
+    for path in STUDIES:
+        assert list(jsonschema.Draft202012Validator(json.loads(proc.stdout)).iter_errors(yaml.safe_load(path.read_text()))) == []
     assert list(tmp_path.iterdir()) == []
 
 
