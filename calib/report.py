@@ -7,7 +7,7 @@
   the diagnosis. Figures are inline SVG images: the file opens from disk,
   loads nothing and prints on landscape pages. While the study runs it says
   so (trials done / budget per moisture, the time written);
-- ``table.csv``: as ``calib export``;
+- ``table.csv``, ``table.fits.csv``: as ``calib export -o table.csv``;
 - ``convergence.png``, ``envelopes.png``, ``fits.png``: every moisture on one plot;
 - ``curves_<x>.png``: the shear curves of the best trial of each moisture;
 - ``index.md``: the table and links to the plots.
@@ -34,8 +34,8 @@ from typing import Any, Callable
 import numpy as np
 
 import calib
-from calib.errors import CalibError, StoreError, StudyConflict
-from calib.export import Calibration, calibration, render
+from calib.errors import CalibError, StoreError
+from calib.export import Calibration, calibration, fits_table, render
 from calib.optimizer import objective_trace
 from calib.results import observations, open_results
 from calib.report_html import Figure, MoistureSection, Page, diagnosis_missing, format_value, render_diagnosis, render_page
@@ -92,15 +92,6 @@ def check_output_dir(out: Path) -> None:
                          f"give another directory with -o")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise CalibError(f"cannot create report directory {out}: {parent} is not writable; give another directory with -o")
-
-
-def _refuse_changed_spec(study: Study, store) -> None:
-    """The refusal of ``calib run``: the stored study was started with another spec."""
-    from calib.store.store import to_json
-
-    record = store.find_study(study.name)
-    if record is not None and record.spec_hash != study.spec_hash():
-        raise StudyConflict(store._conflict_message(study.name, record.spec, to_json(study.spec(), "spec")))
 
 
 # --------------------------------------------------------------------------- what the page says about progress
@@ -321,9 +312,8 @@ def write_report(study: Study, output: str | Path | None = None, *, every_s: flo
 
 
 def _write(study: Study, out: Path, every_s: float | None) -> tuple[Path, Progress]:
-    store, study_id = open_results(study)
+    store, study_id = open_results(study)  # refuses a changed spec as `calib run` does
     try:
-        _refuse_changed_spec(study, store)
         trials = {case.moisture_pct: store.trials(study_id, case.moisture_pct) for case in study.moistures}
         if not any(trials.values()):
             raise StoreError(f"study '{study.name}' in {study.storage_url} has no trials yet; "
@@ -363,6 +353,7 @@ def _write(study: Study, out: Path, every_s: float | None) -> tuple[Path, Progre
         refresh_s=int(max(1, round(every_s))) if every_s and prog.state != "finished" else None,
     )
     _atomic_write(out / "table.csv", render(study, cal, "csv"))
+    _atomic_write(out / "table.fits.csv", fits_table(cal).to_csv(index=False))
     _atomic_write(out / "index.md", _markdown(study, cal, sections))
     _atomic_write(out / "index.html", render_page(page))
     return out, prog

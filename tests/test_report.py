@@ -213,11 +213,13 @@ def test_page_table_and_fits_are_the_export(finished, finished_report):
     assert page.images and all(src.startswith("data:image/svg+xml;base64,") for src in page.images)
     assert "http://" not in text and "https://" not in text and "<script" not in text
     # the PNGs are kept beside the page, and the CSV is the export's
-    for name in ("table.csv", "fits.png", "convergence.png", "envelopes.png", "curves_11.2.png", "curves_28.2.png"):
+    for name in ("table.csv", "table.fits.csv", "fits.png", "convergence.png", "envelopes.png", "curves_11.2.png", "curves_28.2.png"):
         assert (out / name).is_file(), name
     assert (out / "curves_18.7.png").read_bytes()[:4] == b"\x89PNG"
-    csv = calib("export", str(finished), "--format", "csv", cwd=finished.parent)
-    assert (out / "table.csv").read_text() == csv.stdout
+    exported = finished.parent / "exported.csv"
+    assert calib("export", str(finished), "-o", str(exported), cwd=finished.parent).returncode == 0
+    assert (out / "table.csv").read_text() == exported.read_text()
+    assert (out / "table.fits.csv").read_text() == (finished.parent / "exported.fits.csv").read_text()
 
 
 def test_failed_trials_are_listed_with_their_reasons(finished, finished_report):
