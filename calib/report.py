@@ -21,6 +21,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import logging
 import math
 import os
 import subprocess
@@ -34,7 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 import calib
-from calib.errors import CalibError, StoreError
+from calib.errors import CalibError, StoreError, StudyConflict
 from calib.export import Calibration, calibration, fits_table, render
 from calib.optimizer import objective_trace
 from calib.results import observations, open_results
@@ -42,8 +43,12 @@ from calib.report_html import Figure, MoistureSection, Page, diagnosis_missing, 
 from calib.store.engine import safe_url
 from calib.study import Study
 
+log = logging.getLogger(__name__)
+
 #: a coordinator's lease counts as alive while its heartbeat is younger than this
 LIVE_LOCK_S = 60.0
+#: passes of --watch in a row that may fail to read the store before it gives up
+WATCH_RETRIES = 3
 _FINISHED = ("COMPLETE", "FAILED", "PRUNED")
 
 
@@ -485,13 +490,25 @@ def watch_report(study: Study, output: str | Path | None = None, every_s: float 
 
     Each pass reopens the store, so it sees what the running coordinator has
     written since. Stops (and returns the directory) after the pass that finds
-    the study finished.
+    the study finished. Once a page has been written, a pass that cannot read
+    the store (a database busy or moved for a moment) is logged and retried at
+    the next one, up to ``WATCH_RETRIES`` in a row; a changed spec stops at once.
     """
     if not every_s > 0:
         raise CalibError(f"--every must be a positive number of seconds, got {every_s:g}")
     out = Path(output) if output is not None else default_output(study)
+    written, failures = False, 0
     while True:
-        out, prog = _write(study, out, every_s)
+        try:
+            out, prog = _write(study, out, every_s)
+        except StoreError as exc:
+            failures += 1
+            if not written or isinstance(exc, StudyConflict) or failures > WATCH_RETRIES:
+                raise
+            log.warning("report not rewritten (store unreadable, retrying in %g s): %s", every_s, exc)
+            sleep(every_s)
+            continue
+        written, failures = True, 0
         if on_write is not None:
             on_write(out, prog)
         if prog.state == "finished":

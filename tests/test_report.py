@@ -267,7 +267,8 @@ def test_page_of_an_unfinished_study_says_how_far_it_is(tmp_path, live):
 
 
 def test_watch_rewrites_until_the_study_finishes(tmp_path):
-    """In process: each pause lets the study go on; the pass after the last trial ends the watch."""
+    """In process: a pause lets the study go on, a pass that cannot read the store is skipped, the pass
+    after the last trial ends the watch."""
     from calib.calibrator import run_study
     from calib.report import watch_report
     from calib.study import load_study
@@ -276,21 +277,25 @@ def test_watch_rewrites_until_the_study_finishes(tmp_path):
     undo = fakes.register_analytic()
     try:
         study = load_study(path).with_overrides(budget=4)
-        budgets = iter([4])
-        seen = []
+        db, away = path.parent / "report.db", path.parent / "away.db"
+        seen, pauses = [], []
 
         def on_write(out, prog):
             page = parse_page(out / "index.html")
             seen.append((prog.state, sum(prog.done.values()), page.status["state"], page.refresh))
 
         def sleep(seconds):
-            assert seconds == 7
-            run_study(study, executor=fakes.InlineExecutor(slots=2), budget=next(budgets))
+            pauses.append(seconds)
+            if len(pauses) == 1:  # the store is unreadable for one pass: that pass writes nothing
+                db.rename(away)
+            else:
+                away.rename(db)
+                run_study(study, executor=fakes.InlineExecutor(slots=2), budget=4)
 
         out = watch_report(study, tmp_path / "rep", every_s=7, on_write=on_write, sleep=sleep)
     finally:
         undo()
-    assert out == tmp_path / "rep"
+    assert out == tmp_path / "rep" and pauses == [7, 7]
     assert seen == [("stopped", 9, "stopped", "7"), ("finished", 12, "finished", None)]
 
 
