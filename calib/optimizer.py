@@ -185,10 +185,15 @@ class _FastStdMixin:
     """skopt's ``predict(X, return_std=True)`` with the variance by one triangular solve.
 
     skopt evaluates ``einsum('ki,kj,ij->k', K*, K*, K^-1)``, a loop of
-    O(points x n^2) without BLAS (0.1 s per call at 200 trials, three calls per
-    proposal under gp_hedge); ``v = L^-1 K*^T`` and ``var = k** - |v|^2`` is
-    the same quantity (Rasmussen & Williams, Algorithm 2.1) through BLAS.
+    O(points x n^2) without BLAS (0.1 s per call at 200 trials); ``v = L^-1 K*^T``
+    and ``var = k** - |v|^2`` is the same quantity (Rasmussen & Williams,
+    Algorithm 2.1) through BLAS. gp_hedge asks for the same points three times
+    (EI, LCB, PI), so the last answer is kept until the next ``fit``.
     """
+
+    def fit(self, X, y):
+        self._std_memo = None
+        return super().fit(X, y)  # type: ignore[misc]
 
     def predict(self, X, return_std=False, return_cov=False, return_mean_grad=False, return_std_grad=False):
         if not return_std or return_cov or return_mean_grad or return_std_grad or not hasattr(self, "X_train_"):
@@ -198,12 +203,16 @@ class _FastStdMixin:
         from sklearn.utils import check_array
 
         X = check_array(X)
+        memo = getattr(self, "_std_memo", None)
+        if memo is not None and memo[0].shape == X.shape and np.array_equal(memo[0], X):
+            return memo[1].copy(), memo[2].copy()
         k_trans = self.kernel_(X, self.X_train_)
         mean = self.y_train_std_ * (k_trans @ self.alpha_) + self.y_train_mean_
         v = solve_triangular(self.L_, k_trans.T, lower=True, check_finite=False)
         var = self.kernel_.diag(X) - np.einsum("ij,ij->j", v, v)
-        var = np.maximum(var, 0.0) * self.y_train_std_**2
-        return mean, np.sqrt(var)
+        std = np.sqrt(np.maximum(var, 0.0) * self.y_train_std_**2)
+        self._std_memo = (X.copy(), mean, std)
+        return mean.copy(), std.copy()
 
 
 def _dimensions(space: ParameterSpace):

@@ -219,3 +219,10 @@ def test_fixed_kernel_gp_predicts_what_skopts_gp_predicts():
     np.testing.assert_allclose(m1, m2, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(s1, s2, rtol=1e-7, atol=1e-9)
     assert s1.min() > 0 and np.all(fast.predict(Xq) == m1)
+    # asked again (gp_hedge asks three times) it answers the same; refitted, it forgets
+    m3, s3 = fast.predict(Xq.copy(), return_std=True)
+    assert np.array_equal(m3, m1) and np.array_equal(s3, s1)
+    fast.fit(X, -y)
+    m4, s4 = fast.predict(Xq, return_std=True)
+    np.testing.assert_allclose(m4, -m2, rtol=1e-9, atol=1e-9)  # the posterior mean is linear in y
+    np.testing.assert_allclose(s4, s2, rtol=1e-7, atol=1e-9)
