@@ -811,7 +811,10 @@ class DaskExecutor(Executor):
             )
             error.__cause__ = exc
         except cf.CancelledError as exc:
-            error = ExecutorError(f"job {job.key!r} did not finish: it was cancelled (executor closed?)")
+            if job.cancelled is not None:
+                error = ExecutorError(f"job {job.key!r} cancelled: {job.cancelled}")
+            else:
+                error = ExecutorError(f"job {job.key!r} did not finish: it was cancelled (executor closed?)")
             error.__cause__ = exc
         except BaseException as exc:  # the job function's own exception
             error = exc

@@ -290,3 +290,60 @@ def test_unknown_kind_names_the_choices():
 def test_bad_options_are_refused(call, match):
     with pytest.raises(ExecutorError, match=match):
         call()
+
+
+# --------------------------------------------------------------------------- cancel and started
+
+
+def _wait_started(executor, job, timeout: float = 60.0) -> float:
+    deadline = time.monotonic() + timeout
+    while (started := executor.started(job)) is None:
+        assert time.monotonic() < deadline, f"{job.key} never started"
+        time.sleep(0.05)
+    return started
+
+
+def test_a_running_job_is_cancelled_its_worker_replaced_and_never_run_again(executor, tmp_path):
+    executor.result(executor.submit("warm", sum_of_squares, 3))
+    pid_dir = tmp_path / "pids"
+    pid_dir.mkdir()
+    t0 = time.monotonic()
+    stuck = executor.submit("stuck", write_pid_then_sleep, str(pid_dir), 600.0)
+    assert t0 <= _wait_started(executor, stuck) <= time.monotonic()
+    first = pid_dir / "attempt-1"
+    deadline = time.monotonic() + 60
+    while not first.exists() or not first.read_text():
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    pid = int(first.read_text())
+    os.kill(pid, signal.SIGSTOP)  # a hung worker: alive, but it will never answer
+    assert executor.cancel(stuck, "past its deadline") is True
+    with pytest.raises(ExecutorError, match="'stuck' cancelled: past its deadline"):
+        executor.result(stuck)
+    assert executor.started(stuck) is None
+    gone = time.monotonic() + 60
+    while psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+        assert time.monotonic() < gone, "the stuck worker was not stopped"
+        time.sleep(0.1)
+    # the pool has its workers again and runs new jobs; the cancelled job never ran a second time
+    values = [executor.result(executor.submit(f"after-{i}", sum_of_squares, 10 + i))[0] for i in range(3)]
+    assert values == [sum(i * i for i in range(10 + k)) for k in range(3)]
+    assert executor.slots == 2
+    assert sorted(os.listdir(pid_dir)) == ["attempt-1"]
+    assert executor.cancel(executor.submit("done", sum_of_squares, 2), "late") in (True, False)
+
+
+def test_a_queued_job_is_cancelled_without_running(tmp_path):
+    with LocalExecutor(workers=1) as ex:
+        pid_dir = tmp_path / "pids"
+        pid_dir.mkdir()
+        busy = ex.submit("busy", sleep_and_return, 1.0, "b")
+        queued = ex.submit("queued", write_pid_then_sleep, str(pid_dir), 0.0)
+        _wait_started(ex, busy)
+        assert ex.started(queued) is None  # waiting behind "busy": its deadline has not begun
+        assert ex.cancel(queued, "not wanted") is True
+        with pytest.raises(ExecutorError, match="cancelled: not wanted"):
+            ex.result(queued)
+        assert ex.result(busy) == "b"  # the running job was left alone
+        assert os.listdir(pid_dir) == []
+        assert ex.cancel(busy, "too late") is False  # finished: nothing to cancel

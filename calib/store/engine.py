@@ -48,10 +48,12 @@ def sqlite_path(url: str) -> Path | None:
 def make_engine(url: str, *, readonly: bool = False) -> Engine:
     """An Engine for ``url`` with calib's per-dialect settings.
 
-    With ``readonly``, a SQLite file is opened with ``mode=ro`` (nothing can be
-    written through it), and as ``immutable`` when this process cannot write
-    to its folder: WAL readers need to create the ``-shm`` file, which a
-    read-only folder refuses, and nobody can be writing a file there anyway.
+    With ``readonly`` (the caller only reads), the journal mode is left as the
+    file has it, and a SQLite file in a folder this process cannot write to is
+    opened ``mode=ro&immutable=1``: a WAL reader must otherwise create the
+    ``-shm`` file, which a read-only folder refuses, and nobody can be writing
+    a file there anyway. In a writable folder the connection is an ordinary
+    one, so that closing it removes the ``-wal``/``-shm`` files it opened.
 
     Raises:
         StoreError: the URL cannot be parsed or its driver is not installed.
@@ -67,10 +69,8 @@ def make_engine(url: str, *, readonly: bool = False) -> Engine:
         path = sqlite_path(url)
         if path is None:  # in-memory: one shared connection
             kwargs["poolclass"] = StaticPool
-        elif readonly:
-            uri = path.resolve().as_uri() + "?mode=ro"
-            if not os.access(path.parent, os.W_OK):
-                uri += "&immutable=1"
+        elif readonly and not os.access(path.parent, os.W_OK):
+            uri = path.resolve().as_uri() + "?mode=ro&immutable=1"
             kwargs["creator"] = lambda: sqlite3.connect(uri, uri=True, timeout=SQLITE_BUSY_TIMEOUT_MS / 1000,
                                                         check_same_thread=False)
             del kwargs["connect_args"]

@@ -1,9 +1,12 @@
 """Schema migrations of the trial store, driven from Python.
 
-The Alembic configuration is built here from the location of the
-``calib.migrations`` package, so that upgrading works from an installed wheel
-as well as from a checkout (where ``alembic.ini`` points at the same folder).
-``calib db upgrade --storage URL`` calls :func:`upgrade`.
+The migrations live in one folder, ``alembic/`` at the top of the project
+(Alembic's standard layout, no ``__init__.py``, beside ``alembic.ini``). The
+wheel ships that same folder as ``calib/migrations/`` (``pyproject.toml`` maps
+it), so :func:`script_location` looks there first and falls back to the
+checkout's ``alembic/`` (a source tree or an editable install). The Alembic
+configuration is built here, no ini file needed: ``calib db upgrade --storage
+URL`` calls :func:`upgrade`.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from alembic.util.exc import CommandError
 from sqlalchemy import Connection, inspect
 from sqlalchemy.exc import SQLAlchemyError
 
-import calib.migrations
+import calib
 from calib.errors import StoreError
 from calib.store.engine import make_engine, safe_url, sqlite_path
 
@@ -30,14 +33,24 @@ from calib.store.engine import make_engine, safe_url, sqlite_path
 _LOCK = threading.RLock()
 
 
-def _script_location() -> str:
-    return str(Path(calib.migrations.__file__).resolve().parent)
+def script_location() -> Path:
+    """The migrations folder: ``calib/migrations`` in an installed wheel, else the checkout's ``alembic/``.
+
+    Raises:
+        StoreError: neither is there (a broken install).
+    """
+    package = Path(calib.__file__).resolve().parent
+    for folder in (package / "migrations", package.parent / "alembic"):
+        if (folder / "env.py").is_file() and (folder / "versions").is_dir():
+            return folder
+    raise StoreError(f"calib's migrations are missing (looked in {package / 'migrations'} and {package.parent / 'alembic'}); "
+                     f"reinstall calib")
 
 
 def alembic_config(url: str | None = None, connection: Connection | None = None) -> Config:
     """An Alembic Config for the packaged migrations (no ini file needed)."""
     cfg = Config()
-    cfg.set_main_option("script_location", _script_location())
+    cfg.set_main_option("script_location", str(script_location()))
     cfg.attributes["skip_logging_config"] = True
     if url is not None:
         cfg.attributes["url"] = url  # not a main option: '%' in passwords would hit configparser
@@ -50,7 +63,7 @@ def head_revision() -> str:
     """The newest revision this calib knows."""
     with _LOCK:
         head = ScriptDirectory.from_config(alembic_config()).get_current_head()
-    assert head is not None, "calib.migrations has no revisions"
+    assert head is not None, "the migrations folder has no revisions"
     return head
 
 
@@ -66,12 +79,16 @@ def revision_of(connection: Connection) -> str | None:
     return MigrationContext.configure(connection).get_current_revision()
 
 
-def _inspect(url: str) -> tuple[str | None, list[str]]:
-    """(revision, tables other than alembic_version) of the database at ``url``; reads only."""
+def _inspect(url: str, readonly: bool = True) -> tuple[str | None, list[str]]:
+    """(revision, tables other than alembic_version) of the database at ``url``; reads only.
+
+    ``readonly`` opens a SQLite file read-only; a writer that just migrated
+    passes False, so that its last connection checkpoints and removes the WAL files.
+    """
     path = sqlite_path(url)
     if path is not None and not path.exists():
         raise StoreError(f"storage file {path} does not exist; check the URL (nothing was created)")
-    engine = make_engine(url, readonly=path is not None)
+    engine = make_engine(url, readonly=readonly and path is not None)
     try:
         with engine.connect() as conn:
             return revision_of(conn), [t for t in inspect(conn).get_table_names() if t != "alembic_version"]
@@ -134,7 +151,7 @@ def upgrade(url: str, revision: str = "head", *, connection: Connection | None =
         raise StoreError(f"upgrading {safe_url(url)} to {revision!r} failed: {_one_line(exc)}") from exc
     if connection is not None:
         return revision_of(connection)
-    return current_revision(url)
+    return _inspect(url, readonly=False)[0]
 
 
 def _refuse_foreign(url: str) -> None:

@@ -1,7 +1,7 @@
 """SQLAlchemy 2 ORM models of the trial store (the live schema, at head).
 
 The tables are created and changed only by the Alembic revisions in
-``calib/migrations/versions/``; those revisions declare the tables as they
+``alembic/versions/``; those revisions declare the tables as they
 were and never import this module. ``tests/store`` checks that a database
 upgraded to head matches this metadata.
 

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
 
 import pytest
 from alembic.autogenerate import compare_metadata
@@ -116,3 +120,63 @@ def test_empty_database_without_create_names_the_upgrade_command(sqlite_url, tmp
 def test_unknown_revision_is_a_store_error(sqlite_url):
     with pytest.raises(StoreError, match="cannot upgrade"):
         upgrade(sqlite_url, "0042")
+
+
+# --------------------------------------------------------------------------- where the migrations live
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_top_level_alembic_folder_does_not_shadow_the_alembic_library():
+    """alembic/ has no __init__.py: a regular package anywhere on the path wins over a namespace folder."""
+    assert not (ROOT / "alembic" / "__init__.py").exists()
+    code = "import sys; sys.path.insert(0, sys.argv[1]); import alembic, alembic.command; print(alembic.__file__)"
+    out = subprocess.run([sys.executable, "-c", code, str(ROOT)], cwd=ROOT, capture_output=True, text=True, check=True)
+    found = Path(out.stdout.strip()).resolve()
+    assert found.name == "__init__.py" and ROOT / "alembic" not in found.parents
+
+
+def test_a_checkout_migrates_from_the_top_level_folder():
+    from calib.store.migrate import script_location
+
+    assert script_location() == ROOT / "alembic"
+    assert len(list((ROOT / "alembic" / "versions").glob("0*.py"))) == len(known_revisions())
+
+
+def test_the_wheel_lists_every_package_of_the_tree():
+    """pyproject.toml lists the packages by hand (the migrations folder is mapped in): none may be missing."""
+    import tomllib
+
+    from setuptools import find_packages
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    tree = set(find_packages(str(ROOT), include=["calib", "calib.*"]))
+    assert tree - listed == set(), "add these packages to [tool.setuptools] packages in pyproject.toml"
+    assert {"calib.migrations", "calib.migrations.versions"} <= listed
+
+
+@pytest.mark.slow
+def test_an_installed_wheel_upgrades_a_new_database(tmp_path):
+    """pip install of the wheel into a fresh venv, then `calib db upgrade --storage sqlite:///x.db` from elsewhere."""
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(ROOT), "-w", str(wheels)], check=True,
+                   capture_output=True, timeout=600)
+    [wheel] = wheels.glob("calib-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+    assert "calib/migrations/env.py" in names and "calib/migrations/script.py.mako" in names
+    assert not any(n.startswith("alembic/") for n in names), "the wheel must not install a top-level alembic"
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=300)
+    py = venv / "bin" / "python"
+    subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True, capture_output=True,
+                   timeout=600)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    where = subprocess.run([str(py), "-c", "import calib.store.migrate as m; print(m.script_location())"], cwd=work,
+                           capture_output=True, text=True, check=True)
+    assert Path(where.stdout.strip()).is_relative_to(venv)
+    up = subprocess.run([str(venv / "bin" / "calib"), "db", "upgrade", "--storage", "sqlite:///x.db"], cwd=work,
+                        capture_output=True, text=True, timeout=120)
+    assert up.returncode == 0, up.stderr
+    assert current_revision(f"sqlite:///{work / 'x.db'}") == head_revision()

@@ -1,1 +1,0 @@
-"""Frozen Alembic revisions: each declares its tables as they were then."""
