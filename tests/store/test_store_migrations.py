@@ -158,8 +158,13 @@ def test_the_wheel_lists_every_package_of_the_tree():
 @pytest.mark.slow
 def test_an_installed_wheel_upgrades_a_new_database(tmp_path):
     """pip install of the wheel into a fresh venv, then `calib db upgrade --storage sqlite:///x.db` from elsewhere."""
+    import shutil
+
+    source = tmp_path / "source"  # built from a copy: setuptools leaves build/ and *.egg-info in the tree it builds
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", "*.db*",
+                                                                "*_report", "benchmarks", "studies", "tests"))
     wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(ROOT), "-w", str(wheels)], check=True,
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(source), "-w", str(wheels)], check=True,
                    capture_output=True, timeout=600)
     [wheel] = wheels.glob("calib-*.whl")
     with zipfile.ZipFile(wheel) as z:
