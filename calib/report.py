@@ -249,6 +249,9 @@ def _convergence_axes(ax, study: Study, trials) -> None:
     if failed:
         top = values.max() if len(values) else 1.0
         ax.plot(failed, [top] * len(failed), "x", color="tab:red", ms=7, label="failed")
+    if not len(values):  # no objective to show: the axis has no scale
+        ax.set_yticks([])
+        ax.text(0.5, 0.5, "no complete trial yet", ha="center", va="center", transform=ax.transAxes)
     from matplotlib.ticker import MaxNLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -337,8 +340,10 @@ def _write(study: Study, out: Path, every_s: float | None) -> tuple[Path, Progre
         sections = []
         for case, row in zip(study.moistures, doc["table"]):
             sections.append(_moisture_section(plt, study, store, case, row, trials[case.moisture_pct], cal, out))
-        fits_fig = _keep(plt, _fits_figure(plt, cal), out, "fits.png", "Calibrated parameters against moisture content "
-                         "with their polynomial fits (paper Fig. 7)", "fits against moisture")
+        fits_fig = None
+        if cal.table["cohesion_normal_pa"].notna().any():
+            fits_fig = _keep(plt, _fits_figure(plt, cal), out, "fits.png", "Calibrated parameters against moisture "
+                             "content with their polynomial fits (paper Fig. 7)", "fits against moisture")
         _overview_pngs(plt, study, cal, rows, trials, out)
         diagnosis = load_diagnosis(store, study_id)
     finally:
@@ -433,15 +438,20 @@ def _moisture_section(plt, study: Study, store, case, row: dict[str, Any], trial
 def _overview_pngs(plt, study: Study, cal: Calibration, rows, trials, out: Path) -> None:
     """convergence.png and envelopes.png: every moisture on one plot (kept beside the page)."""
     fig, ax = plt.subplots(figsize=(6, 4))
+    plotted = False
     for case in study.moistures:
         hist = observations(trials[case.moisture_pct])
         trace = np.asarray(objective_trace(hist), float) if hist else np.array([])
         if np.isfinite(trace).any():
             ax.plot(np.arange(len(trace)), trace, marker=".", label=f"{case.moisture_pct:g} %")
+            plotted = True
     ax.set_xlabel("trial")
     ax.set_ylabel(f"best {study.objective} relative error [%]")
-    ax.set_yscale("log")
-    ax.legend(title="moisture", fontsize=8)
+    if plotted:
+        ax.set_yscale("log")
+        ax.legend(title="moisture", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no complete trial yet", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(out / "convergence.png", dpi=110)
     plt.close(fig)
@@ -465,7 +475,9 @@ def _markdown(study: Study, cal: Calibration, sections: list[MoistureSection]) -
     lines += ["| " + " | ".join(cal.table.columns) + " |", "|" + "---|" * len(cal.table.columns)]
     for _, row in cal.table.iterrows():
         lines.append("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row) + " |")
-    lines += ["", "![convergence](convergence.png)", "", "![envelopes](envelopes.png)", "", "![fits](fits.png)", ""]
+    lines += ["", "![convergence](convergence.png)", "", "![envelopes](envelopes.png)", ""]
+    if cal.table["cohesion_normal_pa"].notna().any():
+        lines += ["![fits](fits.png)", ""]
     lines += [f"![curves](curves_{s.moisture_pct:g}.png)" for s in sections if len(s.figures) > 2]
     return "\n".join(lines) + "\n"
 

@@ -232,6 +232,20 @@ def test_failed_trials_are_listed_with_their_reasons(finished, finished_report):
         assert "blew the packing apart" in t.error
 
 
+def test_a_study_whose_every_trial_failed_still_has_its_page(tmp_path):
+    path = calibrate(tmp_path / "s", budget=2, options={"fail_above_pa": 500.0})  # below the range: all fail
+    out = tmp_path / "rep"
+    proc = calib("report", str(path), "-o", str(out), cwd=path.parent)
+    assert proc.returncode == 0, proc.stderr
+    page = parse_page(out / "index.html")
+    assert_table_matches_export(page.rows, export_json(path))
+    assert all(cell["text"] == "–" for row in page.rows for cell in row if "cohesion_normal_pa" in cell["columns"])
+    assert not page.fits and len(page.images) == 2 * len(MOISTURES)  # envelope and search per moisture, no fits, no curves
+    text = "".join(page.text)
+    assert text.count("No complete trial yet: 2 finished (2 failed)") == len(MOISTURES)
+    assert text.count("blew the packing apart") == 2 * len(MOISTURES) * 3  # every load of every trial, with its reason
+
+
 def test_git_describe_or_version_on_the_page(finished_report):
     from calib.report import calib_version
 
