@@ -253,7 +253,8 @@ def test_git_describe_or_version_on_the_page(finished_report):
 
     version = calib_version()
     assert version.startswith(pkg.__version__)
-    if subprocess.run(["git", "-C", str(ROOT), "rev-parse"], capture_output=True).returncode == 0:
+    from_tree = Path(pkg.__file__).resolve().parent == ROOT / "calib"
+    if from_tree and subprocess.run(["git", "-C", str(ROOT), "rev-parse"], capture_output=True).returncode == 0:
         described = subprocess.run(["git", "-C", str(ROOT), "describe", "--tags", "--always", "--dirty"],
                                    capture_output=True, text=True).stdout.strip()
         assert version == f"{pkg.__version__} (git {described})"
