@@ -116,6 +116,25 @@ def test_a_stopped_worker_fails_only_its_own_trial_and_is_replaced(tmp_path):
     assert "failed" in out  # status line of the run
 
 
+@pytest.mark.slow
+def test_under_dask_a_run_past_its_limit_is_cancelled_and_the_study_goes_on(tmp_path):
+    """Structure 3, time limits: Dask runs jobs in threads (no alarm there); the coordinator's deadline,
+    derived from backend.timeout_s, cancels the run, restarts its worker, and the other trials complete."""
+    doc = study_doc(budget=1, sleep_s=600.0)
+    doc["lab"]["moistures"] = doc["lab"]["moistures"][:1]
+    doc["executor"] = {"kind": "dask", "workers": 3}
+    doc["backend"]["timeout_s"] = 2
+    path = write_study(tmp_path, doc)
+    t0 = time.monotonic()
+    r = calib("run", str(path), "-q", cwd=tmp_path, timeout=300)
+    assert r.returncode != 0 and "not calibrated" in r.stderr  # the one trial timed out
+    assert time.monotonic() - t0 < 200, "the 600 s runs were not stopped"
+    trials, runs = stored(tmp_path / "study.db")
+    assert [t.state for t in trials] == [TrialState.FAILED]
+    assert len(runs) == 3 and all("BackendTimeout" in r.error for r in runs)
+    assert "BackendTimeout" in trials[0].error and "cancelled" in trials[0].error
+
+
 # --------------------------------------------------------------------------- defect 11: orphaned workers
 
 
