@@ -136,6 +136,9 @@ class Calibrator:
         self.budget = int(budget if budget is not None else study.optimizer.budget)
         self.on_trial = on_trial
         self.timeout = Timeout.from_study(study)
+        if "timeout_s" in study.backend.options:
+            log.warning("backend.options.timeout_s (%s) is not used: backend.timeout_s (%s) is the one time limit",
+                        study.backend.options["timeout_s"], self.timeout.describe())
         self.owner = make_lock_owner()
         if require_existing and store.find_study(study.name) is None:
             raise StoreError(

@@ -190,8 +190,9 @@ def cmd_report(args) -> int:
 def cmd_simulate(args) -> int:
     import time
 
-    from calib.backends.registry import get_backend
     from calib.fidelity import resolve
+    from calib.jobs import make_backend, time_limit
+    from calib.timeouts import Timeout
 
     for option, value, low in (("--cohesion", args.cohesion, 0.0), ("--eta", args.eta, 0.0),
                                ("--normal-stress", args.normal_stress, None)):
@@ -219,9 +220,10 @@ def cmd_simulate(args) -> int:
         test = test.replace(**changes)
     name = args.backend or study.backend.name
     options = dict(study.backend.options) if name == study.backend.name else {}
-    backend = get_backend(name, **options)
+    backend, alarm_s = make_backend(name, options, Timeout.from_study(study))  # the study's time limit, as in a run
     t0 = time.perf_counter()
-    result = backend.run(test)
+    with time_limit(alarm_s):
+        result = backend.run(test)
     wall = time.perf_counter() - t0
     counts = ", ".join(f"{k} {v}" for k, v in result.counts.items())
     phases = ", ".join(f"{k} {v:.1f} s" for k, v in result.wall_s.items())

@@ -33,7 +33,7 @@ from calib.timeouts import Timeout
 
 
 @contextmanager
-def _time_limit(seconds: float | None) -> Iterator[None]:
+def time_limit(seconds: float | None) -> Iterator[None]:
     """Raise BackendTimeout after ``seconds`` (main thread of a process only; elsewhere a no-op)."""
     usable = seconds and seconds > 0 and threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer")
     if not usable:
@@ -61,7 +61,10 @@ def takes_timeout(cls: type[Backend]) -> bool:
 
 
 def make_backend(name: str, options: dict[str, Any], timeout: Timeout) -> tuple[Backend, float | None]:
-    """The backend ``name`` with the study's limit handed to it, and the limit the wrapper's alarm keeps."""
+    """The backend ``name`` with the study's limit handed to it, and the limit the wrapper's alarm keeps.
+
+    The study's limit replaces a ``timeout_s`` in ``options``: there is one limit.
+    """
     cls = backend_class(name)
     if takes_timeout(cls):
         return cls(**{**options, "timeout_s": timeout.run_s}), timeout.backstop_s
@@ -78,7 +81,7 @@ def _guarded(field: str, call: Callable[[Backend], Any], backend_name: str, opti
     t0 = time.perf_counter()
     try:
         backend, alarm_s = make_backend(backend_name, options, Timeout(timeout_s))
-        with _time_limit(alarm_s):
+        with time_limit(alarm_s):
             value = call(backend).to_dict()
     except Exception as exc:
         return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
