@@ -40,6 +40,7 @@ from calib.export import Calibration, calibration, fits_table, render
 from calib.optimizer import objective_trace
 from calib.results import observations, open_results
 from calib.report_html import Figure, MoistureSection, Page, diagnosis_missing, format_value, render_diagnosis, render_page
+from calib.store import TrialState
 from calib.store.engine import safe_url
 from calib.study import Study
 
@@ -49,7 +50,6 @@ log = logging.getLogger(__name__)
 LIVE_LOCK_S = 60.0
 #: passes of --watch in a row that may fail to read the store before it gives up
 WATCH_RETRIES = 3
-_FINISHED = ("COMPLETE", "FAILED", "PRUNED")
 
 
 def _plt():
@@ -135,8 +135,8 @@ def progress(study: Study, store, study_id: int, now: datetime | None = None) ->
     done, running = {}, {}
     for case in study.moistures:
         trials = store.trials(study_id, case.moisture_pct)
-        done[case.moisture_pct] = sum(str(t.state) in _FINISHED for t in trials)
-        running[case.moisture_pct] = sum(str(t.state) == "RUNNING" for t in trials)
+        done[case.moisture_pct] = sum(t.state.is_finished() for t in trials)
+        running[case.moisture_pct] = sum(t.state is TrialState.RUNNING for t in trials)
     budget = int(study.optimizer.budget)
     if all(done[m] >= budget and running[m] == 0 for m in done):
         state = "finished"
@@ -232,8 +232,8 @@ def _envelope_axes(ax, case, row: dict[str, Any], details: dict[str, Any]) -> No
 
 
 def _convergence_axes(ax, study: Study, trials) -> None:
-    numbers = np.array([t.number for t in trials if str(t.state) == "COMPLETE" and t.objective is not None])
-    values = np.array([t.objective for t in trials if str(t.state) == "COMPLETE" and t.objective is not None])
+    numbers = np.array([t.number for t in trials if t.state is TrialState.COMPLETE and t.objective is not None])
+    values = np.array([t.objective for t in trials if t.state is TrialState.COMPLETE and t.objective is not None])
     hist = observations(trials)
     if len(values):
         ax.plot(numbers, values, "o", ms=4, color="tab:blue", alpha=0.6, label="every trial")
@@ -245,7 +245,7 @@ def _convergence_axes(ax, study: Study, trials) -> None:
 
             ax.set_yscale("log")
             ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
-    failed = [t.number for t in trials if str(t.state) == "FAILED"]
+    failed = [t.number for t in trials if t.state is TrialState.FAILED]
     if failed:
         top = values.max() if len(values) else 1.0
         ax.plot(failed, [top] * len(failed), "x", color="tab:red", ms=7, label="failed")
@@ -402,9 +402,9 @@ def _moisture_section(plt, study: Study, store, case, row: dict[str, Any], trial
     best_id = cal.best_trial_ids.get(m)
     best = next((t for t in trials if t.id == best_id), None)
     details = (best.details or {}) if best is not None else {}
-    done = sum(str(t.state) in _FINISHED for t in trials)
-    failed = [t for t in trials if str(t.state) == "FAILED"]
-    running = sum(str(t.state) == "RUNNING" for t in trials)
+    done = sum(t.state.is_finished() for t in trials)
+    failed = [t for t in trials if t.state is TrialState.FAILED]
+    running = sum(t.state is TrialState.RUNNING for t in trials)
     if best is None:
         summary = f"No complete trial yet: {done} finished ({len(failed)} failed), {running} running."
     else:

@@ -247,18 +247,20 @@ def test_a_study_whose_every_trial_failed_still_has_its_page(tmp_path):
 
 
 def test_git_describe_or_version_on_the_page(finished_report):
-    from calib.report import calib_version
+    """From a git work tree the page names the commit (`git describe`), else the package version."""
+    import re
 
     import calib as pkg
 
-    version = calib_version()
-    assert version.startswith(pkg.__version__)
+    shown = re.search(r"<dt>calib</dt><dd>([^<]+)</dd>", (finished_report / "index.html").read_text()).group(1)
     from_tree = Path(pkg.__file__).resolve().parent == ROOT / "calib"
-    if from_tree and subprocess.run(["git", "-C", str(ROOT), "rev-parse"], capture_output=True).returncode == 0:
-        described = subprocess.run(["git", "-C", str(ROOT), "describe", "--tags", "--always", "--dirty"],
-                                   capture_output=True, text=True).stdout.strip()
-        assert version == f"{pkg.__version__} (git {described})"
-    assert version in "".join(parse_page(finished_report / "index.html").text)
+    if not (from_tree and subprocess.run(["git", "-C", str(ROOT), "rev-parse"], capture_output=True).returncode == 0):
+        assert shown == pkg.__version__
+        return
+    m = re.fullmatch(re.escape(pkg.__version__) + r" \(git (?:.+-g)?([0-9a-f]{7,40})(?:-dirty)?\)", shown)
+    assert m, shown
+    # a commit of this repository (compared by hash, not by string: others may commit meanwhile)
+    assert subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", m.group(1) + "^{commit}"]).returncode == 0
 
 
 # --------------------------------------------------------------------------- a running study
