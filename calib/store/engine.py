@@ -34,6 +34,13 @@ def safe_url(url: str) -> str:
         return "<invalid URL>"
 
 
+def one_line(exc: BaseException) -> str:
+    """``Type: first line`` of a database error (the driver's own error when SQLAlchemy wraps one)."""
+    orig = getattr(exc, "orig", None)
+    lines = str(orig if orig is not None else exc).strip().splitlines()
+    return f"{type(orig or exc).__name__}: {lines[0] if lines else ''}"
+
+
 def sqlite_path(url: str) -> Path | None:
     """The file of a file-backed SQLite URL, else None (in-memory or not SQLite)."""
     u = make_url(url)

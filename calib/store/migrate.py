@@ -24,7 +24,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 import calib
 from calib.errors import StoreError
-from calib.store.engine import make_engine, safe_url, sqlite_path
+from calib.store.engine import make_engine, one_line, safe_url, sqlite_path
 
 
 #: Alembic runs env.py through a module-global proxy (``alembic.context``), so two
@@ -93,7 +93,7 @@ def _inspect(url: str, readonly: bool = True) -> tuple[str | None, list[str]]:
         with engine.connect() as conn:
             return revision_of(conn), [t for t in inspect(conn).get_table_names() if t != "alembic_version"]
     except SQLAlchemyError as exc:
-        raise StoreError(f"cannot read the schema revision of {safe_url(url)}: {_one_line(exc)}") from exc
+        raise StoreError(f"cannot read the schema revision of {safe_url(url)}: {one_line(exc)}") from exc
     finally:
         engine.dispose()
 
@@ -148,7 +148,7 @@ def upgrade(url: str, revision: str = "head", *, connection: Connection | None =
     except CommandError as exc:
         raise StoreError(f"cannot upgrade {safe_url(url)} to {revision!r}: {exc}") from exc
     except SQLAlchemyError as exc:
-        raise StoreError(f"upgrading {safe_url(url)} to {revision!r} failed: {_one_line(exc)}") from exc
+        raise StoreError(f"upgrading {safe_url(url)} to {revision!r} failed: {one_line(exc)}") from exc
     if connection is not None:
         return revision_of(connection)
     return _inspect(url, readonly=False)[0]
@@ -163,13 +163,14 @@ def _refuse_foreign(url: str) -> None:
         return  # a new file: nothing of anybody else's in it
     rev, tables = _inspect(url)
     if rev is None and tables:
-        raise StoreError(
-            f"storage {safe_url(url)} holds tables ({', '.join(sorted(tables)[:5])}) but no calib schema; "
-            f"it is not a calib trial store: nothing was written, use another storage URL"
-        )
+        raise not_a_store(url, tables)
 
 
-def _one_line(exc: BaseException) -> str:
-    orig = getattr(exc, "orig", None)
-    text = str(orig if orig is not None else exc).strip().splitlines()
-    return f"{type(orig or exc).__name__}: {text[0] if text else ''}"
+def not_a_store(url: str, tables: list[str]) -> StoreError:
+    """The error for a database that holds other tables and no calib schema (nothing is written to it)."""
+    return StoreError(
+        f"storage {safe_url(url)} holds tables ({', '.join(sorted(tables)[:5])}) but no calib schema; "
+        f"it is not a calib trial store: nothing was written, use another storage URL"
+    )
+
+

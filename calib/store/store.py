@@ -43,7 +43,7 @@ import calib
 from calib.errors import SchemaOutdated, StoreError, StudyConflict
 from calib.shear import Packing, ShearResult, load_key, moisture_key
 from calib.store import migrate
-from calib.store.engine import make_engine, safe_url, sqlite_path
+from calib.store.engine import make_engine, one_line, safe_url, sqlite_path
 from calib.store.models import RUN_STATES, TRIAL_STATES, DepositFailureRow, LockRow, RunRow, SampleRow, StudyRow, TrialRow, TrialState
 
 log = logging.getLogger(__name__)
@@ -146,12 +146,6 @@ def _state(state: TrialState | str, where: str) -> TrialState:
         return TrialState(state)
     except ValueError:
         raise StoreError(f"{where}: unknown trial state {state!r}; expected one of {', '.join(TRIAL_STATES)}") from None
-
-
-def _one_line(exc: BaseException) -> str:
-    orig = getattr(exc, "orig", None)
-    lines = str(orig if orig is not None else exc).strip().splitlines()
-    return f"{type(orig or exc).__name__}: {lines[0] if lines else ''}"
 
 
 def to_json(obj: Any, what: str = "value") -> Any:
@@ -326,15 +320,12 @@ class TrialStore:
                 rev = migrate.revision_of(conn)
                 tables = [t for t in inspect(conn).get_table_names() if t != "alembic_version"]
         except SQLAlchemyError as exc:
-            raise StoreError(f"cannot open storage {self._safe}: {_one_line(exc)}") from exc
+            raise StoreError(f"cannot open storage {self._safe}: {one_line(exc)}") from exc
         if rev == head:
             return
         if rev is None:
             if tables:
-                raise StoreError(
-                    f"storage {self._safe} holds tables ({', '.join(sorted(tables)[:5])}) but no calib schema; "
-                    f"it is not a calib trial store: use another storage URL"
-                )
+                raise migrate.not_a_store(self.url, tables)
             if not create:
                 raise SchemaOutdated(f"storage {self._safe} has no calib schema yet; run {upgrade_cmd}")
             with self._engine.execution_options(calib_sqlite_begin="IMMEDIATE").connect() as conn:
@@ -381,10 +372,10 @@ class TrialStore:
             except SQLAlchemyError:
                 log.warning("rollback failed on %s", self._safe, exc_info=True)
             if isinstance(exc, IntegrityError):
-                raise _Collision(f"trial store {self._safe}: constraint violated: {_one_line(exc)}") from exc
+                raise _Collision(f"trial store {self._safe}: constraint violated: {one_line(exc)}") from exc
             if isinstance(exc, SQLAlchemyError):
                 action = "write to" if write else "read from"
-                raise StoreError(f"cannot {action} trial store {self._safe}: {_one_line(exc)}") from exc
+                raise StoreError(f"cannot {action} trial store {self._safe}: {one_line(exc)}") from exc
             raise
         finally:
             session.close()
