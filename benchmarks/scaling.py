@@ -18,7 +18,10 @@ Three measurements, printed and written to ``benchmarks/scaling.txt``:
    backend (``bench-null``, defined below: a closed-form Mohr-Coulomb curve,
    no simulation) run in-process by an inline executor. Only the
    coordinator's work is timed: proposing (skopt, rebuilt from the history
-   each time), scoring, and writing the trial and its three runs to SQLite.
+   each time; the GP kernel refitted at checkpoints, see calib/optimizer.py),
+   scoring, and writing the trial and its three runs to SQLite. With
+   ``--overhead-baseline REV`` the same measurement is also made, in the same
+   run, with ``calib/optimizer.py`` as it was at git revision REV.
 3. **Executor round trip per job**: a no-op job through each executor
    (transport only), sequentially and 200 at once.
 
@@ -28,7 +31,7 @@ recorded with it.
 Usage (from the repository root)::
 
     python benchmarks/scaling.py [--sections 1,2,3] [--budget 3] [--moistures 2] [--repeat 2]
-        [--overhead-trials 200] [--out PATH] [--note TEXT]
+        [--overhead-trials 200] [--overhead-baseline REV] [--out PATH] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -253,12 +256,36 @@ class InlineExecutor:
         pass
 
 
-def measure_overhead(n_trials: int) -> dict[str, Any]:
+def optimizer_at(rev: str) -> type:
+    """``CandidateOptimizer`` of ``calib/optimizer.py`` as committed at git revision ``rev``.
+
+    Loaded from ``git show`` as a module of its own, so that the old and the
+    new proposal code can be timed side by side in one run.
+    """
+    import importlib.util
+    import subprocess
+
+    source = subprocess.run(["git", "show", f"{rev}:calib/optimizer.py"], cwd=ROOT, check=True,
+                            capture_output=True, text=True).stdout
+    name = f"_calib_optimizer_at_{rev.replace('/', '_').replace('~', '_').replace('^', '_')}"
+    with tempfile.TemporaryDirectory(prefix="calib-optimizer-") as tmp:
+        path = Path(tmp) / f"{name}.py"
+        path.write_text(source)
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # dataclasses look their module up
+        spec.loader.exec_module(module)
+    return module.CandidateOptimizer
+
+
+def measure_overhead(n_trials: int, optimizer_cls: type = CandidateOptimizer) -> dict[str, Any]:
+    import calib.calibrator as calibrator
+
     unregister = registry.register("bench-null", lambda: NullBackend)
     ask_s: list[float] = []
-    original = CandidateOptimizer.propose
+    original = optimizer_cls.propose
 
-    def timed_propose(self: CandidateOptimizer, history: Any) -> dict[str, float]:
+    def timed_propose(self: Any, history: Any) -> dict[str, float]:
         t = time.perf_counter()
         try:
             return original(self, history)
@@ -266,10 +293,13 @@ def measure_overhead(n_trials: int) -> dict[str, Any]:
             ask_s.append(time.perf_counter() - t)
 
     stamps: list[float] = []
-    CandidateOptimizer.propose = timed_propose  # type: ignore[method-assign]
+    optimizer_cls.propose = timed_propose  # type: ignore[method-assign]
+    in_use = calibrator.CandidateOptimizer
+    calibrator.CandidateOptimizer = optimizer_cls  # type: ignore[misc]
     try:
         with tempfile.TemporaryDirectory(prefix="calib-overhead-") as tmp:
-            study = load_study(STUDY, storage_url=f"sqlite:///{Path(tmp) / 'overhead.db'}", budget=n_trials)
+            url = f"sqlite:///{Path(tmp) / 'overhead.db'}"
+            study = load_study(STUDY, storage_url=url, budget=n_trials)
             study = study.with_overrides(
                 moistures=study.moistures[:1],
                 backend=dataclasses.replace(study.backend, name="bench-null", options={}),
@@ -278,19 +308,30 @@ def measure_overhead(n_trials: int) -> dict[str, Any]:
             t0 = time.perf_counter()
             run_study(study, executor=InlineExecutor(), on_trial=lambda m, t: stamps.append(time.perf_counter()))
             elapsed = time.perf_counter() - t0
+            with TrialStore(url) as store:
+                trials = store.trials(store.find_study(study.name).id, study.moistures[0].moisture_pct)
+                candidates = [dict(t.params) for t in trials]
+                best = min((t.objective for t in trials if t.objective is not None), default=math.nan)
     finally:
-        CandidateOptimizer.propose = original  # type: ignore[method-assign]
+        optimizer_cls.propose = original  # type: ignore[method-assign]
+        calibrator.CandidateOptimizer = in_use  # type: ignore[misc]
         unregister()
     gaps = np.diff([t0] + stamps)
+    ask = np.asarray(ask_s)
     return {
         "trials": len(stamps),
         "elapsed_s": elapsed,
         "per_trial_s": elapsed / max(len(stamps), 1),
-        "ask_mean_s": float(np.mean(ask_s)),
-        "ask_last20_s": float(np.mean(ask_s[-20:])),
+        "ask_mean_s": float(np.mean(ask)),
+        "ask_last20_s": float(np.mean(ask[-20:])),
+        "ask_max_s": float(np.max(ask)),
+        "ask_max_at": int(np.argmax(ask)),
+        "ask_max_after_first_s": float(np.max(ask[1:])) if len(ask) > 1 else math.nan,
         "first20_per_trial_s": float(np.mean(gaps[:20])),
         "last20_per_trial_s": float(np.mean(gaps[-20:])),
-        "rest_per_trial_s": (elapsed - sum(ask_s)) / max(len(stamps), 1),
+        "rest_per_trial_s": (elapsed - float(np.sum(ask))) / max(len(stamps), 1),
+        "best_objective": best,
+        "candidates": candidates,
         "load": f"{load_before} -> {_load()}",
     }
 
@@ -321,6 +362,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=int, default=3, help="trials per moisture content in the throughput study")
     ap.add_argument("--moistures", type=int, default=2, help="moisture contents in the throughput study")
     ap.add_argument("--overhead-trials", type=int, default=200)
+    ap.add_argument("--overhead-baseline", default="", metavar="REV",
+                    help="also time section 2 with calib/optimizer.py as of this git revision (e.g. a commit)")
     ap.add_argument("--repeat", type=int, default=2, help="rounds of the four throughput configurations")
     ap.add_argument("--sections", default="1,2,3", help="which measurements to run, e.g. 1 or 2,3")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("scaling.txt"))
@@ -333,7 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "calib executor scaling  (python benchmarks/scaling.py "
         f"--sections {args.sections} --budget {args.budget} --moistures {args.moistures} --repeat {args.repeat} "
-        f"--overhead-trials {args.overhead_trials})",
+        f"--overhead-trials {args.overhead_trials}"
+        + (f" --overhead-baseline {args.overhead_baseline})" if args.overhead_baseline else ")"),
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; shared with others "
         "(load average 1/5 min shown)",
     ]
@@ -387,14 +431,27 @@ def main(argv: list[str] | None = None) -> int:
         emit("")
 
     if 2 in sections:
-        o = measure_overhead(args.overhead_trials)
-        raw["overhead"] = o
-        emit(f"2. service overhead per trial (ask + store), {o['trials']} trials, one moisture content, "
+        configs: list[tuple[str, type]] = [("this tree", CandidateOptimizer)]
+        if args.overhead_baseline:
+            configs.insert(0, (f"optimizer.py at {args.overhead_baseline}", optimizer_at(args.overhead_baseline)))
+        emit(f"2. service overhead per trial (ask + store), {args.overhead_trials} trials, one moisture content, "
              "BENCHMARK DOUBLE backend 'bench-null' run inline (no simulation):")
-        emit(f"   per trial: {o['per_trial_s']:.3f} s mean (first 20: {o['first20_per_trial_s']:.3f} s, "
-             f"last 20: {o['last20_per_trial_s']:.3f} s); ask alone {o['ask_mean_s']:.3f} s mean, "
-             f"{o['ask_last20_s']:.3f} s over the last 20; store + scoring + the rest {o['rest_per_trial_s']:.3f} s;  "
-             f"load {o['load']}")
+        runs: dict[str, dict[str, Any]] = {}
+        for label, cls in configs:
+            o = measure_overhead(args.overhead_trials, cls)
+            runs[label] = o
+            raw.setdefault("overhead", {})[label] = {k: v for k, v in o.items() if k != "candidates"}
+            emit(f"   {label}: per trial {o['per_trial_s']:.3f} s mean (first 20: {o['first20_per_trial_s']:.3f} s, "
+                 f"last 20: {o['last20_per_trial_s']:.3f} s); ask alone {o['ask_mean_s']:.3f} s mean, "
+                 f"{o['ask_last20_s']:.3f} s over the last 20, slowest {o['ask_max_s']:.3f} s (proposal "
+                 f"{o['ask_max_at']}), slowest after the first {o['ask_max_after_first_s']:.3f} s; store + scoring "
+                 f"+ the rest {o['rest_per_trial_s']:.3f} s; best objective {o['best_objective']:.2f} %;  "
+                 f"load {o['load']}")
+        if len(runs) == 2:
+            (la, a), (lb, b) = runs.items()
+            same = next((i for i, (x, y) in enumerate(zip(a["candidates"], b["candidates"])) if x != y), None)
+            emit(f"   candidates: {'identical' if same is None else f'identical up to trial {same - 1}, then differ'} "
+                 f"({la} vs {lb})")
         emit("")
 
     if 3 in sections:
