@@ -8,15 +8,20 @@ coordinator, which records it; only a lost worker surfaces as an exception
 Time limits (see :mod:`calib.timeouts`): a job gets the study's
 :class:`~calib.timeouts.Timeout` as ``timeout_s`` (its ``run_s``). A backend
 whose constructor takes ``timeout_s`` (Yade: the limit of its child process)
-is handed it, and the job wrapper keeps an alarm behind it
+is handed it, and the job wrapper keeps a limit behind it
 (:attr:`~calib.timeouts.Timeout.backstop_s`); an in-process engine (DEM) is
-stopped by the wrapper's alarm at ``run_s``. Alarms work in a process's main
-thread only (local workers); under Dask, where jobs run in threads, the
-coordinator's deadline cancels the job and replaces its worker.
+stopped by the wrapper's limit at ``run_s``. In a process's main thread (local
+workers) the limit is ``SIGALRM``; in another thread (Dask runs jobs in
+threads) it is a timer that raises BackendTimeout in the job's thread, which
+Python delivers once the engine is back in Python code (between two compiled
+kernel calls). A worker that cannot be reached either way (stopped, stuck
+inside one call) is the coordinator's: its deadline cancels the job and
+replaces the worker.
 """
 
 from __future__ import annotations
 
+import ctypes
 import inspect
 import os
 import signal
@@ -32,16 +37,27 @@ from calib.shear import ShearTest
 from calib.timeouts import Timeout
 
 
+def _expired_message(seconds: float) -> str:
+    return f"the simulation ran past its limit of {seconds:g} s (backend.timeout_s)"
+
+
 @contextmanager
 def time_limit(seconds: float | None) -> Iterator[None]:
-    """Raise BackendTimeout after ``seconds`` (main thread of a process only; elsewhere a no-op)."""
-    usable = seconds and seconds > 0 and threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer")
-    if not usable:
+    """Raise BackendTimeout in this thread once ``seconds`` have passed (None or <= 0: no limit).
+
+    The main thread of a process gets ``SIGALRM``; any other thread a timer
+    that raises the exception asynchronously in it (see the module docstring).
+    """
+    if not seconds or seconds <= 0:
         yield
+        return
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
+        with _thread_time_limit(float(seconds)):
+            yield
         return
 
     def _expired(signum, frame):  # noqa: ARG001
-        raise BackendTimeout(f"the simulation ran past its limit of {seconds:g} s (backend.timeout_s)")
+        raise BackendTimeout(_expired_message(seconds))
 
     previous = signal.signal(signal.SIGALRM, _expired)
     signal.setitimer(signal.ITIMER_REAL, float(seconds))
@@ -50,6 +66,40 @@ def time_limit(seconds: float | None) -> Iterator[None]:
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0.0)
         signal.signal(signal.SIGALRM, previous)
+
+
+def _set_async_exc(thread_id: int, exc: type[BaseException] | None) -> None:
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread_id), None if exc is None else ctypes.py_object(exc))
+
+
+@contextmanager
+def _thread_time_limit(seconds: float) -> Iterator[None]:
+    """The limit of a thread that is not a main thread: a timer raises BackendTimeout in it."""
+    thread_id = threading.get_ident()
+    lock = threading.Lock()
+    state = {"inside": True, "fired": False}
+
+    def fire() -> None:
+        with lock:
+            if state["inside"]:
+                state["fired"] = True
+                _set_async_exc(thread_id, BackendTimeout)
+
+    timer = threading.Timer(seconds, fire)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    except BackendTimeout as exc:
+        if state["fired"] and not exc.args:  # the timer's (it carries no message): say what ran out
+            raise BackendTimeout(_expired_message(seconds)) from None
+        raise
+    finally:
+        with lock:
+            state["inside"] = False
+        timer.cancel()
+        if state["fired"]:  # fired as the call returned: drop it if it is still pending
+            _set_async_exc(thread_id, None)
 
 
 def takes_timeout(cls: type[Backend]) -> bool:

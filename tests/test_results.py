@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from datetime import datetime, timezone
 
 import pytest
 
-from calib.errors import StoreError, StudyConflict
+from calib.errors import BackendTimeout, StoreError, StudyConflict
 from calib.results import best_trial, observations, open_results, summarize
 from calib.store import TrialRecord, TrialState, TrialStore
 from calib.timeouts import DEFAULT_RUN_S, Timeout
@@ -132,3 +134,41 @@ def test_the_yade_default_and_the_study_limit_come_from_the_same_object(tmp_path
     assert yade.timeout_s == 42 and alarm == Timeout(42).backstop_s  # its own child limit first, the alarm behind it
     analytic, alarm = make_backend("analytic", {}, Timeout.from_study(study))
     assert alarm == 42 and "timeout_s" not in analytic.options  # in-process: the wrapper's alarm is the limit
+
+
+def _in_a_thread(fn):
+    box: dict = {}
+
+    def target():
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - handed to the test
+            box["error"] = exc
+
+    t = threading.Thread(target=target)
+    t.start()
+    t.join(30)
+    assert not t.is_alive(), "the time limit did not stop the thread"
+    return box
+
+
+def test_the_job_wrapper_stops_an_in_process_engine_outside_the_main_thread():
+    """Dask runs jobs in threads, where no alarm can be set: the wrapper's timer stops Python-level work there."""
+    from calib.jobs import time_limit
+
+    def spin():
+        with time_limit(0.3):
+            n = 0
+            while True:  # a long computation in Python (like the engine between two kernel calls)
+                n += 1
+
+    box = _in_a_thread(spin)
+    assert isinstance(box.get("error"), BackendTimeout) and "0.3 s (backend.timeout_s)" in str(box["error"])
+
+    def quick():
+        with time_limit(0.2):
+            value = sum(range(1000))
+        time.sleep(0.5)  # past the limit: nothing may arrive after the block ended
+        return value
+
+    assert _in_a_thread(quick) == {"value": 499500}
