@@ -123,7 +123,7 @@ class Progress:
         if self.state == "finished":
             return f"Finished: every moisture content has used its budget of {self.budget} trials. {when}"
         if self.state == "running":
-            again = (f" This page is rewritten every {every_s:g} s until the study finishes; reload to see new trials."
+            again = (f" This page is rewritten every {every_s:g} s until the study finishes and reloads itself as often."
                      if every_s else " Run `calib report --watch` to keep this page up to date.")
             return f"Running — trials done / budget: {counts}. {when}{again}"
         return (f"Stopped before its budget — trials done / budget: {counts}; continue with "
