@@ -677,6 +677,7 @@ class DaskExecutor(Executor):
         self._client: Any = None
         self._lock = threading.Lock()
         self._pending: dict[str, Job] = {}
+        self._last_poll = 0.0  # when the scheduler was last asked which tasks have started
         if address is not None and workers is not None:
             raise ExecutorError(
                 f"executor.workers applies to a LocalCluster only; the cluster at {address} has its own workers "
@@ -750,7 +751,7 @@ class DaskExecutor(Executor):
 
     def _started(self, job: Job) -> float | None:
         """The first time the scheduler was seen running the task (asked at most once a second)."""
-        if job.started is None and time.monotonic() - getattr(self, "_last_poll", 0.0) >= self.STARTED_POLL_S:
+        if job.started is None and time.monotonic() - self._last_poll >= self.STARTED_POLL_S:
             self._last_poll = time.monotonic()
             with self._lock:
                 waiting = {k: j for k, j in self._pending.items() if j.started is None}
