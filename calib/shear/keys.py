@@ -8,7 +8,7 @@ the same point; a study that names two of them is refused at validation
 
 from __future__ import annotations
 
-LOAD_DECIMALS = 4  # kPa: 11.9600 and 11.96004 are one load; 11.9601 another
+LOAD_DECIMALS = 3  # kPa: 11.96 and 11.96001 are one load, so are 100.0001 and 100.0002; 11.961 another
 MOISTURE_DECIMALS = 3  # %: 18.700 and 18.7004 are one moisture content; 18.701 another
 
 
