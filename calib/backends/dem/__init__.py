@@ -41,7 +41,8 @@ class DemBackend(Backend):
 
     name: ClassVar[str] = "dem"
     supported_effects: ClassVar[frozenset[str]] = frozenset(
-        {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis", "wall_friction_deg", "consolidation_cohesion"}
+        {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis", "wall_friction_deg", "consolidation_cohesion",
+         "rolling_resistance_unbonded"}
     )
     accepts_packing: ClassVar[bool] = True
     option_names: ClassVar[frozenset[str]] = Backend.option_names | {"cache_dir"}

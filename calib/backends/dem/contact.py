@@ -1,8 +1,8 @@
 """CohFrictMat contact law between two spheres (paper section 2.3).
 
-Semantics follow Yade's ``Ip2_CohFrictMat_CohFrictMat_CohFrictPhys`` and
-``Law2_ScGeom6D_CohFrictPhys_CohesionMoment`` (fragile bonds, incremental
-moments, ``always_use_moment_law=True``):
+Semantics follow Yade 2023.02a's ``Ip2_CohFrictMat_CohFrictMat_CohFrictPhys``
+and ``Law2_ScGeom6D_CohFrictPhys_CohesionMoment`` (fragile bonds,
+incremental moments, ``always_use_moment_law=False``, its default):
 
 * Pair ``p`` joins particles ``i < j``; the normal ``n`` points from i to j,
   ``un = Ri + Rj - |xj - xi|`` is the overlap, ``Fn = kn un`` (> 0 pushes
@@ -13,9 +13,22 @@ moments, ``always_use_moment_law=True``):
   It breaks (fragile) when the tension exceeds the normal adhesion or when
   ``|Fs| > shear adhesion + Fn tan(phi)``; the contact is then re-evaluated
   as unbonded within the same step (the shear limit drops to Fn tan(phi)).
-* Bending and twisting moments are limited by ``eta_r min(R) |Fn|`` and
-  ``eta_tw min(R) |Fn|`` (Eqs. 19-22), bonded or not. Yade 2023.02a (the
-  version the Yade backend runs, and the one checked here) has no rolling or
+* Bending and twisting moments (Eqs. 12-22) act only while the contact
+  holds a bond: "in the presence of cohesion bonds, the particles cannot
+  roll freely and cannot twist freely" (paper, section 2.3), and Yade's law
+  runs its moment block only ``if (!cohesionBroken || always_use_moment_law)``.
+  A contact that never had a bond carries no moment; when a bond breaks in
+  shear the moment is not applied from that very step on, and the stored
+  moment stays frozen where it was (Yade neither updates nor applies it;
+  the contact cannot bond again while it lasts). A bond broken in tension
+  removes the contact. A bond re-formed on a new contact
+  (``bond_reformation``, Yade's setCohesionOnNewContacts) is a new
+  interaction: its moments start at zero.
+* The effect ``rolling_resistance_unbonded`` (``P_MOMENT_ALWAYS``, Yade's
+  ``always_use_moment_law=True``) applies the moments on every contact,
+  bonded or not; after a bond breaks its stored moment carries on.
+* Moment limits: ``eta_r min(R) |Fn|`` and ``eta_tw min(R) |Fn|`` (Eqs.
+  19-20, Yade's maxRollPl * |normalForce|). Yade 2023.02a has no rolling or
   twisting adhesion on a bond and never breaks a bond by a moment; the
   adhesion slots stay in the state at 0 for a later Yade's semantics.
 
@@ -54,7 +67,8 @@ P_TANPHIW = 16  # tan of the sphere-wall friction angle (min of both, as Yade)
 P_DAMP = 17  # Cundall damping lambda_d
 P_GZ = 18  # gravity acceleration along z [m/s^2] (negative: down)
 P_GX = 19  # gravity acceleration along x [m/s^2] (tilted-gravity tests)
-P_COUNT = 20
+P_MOMENT_ALWAYS = 20  # 1: moments on every contact (effect rolling_resistance_unbonded); 0: bonded only
+P_COUNT = 21
 
 
 @njit(cache=CACHE)
@@ -154,6 +168,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
     scoh = P[P_SCOH]
     tcoh = P[P_TCOH]
     consol = P[P_CONSOL]
+    moment_always = P[P_MOMENT_ALWAYS] > 0.0
     for p in prange(npairs):
         i = pi[p]
         j = pj[p]
@@ -168,6 +183,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
         nx = ny = nz = Fn = 0.0
         f0 = f1 = f2 = b0 = b1 = b2 = m0 = m1 = m2 = 0.0
         maxfs = maxroll = maxtwist = 0.0
+        moments = False
         if alive:
             nx = dx / dist
             ny = dy / dist
@@ -271,6 +287,8 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                     bonded[p] = 0
                     continue
                 break
+            # Yade: the moment block runs only if (!cohesionBroken || always_use_moment_law)
+            moments = bonded[p] == 1 or moment_always
             afn = abs(Fn)
             maxroll = rollpl * afn  # Eq. 19: eta_r min(R) |Fn|
             if twist_shear:
@@ -290,17 +308,20 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
             fmag[p] = 0.0
             continue
         f0, f1, f2 = limit(f0, f1, f2, maxfs)  # Eq. 8: slide on the Coulomb limit
-        b0, b1, b2 = limit(b0, b1, b2, maxroll)  # Eq. 21
-        m0, m1, m2 = limit(m0, m1, m2, maxtwist)  # Eq. 22
         fs[p, 0] = f0
         fs[p, 1] = f1
         fs[p, 2] = f2
-        mb[p, 0] = b0
-        mb[p, 1] = b1
-        mb[p, 2] = b2
-        mt[p, 0] = m0
-        mt[p, 1] = m1
-        mt[p, 2] = m2
+        if moments:
+            b0, b1, b2 = limit(b0, b1, b2, maxroll)  # Eq. 21
+            m0, m1, m2 = limit(m0, m1, m2, maxtwist)  # Eq. 22
+            mb[p, 0] = b0
+            mb[p, 1] = b1
+            mb[p, 2] = b2
+            mt[p, 0] = m0
+            mt[p, 1] = m1
+            mt[p, 2] = m2
+        else:  # no bond: free rolling and twisting; the stored moments stay frozen (as Yade's)
+            b0 = b1 = b2 = m0 = m1 = m2 = 0.0
         # Eq. 9: total force on i; torques about each centre (lever to the contact point)
         g0 = -(Fn * nx + f0)
         g1 = -(Fn * ny + f1)

@@ -3,8 +3,9 @@
 Deposition is paid once per sample, not per run: the packing it returns
 depends only on what shapes it (diameters, E, nu, density, friction, the
 steel walls, box, gravity, seed, fidelity), never on cohesion, eta or the
-effect switches. It is deposited with bonds off, rolling and twisting
-resistance eta_r = eta_tw = DEPOSIT_ETA and the steel's wall friction.
+effect switches. It is deposited under the paper's model with bonds off —
+so no contact carries a moment (moments act on bonded contacts only) and
+the spheres roll freely — and the steel's wall friction.
 
 Settling in bounded time (Yade's plain Cundall damping stalls at an
 unbalanced force of 0.1-0.3 because the slow creep of the column keeps the
@@ -34,18 +35,17 @@ import numpy as np
 from numba import njit
 
 from calib.shear import Packing, ShearTest
+from calib.shear import procedure as proc
 from calib.backends.dem.shearbox import ENGINE_VERSION, build_walls, geometry_m, make_params, timestep
 from calib.backends.dem.config import CACHE, SOURCE_DIGEST
 from calib.backends.dem.contact import P_DAMP
 from calib.backends.dem.engine import Simulation
 from calib.errors import BackendError
 
-DEPOSIT_ETA = 0.05  # eta_r = eta_tw while depositing (the paper's calibrated value)
-DEPOSIT_DAMPING = 0.7  # Cundall lambda while depositing
+DEPOSIT_DAMPING = 0.1  # Cundall lambda while relaxing (the quench removes the energy; measured fastest, see README)
 DEPOSIT_SWITCH = 0.3  # unbalanced force that ends the fall stage
 FALL_DAMPING = 0.3  # Cundall lambda while the cloud falls
 CLOUD_FRACTION = 0.3  # solid fraction of the generated cloud
-PACKING_FRACTION = 0.5993  # 21 000 spheres of 1.8 +- 0.1 mm in 60 x 60 x 30 mm (the paper)
 
 
 _MEMORY: dict[str, Packing] = {}  # in-process cache keyed by content (a few packings)
@@ -65,7 +65,7 @@ def deposit_key(test: ShearTest) -> str:
     d = {
         "engine": ENGINE_VERSION,
         "sources": SOURCE_DIGEST[:16],  # a packing cached by older code is not reused
-        "particle": [p.diameter_mm, p.diameter_std_mm, p.young_pa, p.stiffness_ratio, p.density_kg_m3, p.friction_deg, p.alpha_kr, p.alpha_ktw],
+        "particle": [p.diameter_mm, p.diameter_std_mm, p.young_pa, p.stiffness_ratio, p.density_kg_m3, p.friction_deg],
         "wall": [test.wall.young_pa, test.wall.stiffness_ratio, test.wall.friction_deg, test.wall.density_kg_m3],
         "box": [test.box.length_mm, test.box.width_mm, test.box.lower_height_mm, test.box.upper_height_mm],
         "fidelity": [f.box_scale, f.timestep_factor, f.deposit_unbalanced, f.deposit_max_steps],
@@ -79,10 +79,7 @@ def deposit_key(test: ShearTest) -> str:
 def sphere_count(test: ShearTest) -> int:
     """Spheres that fill the scaled box at the paper's solid fraction."""
     box = test.box.scaled(test.fidelity.box_scale)
-    mu = test.particle.diameter_mm
-    sd = test.particle.diameter_std_mm
-    mean_volume = math.pi / 6.0 * (mu**3 + 3.0 * mu * sd**2)
-    return max(2, int(round(PACKING_FRACTION * box.length_mm * box.width_mm * box.height_mm / mean_volume)))
+    return proc.sphere_count(box.length_mm, box.width_mm, box.height_mm, test.particle.diameter_mm, test.particle.diameter_std_mm)
 
 
 @njit(cache=CACHE)
@@ -144,7 +141,7 @@ def generate(test: ShearTest, rng: np.random.Generator) -> tuple[np.ndarray, np.
     mu = test.particle.diameter_mm * 1e-3
     sd = test.particle.diameter_std_mm * 1e-3
     d = rng.normal(mu, sd, n) if sd > 0 else np.full(n, mu)
-    d = np.clip(d, max(mu - 3 * sd, 0.2 * mu), mu + 3 * sd)
+    d = np.clip(d, *proc.diameter_bounds(mu, sd))
     rad = 0.5 * d
     volume = float((math.pi / 6.0 * d**3).sum())
     cell = float(d.max())
@@ -164,22 +161,29 @@ def generate(test: ShearTest, rng: np.random.Generator) -> tuple[np.ndarray, np.
     return out, rad, float(ncz * cell)
 
 
-def _settle(sim: Simulation, target: float, max_steps: int, fall: bool) -> tuple[float, int]:
-    """Run the fall stage (optional) and the relaxation stage; returns (unbalanced, fall steps)."""
-    chunk = 200
-    stage = "fall" if fall else "relax"
+def _fall(sim: Simulation, max_steps: int) -> float:
+    """Stage A: fall with FALL_DAMPING until every sphere touches something and the
+    unbalanced force is below DEPOSIT_SWITCH (or max_steps); returns the unbalanced force."""
     unb = float("inf")
-    steps_fall = 0
     while sim.steps < max_steps:
-        sim.step(chunk, quench=(stage == "relax"))
+        sim.step(proc.DEPOSIT_CHECK_STEPS)
         unb = sim.unbalanced()
-        if stage == "fall" and unb < DEPOSIT_SWITCH and (sim.contact_counts() == 0).sum() == 0:
-            stage = "relax"
-            steps_fall = sim.steps
-            sim.P[P_DAMP] = DEPOSIT_DAMPING
-        if stage == "relax" and unb < target:
+        if unb < DEPOSIT_SWITCH and (sim.contact_counts() == 0).sum() == 0:
             break
-    return unb, steps_fall
+    return unb
+
+
+def _relax(sim: Simulation, target: float, max_steps: int) -> float:
+    """Stage B: DEPOSIT_DAMPING plus kinetic-energy quenching until the unbalanced force
+    is below ``target`` (or max_steps); returns the unbalanced force."""
+    sim.P[P_DAMP] = DEPOSIT_DAMPING
+    unb = float("inf")
+    while sim.steps < max_steps:
+        sim.step(proc.DEPOSIT_CHECK_STEPS, quench=True)
+        unb = sim.unbalanced()
+        if unb < target:
+            break
+    return unb
 
 
 def _packing_from_sim(sim: Simulation, meta: dict) -> Packing:
@@ -206,9 +210,10 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     rng = np.random.default_rng(test.seed)
     pos, rad, top = generate(test, rng)
     L, W, hl, hu = geometry_m(test)
-    walls = build_walls(L, W, hl, hu, rim=float(2.0 * rad.mean()), frame_top=top + 4.0 * float(rad.max()), extra=float(4.0 * rad.mean()))
+    walls = build_walls(L, W, hl, hu, rim=proc.deposit_rim_m(float(rad.mean())), frame_top=proc.frame_top_m(top, float(rad.max())),
+                        extra=proc.top_extra_m(float(rad.mean())))
     dt = timestep(test, rad, mass_scale=1.0)  # real inertia: the fall is the physical one
-    P = make_params(test, dt, eta_r=DEPOSIT_ETA, eta_tw=DEPOSIT_ETA, cohesion=False, effects=False, damping=DEPOSIT_DAMPING)
+    P = make_params(test, dt, eta_r=0.0, eta_tw=0.0, cohesion=False, effects=False, damping=DEPOSIT_DAMPING)
     P[P_DAMP] = FALL_DAMPING
     sim = Simulation(pos, rad, P, walls, test.particle.density_kg_m3, 1.0)
     sim.walls.on[sim.walls.names.index("plate")] = 0
@@ -216,22 +221,20 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     fid = test.fidelity
     target = fid.deposit_unbalanced
     max_steps = int(fid.deposit_max_steps)
-    unb, steps_fall = _settle(sim, target, max_steps, fall=True)
-    steps_total = sim.steps
-    quenches = int(sim.ke_prev[1])
-    # strike off: the spheres whose centres lie above the box top are removed
-    # (the fill frame held them); the rest settles again
+    # fall; strike off as soon as the cloud has come down (the spheres left above
+    # the box would only roll about on the surface: nothing resists rolling on an
+    # unbonded contact), then relax what is left to the target
+    _fall(sim, max_steps)
+    steps_fall = sim.steps
     keep = sim.pos[:, 2] <= hl + hu
     removed = int((~keep).sum())
-    if removed:
-        sim = Simulation(sim.pos[keep], sim.rad[keep], P, walls, test.particle.density_kg_m3, 1.0)
-        sim.walls.on[sim.walls.names.index("plate")] = 0
-        sim.walls.on[[k for k, nm in enumerate(sim.walls.names) if nm.startswith("frame.")]] = 0
-        sim.rebuild()
-        sim.P[P_DAMP] = DEPOSIT_DAMPING
-        unb, _ = _settle(sim, target, max(max_steps - steps_total, 0), fall=False)
-        steps_total += sim.steps
-        quenches += int(sim.ke_prev[1])
+    sim = Simulation(sim.pos[keep], sim.rad[keep], P, walls, test.particle.density_kg_m3, 1.0)  # at rest, struck off
+    sim.walls.on[sim.walls.names.index("plate")] = 0
+    sim.walls.on[[k for k, nm in enumerate(sim.walls.names) if nm.startswith("frame.")]] = 0
+    sim.rebuild()
+    unb = _relax(sim, target, max_steps - steps_fall)
+    steps_total = steps_fall + sim.steps
+    quenches = int(sim.ke_prev[1])
     if not unb < target:
         raise BackendError(
             f"dem: deposition did not settle: unbalanced force {unb:.3g} > {target:g} after {steps_total} steps; "
@@ -252,7 +255,6 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
         "wall_s": time.perf_counter() - t0,
         "spheres": int(sim.n),
         "seed": int(test.seed),
-        "deposit_eta": DEPOSIT_ETA,
         "deposit_damping": DEPOSIT_DAMPING,
         "top_mm": top_m * 1e3,
         "solid_fraction": solid,

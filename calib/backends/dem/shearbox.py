@@ -29,34 +29,27 @@ import numba
 import numpy as np
 
 from calib.shear import Packing, ShearResult, ShearTest
+from calib.shear import procedure as proc
 from calib.backends.dem import contact as C
 from calib.backends.dem.engine import A_PLATE_Z, A_STEPS, A_UPPER_X, G_FRAME, G_LOWER, G_PLATE, G_UPPER, S_ALPHA, S_KREF, S_ON, S_TARGET, S_VMAX, Simulation
-from calib.backends.dem.walls import WallSet, wall_stiffness_py
+from calib.backends.dem.walls import WallSet
 from calib.errors import BackendError
 
-ENGINE_VERSION = "calib-dem 0.1"
-SERVO_ALPHA = 0.3  # fraction of the force error closed per step by the plate's contact stiffness
-LOAD_TOLERANCE = 0.02  # |F - F0| / F0 that ends loading
-LOAD_UNBALANCED = 0.02  # unbalanced force that ends loading
+ENGINE_VERSION = "calib-dem 0.2"  # 0.2: moments on bonded contacts only (Yade 2023.02a's default)
 SHEAR_BAND_DIAMETERS = 10.0  # shear-band thickness used in the inertial number
 
 
 def geometry_m(test: ShearTest) -> tuple[float, float, float, float]:
     """Scaled box (length, width, lower height, upper height) in metres."""
-    b = test.box.scaled(test.fidelity.box_scale)
-    return b.length_mm * 1e-3, b.width_mm * 1e-3, b.lower_height_mm * 1e-3, b.upper_height_mm * 1e-3
+    b = test.box
+    return proc.box_m(b.length_mm, b.width_mm, b.lower_height_mm, b.upper_height_mm, test.fidelity.box_scale)
 
 
 def timestep(test: ShearTest, rad_m: np.ndarray, mass_scale: float | None = None) -> float:
-    """dt = (test.timestep_s or factor * Eq. 23) * sqrt(mass_scale).
-
-    Mass scaling multiplies every inertia by mass_scale, so the critical step
-    grows by its square root; an explicit ``timestep_s`` is taken as the
-    step of the unscaled system.
-    """
+    """dt = (test.timestep_s or factor * Eq. 23) * sqrt(mass_scale) (procedure.timestep)."""
     p = test.particle
-    base = test.timestep_s if test.timestep_s is not None else test.fidelity.timestep_factor * float(rad_m.min()) * math.sqrt(p.density_kg_m3 / p.young_pa)
-    return float(base) * math.sqrt(test.fidelity.mass_scale if mass_scale is None else mass_scale)
+    return proc.timestep(test.timestep_s, test.fidelity.timestep_factor, float(rad_m.min()), p.density_kg_m3, p.young_pa,
+                         test.fidelity.mass_scale if mass_scale is None else mass_scale)
 
 
 def make_params(test: ShearTest, dt: float, *, eta_r: float | None = None, eta_tw: float | None = None,
@@ -83,6 +76,7 @@ def make_params(test: ShearTest, dt: float, *, eta_r: float | None = None, eta_t
         P[C.P_TWIST_SHEAR] = 1.0 if e.twist_limit_basis == "shear" else 0.0
         P[C.P_REFORM] = 1.0 if (e.bond_reformation and cohesion) else 0.0
         P[C.P_CONSOL] = e.consolidation_cohesion if cohesion else 0.0
+        P[C.P_MOMENT_ALWAYS] = 1.0 if e.rolling_resistance_unbonded else 0.0
         if e.wall_friction_deg is not None:
             wall_phi = e.wall_friction_deg
     P[C.P_TANPHIW] = math.tan(math.radians(min(wall_phi, p.friction_deg)))  # Yade: min of both angles
@@ -146,8 +140,8 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
         raise BackendError("dem: the packing has no spheres")
     dt = timestep(test, rad)
     P = make_params(test, dt)
-    walls = build_walls(L, W, hl, hu, rim=max(fid.shear_distance_mm * 1e-3 + 2.0 * float(rad.max()), 2.0 * float(rad.mean())),
-                        frame_top=None, extra=float(4.0 * rad.mean()))
+    walls = build_walls(L, W, hl, hu, rim=proc.shear_rim_m(fid.shear_distance_mm, float(rad.max()), float(rad.mean())),
+                        frame_top=None, extra=proc.top_extra_m(float(rad.mean())))
     sim = Simulation(pos, rad, P, walls, test.particle.density_kg_m3, fid.mass_scale)
     area = L * W
     wall_s: dict[str, float] = {}
@@ -164,29 +158,27 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     # Step 4: the load plate, servo-controlled to sigma_load
     t0 = time.perf_counter()
     target = test.normal_stress_kpa * 1e3 * area
-    kn_wall, _ = wall_stiffness_py(float(rad.mean()), test.particle.young_pa, test.particle.stiffness_ratio, test.wall.young_pa, test.wall.stiffness_ratio)
+    kn_wall = proc.wall_kn(float(rad.mean()), test.particle.young_pa, test.wall.young_pa)
     v_shear = fid.shear_speed_mm_s * 1e-3
     sim.goff[G_PLATE, 2] = float((sim.pos[:, 2] + sim.rad).max())
     sim.servo[S_ON] = 1.0
     sim.servo[S_TARGET] = target
-    sim.servo[S_ALPHA] = SERVO_ALPHA
-    sim.servo[S_VMAX] = max(10.0 * v_shear, 5e-3)
+    sim.servo[S_ALPHA] = proc.SERVO_ALPHA
+    sim.servo[S_VMAX] = proc.load_speed_cap(v_shear)
     sim.servo[S_KREF] = kn_wall
     sim.rebuild()
-    chunk = max(50, int(round(0.02 * fid.sample_interval_mm * 1e-3 / (v_shear * dt))) if v_shear > 0 else 200)
-    chunk = min(chunk, 500)
-    load_max = max(20 * chunk, int(0.5 * fid.deposit_max_steps))
+    chunk = proc.load_chunk_steps(fid.sample_interval_mm, v_shear, dt)
+    load_max = proc.load_max_steps(chunk, fid.deposit_max_steps)
     good = 0
     f_mean = 0.0
     while sim.steps < load_max:
         sim.acc[:] = 0.0
         sim.step(chunk)
         f_mean = sim.acc[A_PLATE_Z] / max(sim.acc[A_STEPS], 1.0)
-        ok = abs(f_mean - target) / target < LOAD_TOLERANCE and sim.unbalanced() < LOAD_UNBALANCED
-        good = good + 1 if ok else 0
-        if good >= 3:
+        good = good + 1 if proc.loading_chunk_ok(f_mean, target, sim.unbalanced()) else 0
+        if good >= proc.LOAD_GOOD_CHUNKS:
             break
-    load_converged = good >= 3
+    load_converged = good >= proc.LOAD_GOOD_CHUNKS
     steps["load"] = sim.steps
     wall_s["load"] = time.perf_counter() - t0
     unb_load = sim.unbalanced()
@@ -195,11 +187,10 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     # Step 5: shear the lower box
     t0 = time.perf_counter()
     s_load = sim.steps
-    sim.servo[S_VMAX] = 5.0 * v_shear
-    n_samples = max(1, int(round(fid.shear_distance_mm / fid.sample_interval_mm)))
-    per_sample = max(1, int(round(fid.sample_interval_mm * 1e-3 / (v_shear * dt))))
-    # the box speed is trimmed (by < 1 / (2 per_sample)) so samples fall on the interval grid
-    sim.gvel[G_LOWER, 0] = fid.sample_interval_mm * 1e-3 / (per_sample * dt)
+    sim.servo[S_VMAX] = proc.shear_speed_cap(v_shear)
+    n_samples = proc.sample_count(fid.shear_distance_mm, fid.sample_interval_mm)
+    per_sample = proc.steps_per_sample(fid.sample_interval_mm, v_shear, dt)
+    sim.gvel[G_LOWER, 0] = proc.grid_speed(fid.sample_interval_mm, per_sample, dt)
     disp = [0.0]
     force = [sim.acc[A_UPPER_X] / max(sim.acc[A_STEPS], 1.0)]
     normal = [f_mean / area]

@@ -125,11 +125,31 @@ def test_bond_breaks_at_its_shear_strength(factor, holds):
         assert fs == pytest.approx(fn * tanphi, rel=1e-9)  # the limit drops in the same step
 
 
-def rolling_pair(P: np.ndarray, overlap: float, axis: np.ndarray, omega: float, steps: int) -> Simulation:
-    sim = two_spheres(P, overlap)
+STRONG_PA = 1e9  # a bond strength that no moment test breaks
+
+
+def rolling_pair(P: np.ndarray, overlap: float, axis: np.ndarray, omega: float, steps: int, bonded: bool = True) -> Simulation:
+    """Sphere 1 spins about ``axis`` against sphere 0 (both held); bonded unless told otherwise.
+
+    Moments act on bonded contacts only (Yade's always_use_moment_law=False), so
+    the moment tests roll a bonded pair.
+    """
+    if bonded:
+        P = P.copy()
+        P[C.P_SCOH] = P[C.P_SCOH] or STRONG_PA
+        P[C.P_TCOH] = P[C.P_TCOH] or STRONG_PA
+        sim = bonded_pair(P, overlap)
+    else:
+        sim = two_spheres(P, overlap)
     sim.angvel[1] = omega * axis
     sim.step(steps)
     return sim
+
+
+def applied_moment(sim: Simulation) -> np.ndarray:
+    """The contact moment applied to sphere 1 (+M) and sphere 0 (-M): equal radii, so the
+    force's torques R x F cancel in tpj - tpi."""
+    return 0.5 * (sim.tpj[0] - sim.tpi[0])
 
 
 def test_rolling_moment_is_kr_theta_until_its_limit():
@@ -178,22 +198,96 @@ def test_twisting_moment_is_ktw_theta_until_its_limit():
 def test_twist_limit_basis_shear():
     overlap = 5e-6
     eta = 0.2
-    P = make_params(etatw=eta, twist_shear=1.0)
-    sim = two_spheres(P, overlap)
+    P = make_params(etatw=eta, twist_shear=1.0, scoh=STRONG_PA, tcoh=STRONG_PA)
+    sim = bonded_pair(P, overlap)  # moments act on bonded contacts
     sim.step(1)
-    sim.fs[0] = [0.0, 0.0, 1e-3]  # a stored shear force below the Coulomb limit
+    sim.fs[0] = [0.0, 0.0, 1e-3]  # a stored shear force below the limit
     sim.angvel[1] = [1e-2, 0.0, 0.0]
     sim.step(20000)
     fs = float(np.linalg.norm(sim.fs[0]))
     assert np.linalg.norm(sim.mt[0]) == pytest.approx(eta * R * fs, rel=1e-6)  # ref. [12]: eta_tw R |Fs|
 
 
-def test_moments_act_without_a_bond_and_vanish_with_eta_zero():
-    overlap = 5e-6
-    sim = rolling_pair(make_params(etar=0.0), overlap, np.array([0.0, 0.0, 1.0]), 1e-2, 50)
+def test_moments_vanish_with_eta_zero():
+    sim = rolling_pair(make_params(etar=0.0), 5e-6, np.array([0.0, 0.0, 1.0]), 1e-2, 50)
     assert np.all(sim.mb[0] == 0.0)
-    sim = rolling_pair(make_params(etar=0.1), overlap, np.array([0.0, 0.0, 1.0]), 1e-2, 50)
+    sim = rolling_pair(make_params(etar=0.1), 5e-6, np.array([0.0, 0.0, 1.0]), 1e-2, 50)
     assert np.linalg.norm(sim.mb[0]) > 0.0
+
+
+@pytest.mark.parametrize("always", [0.0, 1.0])
+def test_an_unbonded_contact_carries_a_moment_only_with_the_always_on_effect(always):
+    # Yade's always_use_moment_law: False (the paper's model, the default) or True
+    # (effect rolling_resistance_unbonded); the pair never had a bond
+    sim = rolling_pair(make_params(etar=0.3, etatw=0.3, moment_always=always), 5e-6, np.array([1.0, 1.0, 0.0]), 1e-2, 50, bonded=False)
+    assert sim.active[0] == 1 and sim.bonded[0] == 0
+    if always:
+        assert np.linalg.norm(sim.mb[0]) > 0.0 and np.linalg.norm(sim.mt[0]) > 0.0
+        assert np.allclose(applied_moment(sim), sim.mb[0] + sim.mt[0], rtol=1e-9, atol=0.0)
+    else:
+        assert np.all(sim.mb[0] == 0.0) and np.all(sim.mt[0] == 0.0)
+        assert np.all(applied_moment(sim) == 0.0)
+
+
+def roll_past_the_limit(P: np.ndarray, overlap: float) -> tuple[Simulation, float]:
+    """A bonded pair rolled until the bending moment sits on its limit; returns (sim, limit)."""
+    sim = bonded_pair(P, overlap)
+    kn = kn_of(R, R)
+    kr = R * R * NU * kn * P[C.P_AKR]
+    omega = 1e-2
+    limit = P[C.P_ETAR] * R * kn * overlap  # Eq. 19: eta_r min(R) |Fn|
+    sim.angvel[1] = [0.0, 0.0, omega]
+    sim.step(int(3 * limit / (kr * omega * P[C.P_DT])))
+    return sim, limit
+
+
+@pytest.mark.parametrize("always", [0.0, 1.0])
+def test_the_moment_stops_with_the_bond_unless_always_on(always):
+    overlap = 5e-6
+    tau = 4e3
+    P = make_params(etar=0.3, scoh=1e5, tcoh=tau, moment_always=always)
+    sim, limit = roll_past_the_limit(P, overlap)
+    # bonded and rolled past its limit: the moment sits on eta_r min(R) |Fn| and acts (Eq. 21)
+    assert sim.bonded[0] == 1
+    fn = kn_of(R, R) * (2 * R - np.linalg.norm(sim.pos[1] - sim.pos[0]))
+    assert np.linalg.norm(sim.mb[0]) == pytest.approx(0.3 * R * fn, rel=1e-6)
+    assert np.allclose(applied_moment(sim), sim.mb[0] + sim.mt[0], rtol=1e-9, atol=0.0)
+    frozen = sim.mb[0].copy()
+    # break the bond in shear (a stored shear force past tau r^2 + Fn tan(phi)); the contact stays
+    sim.fs[0] = [0.0, 2.0 * (tau * R * R + fn * math.tan(math.radians(PHI))), 0.0]
+    sim.step(1)
+    assert sim.bonded[0] == 0 and sim.active[0] == 1
+    if always:  # the stored moment carries on, still limited by eta_r min(R) |Fn|
+        assert np.linalg.norm(sim.mb[0]) == pytest.approx(limit, rel=1e-3)
+        assert np.linalg.norm(applied_moment(sim)) == pytest.approx(np.linalg.norm(sim.mb[0] + sim.mt[0]), rel=1e-9)
+    else:  # none from the breaking step on; Yade leaves the stored moment frozen, never applied again
+        assert np.all(applied_moment(sim) == 0.0)
+        sim.step(200)
+        assert np.all(applied_moment(sim) == 0.0)
+        assert np.array_equal(sim.mb[0], frozen)
+
+
+def test_a_reformed_bond_starts_its_moment_from_zero():
+    overlap = 5e-6
+    sigma = 5e3
+    P = make_params(etar=0.3, scoh=sigma, tcoh=1e5, reform=1.0)
+    sim, limit = roll_past_the_limit(P, overlap)
+    assert np.linalg.norm(sim.mb[0]) == pytest.approx(limit, rel=1e-3)
+    # pulled apart past the tensile strength: the bond breaks and the contact is gone
+    sim.pos[1, 0] = 2 * R + 2.0 * sigma * R * R / kn_of(R, R)
+    sim.step(1)
+    assert sim.active[0] == 0 and np.all(applied_moment(sim) == 0.0)
+    # back into contact: setCohesionOnNewContacts bonds the new contact, whose moment starts at zero
+    sim.pos[1, 0] = 2 * R - overlap
+    sim.angvel[1] = 0.0
+    sim.step(1)
+    assert sim.active[0] == 1 and sim.bonded[0] == 1 and sim.nform[0] == 2
+    assert np.all(sim.mb[0] == 0.0)
+    kr = R * R * NU * kn_of(R, R) * P[C.P_AKR]
+    sim.angvel[1] = [0.0, 0.0, 1e-2]
+    sim.step(10)
+    assert sim.mb[0, 2] == pytest.approx(-kr * 1e-2 * P[C.P_DT] * 10, rel=1e-9)  # Eq. 17 again, from zero
+    assert np.allclose(applied_moment(sim), sim.mb[0] + sim.mt[0], rtol=1e-9, atol=0.0)
 
 
 def test_unbonded_contact_is_removed_when_it_separates():

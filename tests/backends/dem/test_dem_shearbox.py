@@ -96,16 +96,17 @@ def test_wall_friction_effect_changes_the_run(packing):
 
 def test_effect_switches_reach_the_kernel_parameters():
     t = smoke_test(effects=Effects(bond_reformation=True, rolling_stiffness_basis="kn", twist_limit_basis="shear",
-                                   wall_friction_deg=20.0, consolidation_cohesion=0.3),
+                                   wall_friction_deg=20.0, consolidation_cohesion=0.3, rolling_resistance_unbonded=True),
                    particle=ParticleMaterial(cohesion_normal_pa=1e3, cohesion_shear_pa=1e3))
     P = make_params(t, 1e-6)
-    assert P[C.P_REFORM] == 1.0 and P[C.P_ROLL_KN] == 1.0 and P[C.P_TWIST_SHEAR] == 1.0
+    assert P[C.P_REFORM] == 1.0 and P[C.P_ROLL_KN] == 1.0 and P[C.P_TWIST_SHEAR] == 1.0 and P[C.P_MOMENT_ALWAYS] == 1.0
+    assert make_params(smoke_test(), 1e-6)[C.P_MOMENT_ALWAYS] == 0.0  # the paper's model: bonded contacts only
     assert P[C.P_CONSOL] == 0.3
     assert P[C.P_TANPHIW] == pytest.approx(math.tan(math.radians(20.0)))
     # without the override the wall friction is min(steel 40.1, particle 41.6), as in Yade
     assert make_params(smoke_test(), 1e-6)[C.P_TANPHIW] == pytest.approx(math.tan(math.radians(40.1)))
     assert set(DemBackend.supported_effects) == {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis",
-                                                 "wall_friction_deg", "consolidation_cohesion"}
+                                                 "wall_friction_deg", "consolidation_cohesion", "rolling_resistance_unbonded"}
 
 
 @pytest.mark.parametrize("bad", [Effects(rolling_stiffness_basis="kr"), Effects(twist_limit_basis="x"), Effects(consolidation_cohesion=-1.0)])
