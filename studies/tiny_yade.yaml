@@ -51,7 +51,7 @@ backend:
     box_scale: 0.17
     shear_distance_mm: 0.6
     sample_interval_mm: 0.05
-    deposit_max_steps: 15000
+    deposit_max_steps: 1000000
   timestep: fidelity        # mass scaling allows a larger step than Table 1's
   timeout_s: 300
   seed: 0

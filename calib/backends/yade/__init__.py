@@ -13,8 +13,12 @@ Usage::
 
 Options: ``yade_executable`` (default ``"yade"``; the environment variable
 ``CALIB_YADE`` overrides it), ``timeout_s`` (wall-clock limit of one Yade
-process, default 6 h; None for none), ``deposit_with`` (``"yade"``, the
-default, or ``"dem"``: who deposits when a test brings no packing).
+process, default 6 h; None for none), ``deposit_with`` (``"dem"``, the
+default, or ``"yade"``: who deposits when a test brings no packing). By
+default the in-house engine deposits, so that switching a study's backend
+changes the engine that shears and nothing else: both backends start from
+the very same sample (the same generator, the same deposition, the same
+packing cache). ``deposit_with: yade`` asks for Yade's own gravity deposition.
 
 How the script maps the model (the same procedure as the in-house engine,
 ``calib/backends/dem/shearbox.py``; keep the two in step):
@@ -23,7 +27,8 @@ How the script maps the model (the same procedure as the in-house engine,
   frictionAngle, normal/shearCohesion, etaRoll/etaTwist, alphaKr/alphaKtw,
   fragile, momentRotationLaw) with ``Ip2_CohFrictMat_CohFrictMat_CohFrictPhys``
   and ``Law2_ScGeom6D_CohFrictPhys_CohesionMoment(useIncrementalForm=True,
-  always_use_moment_law=True)``; gravity g / mass_scale so that the weight
+  always_use_moment_law=False)`` (Yade's default: moments on bonded contacts
+  only; True for the effect ``rolling_resistance_unbonded``); gravity g / mass_scale so that the weight
   stays m g; ``NewtonIntegrator(damping)`` is Eq. 24.
 * steel walls: ``FrictMat`` thin ``Box`` bodies whose inner faces are the
   in-house engine's wall rectangles (lower box with its rim, upper box with
@@ -37,7 +42,9 @@ How the script maps the model (the same procedure as the in-house engine,
   ``setCohesionOnNewContacts`` for the bond_reformation effect.
 
 Yade 2023.02a's bonds carry no rolling or twisting adhesion and break only in
-tension or shear; the moment limits are eta R |Fn| whether bonded or not.
+tension or shear; the moment limits are eta R |Fn|; the moments act while a
+contact holds a bond (see calib/backends/dem/README.md for the exact semantics,
+read in Yade's source).
 
 Deposition: Yade's gravity deposition with plain Cundall damping creeps and
 stalls at an unbalanced force of 0.1-0.3, so it stops at
@@ -62,9 +69,9 @@ from calib.timeouts import Timeout
 
 #: the limit of one Yade process when no study sets one (calib.jobs hands the study's backend.timeout_s)
 DEFAULT_TIMEOUT_S = Timeout().run_s
-#: who deposits a sample when a test brings none: Yade itself (capped at
-#: fidelity.deposit_max_steps, see the module docstring) or the in-house engine
-DEPOSIT_ENGINES = ("yade", "dem")
+#: who deposits a sample when a test brings none: the in-house engine (the default:
+#: the same sample as the dem backend) or Yade itself (capped at fidelity.deposit_max_steps)
+DEPOSIT_ENGINES = ("dem", "yade")
 
 
 class YadeBackend(Backend):
@@ -78,7 +85,7 @@ class YadeBackend(Backend):
     """
 
     name: ClassVar[str] = "yade"
-    supported_effects: ClassVar[frozenset[str]] = frozenset({"bond_reformation", "wall_friction_deg"})
+    supported_effects: ClassVar[frozenset[str]] = frozenset({"bond_reformation", "wall_friction_deg", "rolling_resistance_unbonded"})
     accepts_packing: ClassVar[bool] = True
     option_names: ClassVar[frozenset[str]] = Backend.option_names | {"yade_executable", "timeout_s", "deposit_with"}
 
@@ -88,7 +95,7 @@ class YadeBackend(Backend):
         workdir_root: str | Path | None = None,
         yade_executable: str | None = None,
         timeout_s: float | None = DEFAULT_TIMEOUT_S,
-        deposit_with: str = "yade",
+        deposit_with: str = "dem",
         **options: Any,
     ) -> None:
         super().__init__(keep_workdir=keep_workdir, workdir_root=workdir_root, **options)
@@ -120,6 +127,7 @@ class YadeBackend(Backend):
 
     # ------------------------------------------------------------------ contract
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
+        self.executable()  # a missing Yade is said before anything is deposited
         deposited = None
         if test.packing is None and self.deposit_with == "dem":
             deposited = self.deposit(test)

@@ -7,6 +7,7 @@ directory that holds everything needed to rerun it by hand::
     test.json            the ShearTest (ShearTest.to_dict())
     script.py            the simulation, run inside Yade
     calib_yade_quiet.py  preloaded with -L: no TCP prompt, no XML-RPC port
+    calib_procedure.py   calib/shear/procedure.py: the procedure's numbers, as the in-house engine's
     yade.log             Yade's stdout and stderr
     result.json          written by the script (ShearResult.to_dict())
 
@@ -33,6 +34,9 @@ from calib.errors import BackendCrashed, BackendTimeout, BackendUnavailable
 HERE = Path(__file__).resolve().parent
 SCRIPT = HERE / "script.py"
 PRELOAD = HERE / "calib_yade_quiet.py"
+#: the procedure's arithmetic, shared with the in-house engine; the script imports it by this name
+PROCEDURE = HERE.parent.parent / "shear" / "procedure.py"
+PROCEDURE_MODULE = "calib_procedure"
 ENV_EXECUTABLE = "CALIB_YADE"
 DEFAULT_EXECUTABLE = "yade"
 INSTALL_HINT = "install it with `apt-get install yade` (Debian's package, Yade 2023.02a)"
@@ -135,6 +139,7 @@ def run_yade(
     config_path.write_text(json.dumps(config))
     shutil.copy(SCRIPT, workdir / SCRIPT.name)
     shutil.copy(PRELOAD, workdir / PRELOAD.name)
+    shutil.copy(PROCEDURE, workdir / f"{PROCEDURE_MODULE}.py")
     argv = [
         executable, "-n", "-x", "-j", str(max(1, int(threads))),
         "-L", PRELOAD.stem, SCRIPT.name, config_path.name, result_path.name,

@@ -17,6 +17,7 @@ import sys
 import time
 import traceback
 
+import calib_procedure as proc  # calib/shear/procedure.py, copied beside this script by the driver
 import numpy
 import yade
 from yade import utils
@@ -42,14 +43,8 @@ from yade.wrapper import (
 O = yade.wrapper.Omega()
 MM = 1e-3  # m per mm
 
-# These mirror the in-house engine (calib/backends/dem/shearbox.py, sample.py)
-# so that both backends run the same procedure; keep them in step.
-SERVO_ALPHA = 0.3  # fraction of the force error closed per step by the plate's contact stiffness
-SHEAR_SPEED_CAP = 5.0  # the plate's speed limit while shearing, in shear speeds
-LOAD_TOLERANCE = 0.02  # |mean plate force - target| / target that ends loading ...
-LOAD_UNBALANCED = 0.02  # ... together with this unbalanced force, three chunks in a row
-PACKING_FRACTION = 0.5993  # spheres generated: this solid fraction of the whole box
-DEPOSIT_CHECK_STEPS = 200  # the unbalanced force is checked this often while depositing
+# The numbers of the procedure (servo, loading end, sampling grid, walls, time
+# step) come from calib_procedure, the module the in-house engine uses too.
 # Walls are thin boxes (this many mean radii): the in-house walls are
 # zero-thickness rectangles, so a sphere near a wall's end meets its edge,
 # not a face as wide as a thick box (spheres never get near a box's inside).
@@ -67,9 +62,8 @@ def fail(result_path, message):
 
 def geometry_m(test):
     """Scaled box (length, width, lower height, upper height) [m]."""
-    scale = test["fidelity"]["box_scale"]
     b = test["box"]
-    return tuple(b[k] * scale * MM for k in ("length_mm", "width_mm", "lower_height_mm", "upper_height_mm"))
+    return proc.box_m(b["length_mm"], b["width_mm"], b["lower_height_mm"], b["upper_height_mm"], test["fidelity"]["box_scale"])
 
 
 def add_box(lo, hi, material):
@@ -128,12 +122,11 @@ def generate(test):
     L, W, hl, hu = geometry_m(test)
     p = test["particle"]
     mu, sd = p["diameter_mm"], p["diameter_std_mm"]
-    mean_volume = math.pi / 6.0 * (mu**3 + 3.0 * mu * sd**2)
-    n = max(2, int(round(PACKING_FRACTION * (L / MM) * (W / MM) * ((hl + hu) / MM) / mean_volume)))
+    n = proc.sphere_count(L / MM, W / MM, (hl + hu) / MM, mu, sd)
     rng = numpy.random.default_rng(test["seed"])
     mu, sd = mu * MM, sd * MM
     d = rng.normal(mu, sd, n) if sd > 0 else numpy.full(n, mu)
-    d = numpy.clip(d, max(mu - 3 * sd, 0.2 * mu), mu + 3 * sd)
+    d = numpy.clip(d, *proc.diameter_bounds(mu, sd))
     s = 1.02 * float(d.max())
     nx, ny = max(1, int(L // s)), max(1, int(W // s))
     layers = int(math.ceil(n / (nx * ny)))
@@ -151,22 +144,10 @@ def generate(test):
 
 
 def timestep(test, radii):
-    """dt = (timestep_s or factor * Eq. 23) * sqrt(mass_scale), as the in-house engine.
-
-    Mass scaling multiplies every inertia by mass_scale, so the critical step
-    grows by its square root; an explicit timestep_s is the unscaled step.
-    """
+    """dt = (timestep_s or factor * Eq. 23) * sqrt(mass_scale) (calib_procedure.timestep)."""
     p = test["particle"]
-    base = test.get("timestep_s")
-    if base is None:
-        base = test["fidelity"]["timestep_factor"] * float(min(radii)) * math.sqrt(p["density_kg_m3"] / p["young_pa"])
-    return float(base) * math.sqrt(test["fidelity"]["mass_scale"])
-
-
-def wall_kn(radius, test):
-    """kn of a sphere-box contact (Ip2_FrictMat_FrictMat_FrictPhys: box radius = sphere radius)."""
-    es, ew = test["particle"]["young_pa"], test["wall"]["young_pa"]
-    return 2.0 * ew * radius * es * radius / (ew * radius + es * radius)
+    return proc.timestep(test.get("timestep_s"), test["fidelity"]["timestep_factor"], float(min(radii)),
+                         p["density_kg_m3"], p["young_pa"], test["fidelity"]["mass_scale"])
 
 
 # --------------------------------------------------------------------------- the test
@@ -237,7 +218,7 @@ class ShearBox:
         g = self.test["gravity_m_s2"]
         self.cohesive_ip = Ip2_CohFrictMat_CohFrictMat_CohFrictPhys(label="cohesive_ip")
         self.ticker = PyRunner(command="shearbox.tick()", iterPeriod=1, dead=True, label="ticker")
-        self.depo_check = PyRunner(command="shearbox.deposit_check()", iterPeriod=DEPOSIT_CHECK_STEPS, dead=True)
+        self.depo_check = PyRunner(command="shearbox.deposit_check()", iterPeriod=proc.DEPOSIT_CHECK_STEPS, dead=True)
         O.engines = [
             ForceResetter(),
             InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Box_Aabb()]),
@@ -247,7 +228,9 @@ class ShearBox:
                 [
                     Law2_ScGeom6D_CohFrictPhys_CohesionMoment(
                         useIncrementalForm=True,  # Eqs. 17-18; the total form warns per contact per step
-                        always_use_moment_law=True,  # moments survive a broken bond
+                        # Yade's default False: moments on bonded contacts only (the paper's model);
+                        # True for the effect rolling_resistance_unbonded
+                        always_use_moment_law=bool(self.test["effects"].get("rolling_resistance_unbonded", False)),
                         label="cohesive_law",
                     ),
                     Law2_ScGeom_FrictPhys_CundallStrack(),  # sphere-wall: Eqs. 5-8, no bond, no moment
@@ -270,7 +253,7 @@ class ShearBox:
         self.materials()
         r_mean = float(numpy.mean(radii))
         self.walls = build_walls(
-            self.L, self.W, self.hl, self.hu, rim=rim, extra=4.0 * r_mean, frame_top=frame_top,
+            self.L, self.W, self.hl, self.hu, rim=rim, extra=proc.top_extra_m(r_mean), frame_top=frame_top,
             material=self.wall_mat, thick=WALL_THICKNESS * r_mean,
         )  # fmt: skip
         self.add_spheres(centres, radii)
@@ -290,7 +273,7 @@ class ShearBox:
         t0 = time.perf_counter()
         centres, radii, top = generate(self.test)
         r_mean = float(numpy.mean(radii))
-        self.scene(centres, radii, rim=2.0 * r_mean, frame_top=top + 4.0 * float(numpy.max(radii)),
+        self.scene(centres, radii, rim=proc.deposit_rim_m(r_mean), frame_top=proc.frame_top_m(top, float(numpy.max(radii))),
                    damping=self.test["damping"])  # fmt: skip
         limit = int(self.fid["deposit_max_steps"])
         self.unbalanced = float("inf")
@@ -367,18 +350,17 @@ class ShearBox:
         for i in O.interactions.withBody(self.plate):
             if i.isReal:
                 k += i.phys.kn
-        v = SERVO_ALPHA * (fp - self.target) / (max(k, self.kref) * O.dt)
-        v = min(max(v, -self.vmax), self.vmax)
+        v = proc.servo_velocity(fp, self.target, k, self.kref, O.dt, self.vmax)
         O.bodies[self.plate].state.vel = (0.0, 0.0, v)
         self.phase_steps += 1
         if self.phase == "load":
             if self.acc_steps >= self.chunk:
                 f_mean = self.acc_plate / self.acc_steps
-                ok = abs(f_mean - self.target) / self.target < LOAD_TOLERANCE and utils.unbalancedForce() < LOAD_UNBALANCED
+                ok = proc.loading_chunk_ok(f_mean, self.target, utils.unbalancedForce())
                 self.good = self.good + 1 if ok else 0
                 self.last_chunk = (self.acc_upper / self.acc_steps, f_mean)
                 self.reset_acc()
-                if self.good >= 3 or self.phase_steps >= self.load_max:
+                if self.good >= proc.LOAD_GOOD_CHUNKS or self.phase_steps >= self.load_max:
                     O.pause()
             elif self.phase_steps >= self.load_max:
                 O.pause()
@@ -409,7 +391,7 @@ class ShearBox:
         centres = numpy.asarray(packing["positions_mm"], dtype=float).reshape(-1, 3) * MM
         radii = numpy.asarray(packing["radii_mm"], dtype=float) * MM
         fid = self.fid
-        rim = max(fid["shear_distance_mm"] * MM + 2.0 * float(radii.max()), 2.0 * float(radii.mean()))
+        rim = proc.shear_rim_m(fid["shear_distance_mm"], float(radii.max()), float(radii.mean()))
         self.scene(centres, radii, rim=rim, frame_top=None, damping=self.test["damping"])
 
         # Step 3: bonds between touching spheres (setCohesionNow)
@@ -431,15 +413,14 @@ class ShearBox:
         t0 = time.perf_counter()
         top = max(O.bodies[i].state.pos[2] + O.bodies[i].shape.radius for i in self.spheres)
         big = 10.0 * (self.L + self.W + self.hl + self.hu)
-        thick = 4.0 * float(radii.mean())
+        thick = proc.PLATE_THICKNESS_RADII * float(radii.mean())
         self.plate = add_box((-big, -big, top), (big, big, top + thick), self.wall_mat)
         self.plate_half = 0.5 * thick
         v_shear = fid["shear_speed_mm_s"] * MM
-        self.kref = wall_kn(float(radii.mean()), self.test)
-        self.vmax = max(10.0 * v_shear, 5e-3)
-        chunk = max(50, int(round(0.02 * fid["sample_interval_mm"] * MM / (v_shear * O.dt))))
-        self.chunk = min(chunk, 500)
-        self.load_max = max(20 * self.chunk, int(0.5 * fid["deposit_max_steps"]))
+        self.kref = proc.wall_kn(float(radii.mean()), self.test["particle"]["young_pa"], self.test["wall"]["young_pa"])
+        self.vmax = proc.load_speed_cap(v_shear)
+        self.chunk = proc.load_chunk_steps(fid["sample_interval_mm"], v_shear, O.dt)
+        self.load_max = proc.load_max_steps(self.chunk, fid["deposit_max_steps"])
         self.good = 0
         self.last_chunk = (0.0, 0.0)
         self.reset_acc()
@@ -448,18 +429,19 @@ class ShearBox:
         O.run(self.load_max + 1, True)
         self.steps["load"] = self.phase_steps
         self.wall_s["load"] = time.perf_counter() - t0
-        self.diagnostics["load_converged"] = float(self.good >= 3)
+        self.diagnostics["load_converged"] = float(self.good >= proc.LOAD_GOOD_CHUNKS)
         self.diagnostics["unbalanced_after_load"] = utils.unbalancedForce()
         self.diagnostics["plate_z_after_load_mm"] = self.plate_z() / MM
 
         # Step 5: shear the lower box
         t0 = time.perf_counter()
-        self.vmax = SHEAR_SPEED_CAP * v_shear
+        self.vmax = proc.shear_speed_cap(v_shear)
+        self.n_samples = proc.sample_count(fid["shear_distance_mm"], fid["sample_interval_mm"])
+        self.per_sample = proc.steps_per_sample(fid["sample_interval_mm"], v_shear, O.dt)
+        v_grid = proc.grid_speed(fid["sample_interval_mm"], self.per_sample, O.dt)
         for i in self.walls["lower"]:
-            O.bodies[i].state.vel = (v_shear, 0.0, 0.0)
+            O.bodies[i].state.vel = (v_grid, 0.0, 0.0)
         self.lower_x0 = O.bodies[self.walls["lower"][0]].state.pos[0]
-        self.n_samples = max(1, int(round(fid["shear_distance_mm"] / fid["sample_interval_mm"])))
-        self.per_sample = max(1, int(round(fid["sample_interval_mm"] * MM / (v_shear * O.dt))))
         # sample 0: the last loading chunk
         self.samples = [(0.0, self.last_chunk[0], self.last_chunk[1], self.plate_z())]
         self.reset_acc()

@@ -46,6 +46,10 @@ MATERIAL = ParticleMaterial(eta_roll=0.05, eta_twist=0.05)
 COHESIVE = ParticleMaterial(cohesion_normal_pa=20e3, cohesion_shear_pa=20e3, eta_roll=0.05, eta_twist=0.05)
 
 
+#: one sphere: the failure-path tests hand it over, so that nothing is deposited before the fake Yade runs
+ONE_SPHERE = Packing(np.array([[7.5, 7.5, 0.9]]), np.array([0.9]))
+
+
 def small_test(normal_stress_kpa: float = 19.61, **changes) -> ShearTest:
     return ShearTest(MATERIAL, normal_stress_kpa, fidelity=SMALL, seed=3).replace(**changes)
 
@@ -56,7 +60,7 @@ def yade_deposit(yade_exe) -> Packing:
     test = small_test().replace(
         particle=ParticleMaterial(friction_deg=0.0), wall=WallMaterial(friction_deg=0.0), gravity_m_s2=98.1
     )
-    return YadeBackend(yade_executable=yade_exe, timeout_s=300).deposit(test)
+    return YadeBackend(yade_executable=yade_exe, timeout_s=300, deposit_with="yade").deposit(test)
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +101,7 @@ def test_missing_executable_is_unavailable_with_install_hint(monkeypatch):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     backend = YadeBackend(yade_executable="yade-that-does-not-exist-here")
     with pytest.raises(BackendUnavailable) as info:
-        backend.run(small_test())
+        backend.run(small_test(packing=ONE_SPHERE))
     message = str(info.value)
     assert "\n" not in message
     assert "apt-get install yade" in message
@@ -122,8 +126,8 @@ def test_unsupported_effects_are_refused_by_name():
     ]:
         with pytest.raises(BackendError, match=name):
             backend.validate(small_test(effects=effects))
-    # the two native effects pass validation
-    backend.validate(small_test(effects=Effects(bond_reformation=True, wall_friction_deg=20.0)))
+    # the native effects pass validation
+    backend.validate(small_test(effects=Effects(bond_reformation=True, wall_friction_deg=20.0, rolling_resistance_unbonded=True)))
 
 
 @pytest.mark.yade
@@ -131,7 +135,7 @@ def test_malformed_result_is_a_crash_with_the_log_tail(monkeypatch, tmp_path):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     exe = fake_yade(tmp_path, 'print("MARKER-before-garbage")\nopen(result, "w").write("{not json")\n')
     with pytest.raises(BackendCrashed) as info:
-        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test())
+        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test(packing=ONE_SPHERE))
     assert "malformed" in str(info.value)
     assert "MARKER-before-garbage" in str(info.value)
 
@@ -141,11 +145,11 @@ def test_missing_fields_and_nonzero_exit_are_crashes(monkeypatch, tmp_path):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     exe = fake_yade(tmp_path, 'json.dump({"tau_max_kpa": 1.0}, open(result, "w"))\n')
     with pytest.raises(BackendCrashed, match="lacks or garbles field"):
-        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test())
+        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test(packing=ONE_SPHERE))
     (tmp_path / "sub").mkdir()
     exe = fake_yade(tmp_path / "sub", 'print("MARKER-dying")\nsys.exit(3)\n')
     with pytest.raises(BackendCrashed, match="status 3") as info:
-        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test())
+        YadeBackend(yade_executable=exe, timeout_s=60).run(small_test(packing=ONE_SPHERE))
     assert "MARKER-dying" in str(info.value)
 
 
@@ -154,7 +158,7 @@ def test_timeout_kills_the_child_and_keeps_the_log(monkeypatch, tmp_path):
     monkeypatch.delenv("CALIB_YADE", raising=False)
     exe = fake_yade(tmp_path, 'print("MARKER-sleeping", flush=True)\ntime.sleep(60)\n')
     with pytest.raises(BackendTimeout) as info:
-        YadeBackend(yade_executable=exe, timeout_s=1.5).run(small_test())
+        YadeBackend(yade_executable=exe, timeout_s=1.5).run(small_test(packing=ONE_SPHERE))
     assert "MARKER-sleeping" in str(info.value)
 
 
@@ -162,7 +166,7 @@ def test_timeout_kills_the_child_and_keeps_the_log(monkeypatch, tmp_path):
 def test_options_are_checked():
     with pytest.raises(BackendError, match="timeout_s"):
         YadeBackend(timeout_s=-1)
-    with pytest.raises(BackendError, match="deposit_with must be one of yade, dem"):
+    with pytest.raises(BackendError, match="deposit_with must be one of dem, yade"):
         YadeBackend(deposit_with="lammps")
 
 
@@ -178,7 +182,7 @@ def test_registry_builds_the_yade_backend():
 @pytest.mark.yade
 def test_real_timeout_on_real_yade(yade_exe):
     with pytest.raises(BackendTimeout, match="time limit"):
-        YadeBackend(yade_executable=yade_exe, timeout_s=0.5).run(small_test())
+        YadeBackend(yade_executable=yade_exe, timeout_s=0.5, deposit_with="yade").run(small_test())
 
 
 @pytest.mark.yade
