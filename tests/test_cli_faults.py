@@ -22,6 +22,7 @@ import psutil
 import pytest
 import yaml
 
+from calib.shear import load_label
 from calib.store import TrialState, TrialStore
 from tests.test_cli import calib, env, study_doc, write_study
 
@@ -195,7 +196,8 @@ def test_a_load_with_many_decimals_runs_scores_and_exports(tmp_path):
     e = calib("export", str(path), "-o", str(tmp_path / "table.csv"), cwd=tmp_path)
     assert e.returncode == 0, e.stderr
     table = pd.read_csv(tmp_path / "table.csv")
-    assert "rel_error_11.9612kpa_pct" in table and table["rel_error_11.9612kpa_pct"].notna().all()
+    column = f"rel_error_{load_label(11.961234)}kpa_pct"  # the canonical key names the column
+    assert column in table and table[column].notna().all()
 
 
 # --------------------------------------------------------------------------- defect 11: plain CSV export
