@@ -193,3 +193,16 @@ def test_a_run_past_its_timeout_fails_its_trial_with_the_reason(tmp_path):
         sid = store.find_study("unit").id
         errors = [t.error for t in store.trials(sid)]
     assert all("BackendTimeout" in e and "backend.timeout_s" in e for e in errors)
+
+
+def test_a_backend_workdir_is_removed_unless_kept(tmp_path):
+    """Backend.workdir is the one place a run's scratch folder is made and removed (issue 12, duplicates)."""
+    study = make_study(tmp_path / "s", budget=1)
+    test = study.shear_test(study.moistures[0], 11.96, {"cohesion_pa": 1e4, "eta": 0.1})
+    fakes.AnalyticBackend(workdir_root=tmp_path / "scratch").run(test)
+    assert list((tmp_path / "scratch").iterdir()) == []
+    backend = fakes.AnalyticBackend(workdir_root=tmp_path / "kept", keep_workdir=True)
+    backend.run(test)
+    with backend.workdir("deposit") as extra:
+        assert extra.is_dir() and extra.name.startswith("calib-analytic-deposit-")
+    assert sorted(p.name.split("-")[2] != "deposit" for p in (tmp_path / "kept").iterdir()) == [False, True]

@@ -25,6 +25,8 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -85,20 +87,14 @@ class Backend:
             BackendError: the test cannot be run here, or the simulation failed.
         """
         self.validate(test)
-        root = None if self.workdir_root is None else str(self.workdir_root)
-        if root is not None:
-            Path(root).mkdir(parents=True, exist_ok=True)
-        workdir = Path(tempfile.mkdtemp(prefix=f"calib-{self.name}-", dir=root))
         t0 = time.perf_counter()
-        try:
-            result = self._simulate(test, workdir)
-        except BackendError:
-            raise
-        except Exception as exc:  # map anything unexpected at the boundary
-            raise BackendError(f"backend '{self.name}' failed: {type(exc).__name__}: {exc}") from exc
-        finally:
-            if not self.keep_workdir:
-                shutil.rmtree(workdir, ignore_errors=True)
+        with self.workdir() as workdir:
+            try:
+                result = self._simulate(test, workdir)
+            except BackendError:
+                raise
+            except Exception as exc:  # map anything unexpected at the boundary
+                raise BackendError(f"backend '{self.name}' failed: {type(exc).__name__}: {exc}") from exc
         result.backend = result.backend or self.name
         result.wall_s = dict(result.wall_s)
         result.wall_s["total"] = time.perf_counter() - t0
@@ -107,6 +103,20 @@ class Backend:
         except IncompleteResult as exc:
             raise BackendError(str(exc)) from None
         return result
+
+    @contextmanager
+    def workdir(self, purpose: str = "") -> Iterator[Path]:
+        """A fresh private directory under ``workdir_root`` (default: the system's temp), removed afterwards
+        unless ``keep_workdir``; ``purpose`` goes into its name (``calib-yade-deposit-...``)."""
+        root = None if self.workdir_root is None else str(self.workdir_root)
+        if root is not None:
+            Path(root).mkdir(parents=True, exist_ok=True)
+        path = Path(tempfile.mkdtemp(prefix=f"calib-{self.name}-{purpose + '-' if purpose else ''}", dir=root))
+        try:
+            yield path
+        finally:
+            if not self.keep_workdir:
+                shutil.rmtree(path, ignore_errors=True)
 
     def deposit(self, test: ShearTest) -> Packing:
         """Generate and deposit a sample for ``test`` (steps 1-2 of the paper).
