@@ -104,6 +104,16 @@ def curve_mean(res: ShearResult) -> float:
     return float(np.sum(0.5 * (t[1:] + t[:-1]) * np.diff(d)) / (d[-1] - d[0]))
 
 
+CURVE_POINTS_MM = (0.5, 1.0, 2.0)
+
+
+def curve_at(res: ShearResult, d_mm: float) -> tuple[float, float]:
+    """(shear stress [kPa], lid height [mm]) at shear displacement d_mm, interpolated."""
+    d = np.asarray(res.displacement_mm)
+    return (float(np.interp(d_mm, d, np.asarray(res.shear_stress_kpa))),
+            float(np.interp(d_mm, d, np.asarray(res.plate_z_mm))))
+
+
 def summary(values: list[float]) -> tuple[float, float]:
     a = np.asarray(values, float)
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else float("nan")
@@ -111,7 +121,7 @@ def summary(values: list[float]) -> tuple[float, float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
     ap.add_argument("--fidelity", default="smoke", help="fidelity preset (default smoke: box 0.25, ~330 spheres)")
     ap.add_argument("--material", choices=sorted(MATERIALS), default="frictional")
     ap.add_argument("--deposit-unbalanced", type=float, default=None,
@@ -177,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
                     "mean_normal_kpa": float(np.mean(res.normal_stress_kpa)),
                     "load_converged": res.diagnostics.get("load_converged", float("nan")),
                     "displacement_mm": res.displacement_mm.tolist(), "shear_stress_kpa": res.shear_stress_kpa.tolist(),
+                    "plate_z_mm": res.plate_z_mm.tolist(),
+                    **{f"tau_at_{d}mm_kpa": curve_at(res, d)[0] for d in CURVE_POINTS_MM},
+                    **{f"lid_at_{d}mm_mm": curve_at(res, d)[1] for d in CURVE_POINTS_MM},
+                    "bonds_broken": res.counts.get("bonds_broken", 0), "bonds_made": res.diagnostics.get("bonds_at_setcohesion", 0.0),
                     "version": res.backend_version or backend.version(),
                 })  # fmt: skip
                 say(f"  seed {seed} {load:5.2f} kPa {name:4s}: tau_max {res.tau_max_kpa:6.2f} kPa at {res.displacement_at_peak_mm:5.2f} mm, "
@@ -214,6 +228,34 @@ def main(argv: list[str] | None = None) -> int:
     say("(ok: |rel diff| <= 5 % and |difference of means| <= pooled seed-to-seed std; "
         "paired: yade - dem on the same sample, mean ± std)")
     say("")
+    say("## per load: the mean curve (mean over seeds of tau and of the lid height at fixed displacements); ok: within 5 %")
+    curve_verdicts = []
+    for load in LOADS_KPA:
+        cells = []
+        for d_mm in CURVE_POINTS_MM:
+            for key, unit in ((f"tau_at_{d_mm}mm_kpa", "kPa"), (f"lid_at_{d_mm}mm_mm", "mm")):
+                d = [r[key] for r in runs if r["backend"] == "dem" and r["load_kpa"] == load]
+                y = [r[key] for r in runs if r["backend"] == "yade" and r["load_kpa"] == load]
+                (md, sd), (my, sy) = summary(d), summary(y)
+                rel = (my - md) / md if md else float("nan")
+                ok = abs(rel) <= TOLERANCE
+                curve_verdicts.append(ok)
+                row_key = "tau" if unit == "kPa" else "lid"
+                table[LOADS_KPA.index(load)].setdefault("curve", {})[f"{row_key}_at_{d_mm}mm"] = {
+                    "dem_mean": md, "dem_std": sd, "yade_mean": my, "yade_std": sy, "rel_diff": rel, "within_5pct": ok}
+                cells.append(f"{row_key}@{d_mm}: {md:6.2f}/{my:6.2f} {rel:+6.1%}{'' if ok else ' !'}")
+        say(f"{load:6.2f} | " + " | ".join(cells))
+    say("(dem/yade mean over seeds, relative difference; ! marks a miss)")
+    say("")
+    say("## per load: bonds at setCohesionNow and broken by the end (mean over seeds)")
+    for load in LOADS_KPA:
+        cells = []
+        for name in ("dem", "yade"):
+            made = [r["bonds_made"] for r in runs if r["backend"] == name and r["load_kpa"] == load]
+            broken = [r["bonds_broken"] for r in runs if r["backend"] == name and r["load_kpa"] == load]
+            cells.append(f"{name} {np.mean(made):6.1f} made, {np.mean(broken):6.1f} broken")
+        say(f"{load:6.2f} | " + " | ".join(cells))
+    say("")
     say("## per load: mean shear stress over the whole curve (not part of the verdict; robust to where the peak falls)")
     for load in LOADS_KPA:
         d = [r["tau_mean_kpa"] for r in runs if r["backend"] == "dem" and r["load_kpa"] == load]
@@ -239,8 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     say(f"in-house speed-up over Yade: {ratio:.2f}x in particle-steps/s, {ratio_total:.2f}x in whole run() time "
         f"(Yade's includes its ~1.5 s process start and its Python servo)")
     say("")
-    say(f"verdict: {sum(verdicts)}/{len(verdicts)} comparisons within 5 % and within the spread"
-        + ("" if all(verdicts) else " -- see the notes in the commit and the report for the likely causes"))
+    say(f"verdict: tau_max {sum(verdicts[0::2])}/{len(verdicts[0::2])} loads within 5 % and within the spread; "
+        f"displacement at the peak {sum(verdicts[1::2])}/{len(verdicts[1::2])}; "
+        f"mean curve {sum(curve_verdicts)}/{len(curve_verdicts)} points within 5 %")
 
     out_stem.parent.mkdir(parents=True, exist_ok=True)
     out_stem.with_suffix(".txt").write_text(say.buf.getvalue())

@@ -8,7 +8,15 @@ paper's physics: real inertia (mass_scale 1), 1 mm/s, timestep factor 0.6;
 a 60 x 60 x 30 mm paper run (about 21 000 spheres, 1.25 million steps) takes
 hours here and is not affordable in a benchmark.
 
-Run:  python benchmarks/fidelity.py [--seeds 3] [--load 19.61] [--jobs 2] [--presets smoke,quick,medium,ref]
+The material is the paper's at 18.7 % moisture with bonds (sigma_coh =
+tau_coh = --cohesion-pa, eta_r = eta_tw = --eta): under the paper's contact
+model the moments act on bonded contacts only, so a material without bonds
+would not exercise eta at all. Each row also says where the curves peak:
+the mean displacement at the peak, and how many runs peak on the last sample
+(a preset whose curves still rise at the end of its shear distance measures
+the end point, not the peak).
+
+Run:  python benchmarks/fidelity.py [--seeds 6] [--load 19.61] [--jobs 2] [--presets smoke,quick,medium,ref]
 Writes benchmarks/fidelity.txt and benchmarks/fidelity.json (beside this file).
 """
 
@@ -37,15 +45,16 @@ def fidelity_of(name: str):
     return REFERENCE if name == "ref" else PRESETS[name]
 
 
-def one(args: tuple[str, int, float]) -> dict:
-    name, seed, load = args
+def one(args: tuple[str, int, float, float, float]) -> dict:
+    name, seed, load, cohesion_pa, eta = args
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     from calib.backends.dem import DemBackend
 
     fid = fidelity_of(name)
     # the deposition does not depend on speed or mass scaling, but it does on the time-step
     # factor (ref: 0.6, quick: 0.5), so ref and quick stand on different samples of one seed
-    test = ShearTest(particle=ParticleMaterial(), normal_stress_kpa=load, fidelity=fid, seed=seed)
+    material = ParticleMaterial(cohesion_normal_pa=cohesion_pa, cohesion_shear_pa=cohesion_pa, eta_roll=eta, eta_twist=eta)
+    test = ShearTest(particle=material, normal_stress_kpa=load, fidelity=fid, seed=seed)
     backend = DemBackend()
     t0 = time.perf_counter()
     packing = backend.deposit(test)
@@ -59,6 +68,9 @@ def one(args: tuple[str, int, float]) -> dict:
         "deposit_steps": packing.meta["steps"], "deposit_unbalanced": packing.meta["unbalanced_force"],
         "coordination": packing.meta["coordination"], "inertial_number": r.diagnostics["inertial_number"],
         "tau_max_kpa": r.tau_max_kpa, "displacement_at_peak_mm": r.displacement_at_peak_mm,
+        "peak_at_end": bool(r.displacement_at_peak_mm >= r.displacement_mm[-1] - 1e-9),
+        "tau_end_kpa": float(r.shear_stress_kpa[-1]), "shear_distance_mm": fid.shear_distance_mm,
+        "solid_fraction": packing.meta.get("solid_fraction"),
         "box_scale": fid.box_scale, "shear_speed_mm_s": fid.shear_speed_mm_s, "mass_scale": fid.mass_scale,
         "dt_s": r.diagnostics["dt_s"],
     }
@@ -66,16 +78,18 @@ def one(args: tuple[str, int, float]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=6)
+    ap.add_argument("--cohesion-pa", type=float, default=10e3)
+    ap.add_argument("--eta", type=float, default=0.05)
     ap.add_argument("--load", type=float, default=19.61)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--presets", default="smoke,quick,medium,ref")
     ap.add_argument("--out", default=str(HERE / "fidelity.txt"))
     a = ap.parse_args()
     names = a.presets.split(",")
-    jobs = [(n, s, a.load) for n in names for s in range(1, a.seeds + 1)]
+    jobs = [(n, s, a.load, a.cohesion_pa, a.eta) for n in names for s in range(1, a.seeds + 1)]
     # warm the compile cache once before timing anything
-    one(("smoke", 1, a.load))
+    one(("smoke", 1, a.load, a.cohesion_pa, a.eta))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=a.jobs) as ex:
         rows = list(ex.map(one, jobs))
@@ -85,9 +99,11 @@ def main() -> None:
     lines = [
         f"# benchmarks/fidelity.py: tau_max per preset, sigma = {a.load} kPa, seeds 1..{a.seeds}, one process per run "
         f"({a.jobs} at a time on a shared 2-core machine; load average at start {os.getloadavg()[0]:.1f})",
+        f"# material: the paper's at 18.7 % (rho 1393, phi' 41.6 deg), sigma_coh = tau_coh = {a.cohesion_pa:g} Pa, eta = {a.eta:g}; "
+        f"the paper's contact model (moments on bonded contacts only)",
         "# ref = quick box with the paper's physics (mass_scale 1, 1 mm/s, timestep factor 0.6)",
         f"{'preset':8s} {'box':>5s} {'spheres':>7s} {'v mm/s':>6s} {'mass':>5s} {'I':>8s} {'shear steps':>11s} "
-        f"{'s/run':>6s} {'deposit s':>9s} {'tau_max kPa (mean +- sd)':>26s} {'vs ref':>7s} {'d_peak mm':>9s}",
+        f"{'s/run':>6s} {'deposit s':>9s} {'tau_max kPa (mean +- se, sd)':>34s} {'vs ref':>7s} {'d_peak mm':>9s} {'of':>4s} {'at end':>6s} {'end/peak':>8s}",
     ]
     for n in names:
         rs = [r for r in rows if r["preset"] == n]
@@ -98,8 +114,10 @@ def main() -> None:
             f"{n:8s} {rs[0]['box_scale']:5.2f} {statistics.mean(r['spheres'] for r in rs):7.0f} {rs[0]['shear_speed_mm_s']:6.1f} "
             f"{rs[0]['mass_scale']:5.0f} {statistics.mean(r['inertial_number'] for r in rs):8.1e} "
             f"{statistics.mean(r['steps_shear'] for r in rs):11.0f} {statistics.mean(r['run_s'] for r in rs):6.1f} "
-            f"{statistics.mean(r['deposit_s'] for r in rs):9.1f} {m:14.2f} +- {sd:5.2f} ({100 * sd / m:4.1f} %) "
-            f"{(m / ref_mean - 1) * 100 if ref else float('nan'):+6.1f}% {statistics.mean(r['displacement_at_peak_mm'] for r in rs):9.2f}"
+            f"{statistics.mean(r['deposit_s'] for r in rs):9.1f} {m:14.2f} +- {sd / len(taus) ** 0.5:5.2f} (sd {sd:5.2f}, {100 * sd / m:4.1f} %) "
+            f"{(m / ref_mean - 1) * 100 if ref else float('nan'):+6.1f}% {statistics.mean(r['displacement_at_peak_mm'] for r in rs):9.2f} "
+            f"{rs[0]['shear_distance_mm']:4.1f} {sum(r['peak_at_end'] for r in rs):3d}/{len(rs)} "
+            f"{statistics.mean(r['tau_end_kpa'] / r['tau_max_kpa'] for r in rs):8.2f}"
         )
     lines.append("# per run: " + "; ".join(f"{r['preset']} s{r['seed']}: {r['tau_max_kpa']:.2f}" for r in rows))
     lines.append(f"# deposition: unbalanced force {min(r['deposit_unbalanced'] for r in rows):.1e}..{max(r['deposit_unbalanced'] for r in rows):.1e}, "

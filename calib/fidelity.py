@@ -20,19 +20,19 @@ PRESETS: dict[str, Fidelity] = {
     # tests and smoke runs; inertial number ~3e-3 (not quite quasi-static)
     "smoke": Fidelity("smoke", box_scale=0.25, shear_speed_mm_s=10.0, shear_distance_mm=2.0,
                       timestep_factor=0.5, mass_scale=100.0, deposit_unbalanced=1e-3,
-                      deposit_max_steps=1_000_000, sample_interval_mm=0.05),
+                      deposit_max_steps=3_000_000, sample_interval_mm=0.05),
     # the README's quick study: ~700 spheres (21 x 21 x 10.5 mm), ~5-8 s per run, I ~ 1e-3
     "quick": Fidelity("quick", box_scale=0.35, shear_speed_mm_s=2.5, shear_distance_mm=2.5,
                       timestep_factor=0.5, mass_scale=100.0, deposit_unbalanced=1e-3,
-                      deposit_max_steps=1_500_000, sample_interval_mm=0.05),
+                      deposit_max_steps=3_000_000, sample_interval_mm=0.05),
     # ~2 000 spheres (30 x 30 x 15 mm), a few minutes per run, I ~ 2e-4
     "medium": Fidelity("medium", box_scale=0.5, shear_speed_mm_s=2.0, shear_distance_mm=4.0,
                        timestep_factor=0.5, mass_scale=10.0, deposit_unbalanced=1e-3,
-                       deposit_max_steps=3_000_000, sample_interval_mm=0.1),
+                       deposit_max_steps=6_000_000, sample_interval_mm=0.1),
     # the paper: 60 x 60 x 30 mm, ~21 000 spheres, 1 mm/s, real inertia (hours per run)
     "paper": Fidelity("paper", box_scale=1.0, shear_speed_mm_s=1.0, shear_distance_mm=6.0,
                       timestep_factor=0.6, mass_scale=1.0, deposit_unbalanced=1e-3,
-                      deposit_max_steps=5_000_000, sample_interval_mm=0.1),
+                      deposit_max_steps=10_000_000, sample_interval_mm=0.1),
 }
 
 

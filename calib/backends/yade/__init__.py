@@ -46,11 +46,12 @@ tension or shear; the moment limits are eta R |Fn|; the moments act while a
 contact holds a bond (see calib/backends/dem/README.md for the exact semantics,
 read in Yade's source).
 
-Deposition: Yade's gravity deposition with plain Cundall damping creeps and
-stalls at an unbalanced force of 0.1-0.3, so it stops at
-``fidelity.deposit_max_steps`` whatever it reached (``meta['converged']``
-says whether the threshold was met). A sample deposited by the in-house
-engine (``test.packing``, or ``deposit_with="dem"``) is the better start.
+Deposition: with ``deposit_with: yade`` Yade deposits on its own: gravity
+with plain Cundall damping, which creeps and stalls (0.03-0.3 at smoke), so it
+stops at ``fidelity.deposit_max_steps`` whatever it reached
+(``meta['converged']`` says whether the threshold was met). The default is the
+in-house engine's deposition (``deposit_with: dem``), which reaches the
+paper's 1e-3.
 """
 
 from __future__ import annotations
