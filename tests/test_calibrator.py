@@ -14,6 +14,7 @@ import pytest
 
 from calib.calibrator import Calibrator, Interrupted, deposit_test, run_study
 from calib.errors import StudyConflict
+from calib.shear import CONTACT_MODEL
 from calib.export import PARAMETER_COLUMNS, calibration, fits_table, render
 from calib.store import TrialStore
 from calib.study import study_from_dict
@@ -136,6 +137,22 @@ def test_changed_spec_is_refused_naming_the_change(tmp_path):
     changed = make_study(tmp_path, budget=2, objective="max")
     with pytest.raises(StudyConflict, match="objective"):
         run_study(changed, executor=fakes.InlineExecutor())
+
+
+def test_a_store_of_the_old_contact_model_is_refused_naming_the_model(tmp_path):
+    # trials computed before calib.shear.CONTACT_MODEL existed (moments on every contact)
+    # have a spec without "model": they must not be mixed with trials of the paper's model
+    study = make_study(tmp_path, budget=2)
+    old_spec = {k: v for k, v in study.spec().items() if k != "model"}
+    import hashlib
+    import json
+
+    old_hash = hashlib.sha256(json.dumps(old_spec, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:32]
+    with TrialStore(study.storage_url) as store:
+        store.get_or_create_study(study.name, old_spec, old_hash)
+    assert study.spec()["model"] == CONTACT_MODEL
+    with pytest.raises(StudyConflict, match="model"):
+        run_study(study, executor=fakes.InlineExecutor())
 
 
 def test_a_second_coordinator_is_refused(tmp_path):
