@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from calib.shear.keys import LOAD_DECIMALS
+
 from calib.errors import StudyError
 from calib.lab import (
     LabPoint,
@@ -116,8 +118,8 @@ def test_make_points_refuses_loads_that_share_a_key_naming_both() -> None:
     with pytest.raises(StudyError) as err:
         make_points([(29.42, 25.0), (11.96001, 12.0), (11.96, 12.1)], "here", ["line 2", "line 3", "line 4"])
     assert str(err.value) == (
-        "here has two points at normal_stress_kpa 11.96001 (line 3) and 11.96 (line 4), which are one load to 4 "
-        "decimals; give one (averaged) peak stress per load"
+        "here has two points at normal_stress_kpa 11.96001 (line 3) and 11.96 (line 4), which are one load to "
+        f"{LOAD_DECIMALS} decimals; give one (averaged) peak stress per load"
     )
     # six decimals that do not share a key with another load are kept as given
     assert make_points([(11.961234, 1.0), (11.97, 2.0)], "here")[0].normal_stress_kpa == 11.961234

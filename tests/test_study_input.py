@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from calib.shear.keys import LOAD_DECIMALS
 import yaml
 from sqlalchemy.engine import make_url
 
@@ -93,7 +95,7 @@ def test_a_load_with_six_decimals_is_accepted_as_given(tmp_path: Path, doc: dict
     study = load_study(write(tmp_path, doc))
     case = study.moisture(18.7)
     assert case.normal_stresses_kpa == [11.961234, 19.61, 29.42]
-    assert load_key(case.points[0].normal_stress_kpa) == 11.9612
+    assert abs(load_key(case.points[0].normal_stress_kpa) - 11.961234) <= 0.5 * 10.0**-LOAD_DECIMALS
     # the lookup goes by the key too: 18.7004 is moisture 18.7
     assert study.moisture(18.7004) is case
 
