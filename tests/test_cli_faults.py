@@ -20,7 +20,6 @@ from pathlib import Path
 import pandas as pd
 import psutil
 import pytest
-import yaml
 
 from calib.shear import load_label
 from calib.store import TrialState, TrialStore

@@ -266,8 +266,6 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                 m2 = 0.0
             Fn = kn * un  # Eq. 5
             fs2 = f0 * f0 + f1 * f1 + f2 * f2
-            mb2 = b0 * b0 + b1 * b1 + b2 * b2
-            mt2 = m0 * m0 + m1 * m1 + m2 * m2
             rmin = min(Ri, Rj)
             rollpl = etar * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
             twistpl = etatw * rmin  # Eq. 20

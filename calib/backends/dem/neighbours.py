@@ -10,7 +10,6 @@ walls within R + skin.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from numba import njit, prange

@@ -57,8 +57,6 @@ paper's 1e-3.
 from __future__ import annotations
 
 import math
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -165,15 +163,8 @@ class YadeBackend(Backend):
 
             return get_backend("dem").deposit(test.replace(packing=None))
         self.validate(test.replace(packing=None))
-        root = None if self.workdir_root is None else str(self.workdir_root)
-        if root is not None:
-            Path(root).mkdir(parents=True, exist_ok=True)
-        workdir = Path(tempfile.mkdtemp(prefix=f"calib-{self.name}-deposit-", dir=root))
-        try:
+        with self.workdir("deposit") as workdir:
             run = self._run_child("deposit", test.replace(packing=None), workdir)
-        finally:
-            if not self.keep_workdir:
-                shutil.rmtree(workdir, ignore_errors=True)
         data = run.result.get("packing")
         if not isinstance(data, dict):
             raise BackendCrashed("Yade's deposit result has no packing")
