@@ -18,7 +18,7 @@ from calib.errors import StudyError
 PRESETS: dict[str, Fidelity] = {
     # ~250 spheres (15 x 15 x 7.5 mm box), about 1 s per run after deposition:
     # tests and smoke runs; inertial number ~3e-3 (not quite quasi-static)
-    "smoke": Fidelity("smoke", box_scale=0.25, shear_speed_mm_s=10.0, shear_distance_mm=2.0,
+    "smoke": Fidelity("smoke", box_scale=0.25, shear_speed_mm_s=10.0, shear_distance_mm=3.0,
                       timestep_factor=0.5, mass_scale=100.0, deposit_unbalanced=1e-3,
                       deposit_max_steps=3_000_000, sample_interval_mm=0.05),
     # the README's quick study: ~700 spheres (21 x 21 x 10.5 mm), ~5-8 s per run, I ~ 1e-3
