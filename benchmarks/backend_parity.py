@@ -17,34 +17,30 @@ Writes beside itself: backend_parity[-MATERIAL].txt (this output),
 backend_parity[-MATERIAL].json (every number) and backend_parity[-MATERIAL].png
 (both sets of curves). Target: agreement within 5 % and within the spread.
 
-Recorded (samples deposited by the in-house engine; servo alpha 0.3 in both;
-the fidelity presets as of this commit; all inside the seed-to-seed spread):
+Recorded (the paper's contact model in both backends: moments on bonded
+contacts only; samples deposited by the in-house engine to the paper's 1e-3;
+smoke fidelity, ~260 spheres, 3 mm of shear; 12 seeds; relative differences
+Yade - in-house of the mean over seeds, +- the standard error of the paired
+(same-sample) differences, in % of the in-house mean):
 
-* backend_parity.txt, frictional (eta = 0.05, no bonds), smoke (~250
-  spheres), 6 seeds, final engine (Yade 2023.02a bond semantics, commit
-  1cd887b): tau_max -16.9 %, -3.9 %, -0.7 % at 11.96, 19.61, 29.42 kPa
-  (paired -2.6 +- 2.6, -0.8 +- 2.1, -0.2 +- 5.2 kPa); displacement at the
-  peak -5.0 %, -1.4 %, +3.4 %; 4 of 6 comparisons meet the target.
-* backend_parity-quick.txt, frictional, quick (~710 spheres), 3 seeds (before
-  the final angular-damping and bond changes of the in-house engine):
-  tau_max -16.7 %, +3.1 %, -1.0 %, displacement at the peak -15.3 %, +2.3 %,
-  +0.7 %; the mean stress over the curve -3.7 %, -1.5 %, -2.2 %. 4 of 6
-  comparisons meet the target; the two that miss (11.96 kPa) are inside the
-  spread.
-* backend_parity-cohesive.txt, sigma_coh = tau_coh = 20 kPa, smoke, 6 seeds,
-  final engine (both laws now Yade 2023.02a's: no moment strength on a bond,
-  bonds break in tension or shear only): tau_max +5.5 %, +3.9 %, -15.0 %
-  (paired +0.8 +- 4.0, +0.8 +- 3.4, -4.6 +- 6.4 kPa); the mean stress over
-  the curve +1.5 %, -3.1 %, -4.3 %. Before the bond change the cohesive gap
-  was +12.0 %, +5.5 %, -13.8 % over 3 seeds; the remaining gap at 29.42 kPa
-  is within one seed-to-seed spread (6.4-7.4 kPa) but not within 5 %.
-* speed: the in-house engine runs 5.1-6.6x more particle-steps per second
-  than Yade (single thread each), 7-10x in whole run() time (Yade's process
-  start, and a Python PyRunner per step for the servo and force sums that
-  costs about 100 us a step, a quarter of Yade's step at 260 spheres).
+* backend_parity-cohesive.txt (sigma_coh = tau_coh = 20 kPa, eta = 0.05):
+  tau_max -5.2 +- 4.8 %, +5.2 +- 2.7 %, +0.1 +- 3.5 % at 11.96, 19.61,
+  29.42 kPa; the mean stress over the curve -3.7 +- 3.2 %, -0.3 +- 2.3 %,
+  -1.4 +- 1.8 %; the lid height within 0.3 %; bonds broken by the end
+  within 0.4 %. One difference is beyond the noise: at 11.96 kPa Yade's
+  curve lies 19.5 +- 5.0 % below the in-house one at 2 mm (after the peak)
+  and 9.9 +- 4.5 % above it at 0.5 mm.
+* backend_parity.txt (frictional: no bonds, so no moments either): tau_max
+  -6.6 +- 6.4 %, +6.3 +- 6.1 %, +3.5 +- 5.5 %; the mean stress over the
+  curve -2.2 +- 4.2 %, +2.5 +- 4.9 %, +3.1 +- 3.8 %; no difference beyond
+  one standard error, but 12 smoke samples resolve only about 6 %.
+* speed: the in-house engine runs about 4x more particle-steps per second
+  than Yade (single thread each, both runs sharing the 2 cores), about 6x in
+  whole run() time (Yade's process start, and a Python PyRunner per step for
+  the servo and force sums).
 
-Earlier recordings (commit cd2a0cb, samples deposited by Yade frictionless at
-10 g, servo alpha 0.05 in both): quick tau_max within +0.4 %, +3.0 %, -0.8 %.
+Earlier recordings, under the old model (moments on every contact): see git
+history of the .txt files.
 """
 
 from __future__ import annotations
