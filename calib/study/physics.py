@@ -10,12 +10,11 @@ refused in :mod:`calib.study.lab_section`, where the friction angle is read.)
 
 from __future__ import annotations
 
-import math
 from typing import Mapping, Sequence
 
 from calib.errors import StudyError
 from calib.lab import MoistureCase
-from calib.shear import BoxGeometry, Fidelity, ParticleMaterial, moisture_key
+from calib.shear import BoxGeometry, Fidelity, ParticleMaterial, moisture_key, procedure
 from calib.study.specs import ParameterSpace
 from calib.study.toolkit import Ctx
 
@@ -28,21 +27,14 @@ MIN_BOX_DIAMETERS = 5.0
 #: between one grain layer and a lid. studies/tiny_yade.yaml, the smallest box
 #: the project runs, has 1.4 diameters per half.
 MIN_HALF_DIAMETERS = 1.25
-#: The sample generator clips diameters at 3 standard deviations below the
-#: mean, and at 0.2 of the mean (calib/backends/dem/sample.py): the smallest
-#: radius that enters Eq. 23.
-DIAMETER_CLIP_SD = 3.0
-DIAMETER_CLIP_FRACTION = 0.2
-
-
 def smallest_radius_m(particle: ParticleMaterial) -> float:
-    d = particle.diameter_mm
-    return max(d - DIAMETER_CLIP_SD * particle.diameter_std_mm, DIAMETER_CLIP_FRACTION * d) / 2 * 1e-3
+    """The smallest radius the generator can make (calib.shear.procedure.diameter_bounds): the one in Eq. 23."""
+    return procedure.diameter_bounds(particle.diameter_mm, particle.diameter_std_mm)[0] / 2 * 1e-3
 
 
 def critical_timestep_s(particle: ParticleMaterial, density_kg_m3: float, young_pa: float) -> float:
     """Eq. 23: min_i R_i sqrt(rho / E) over the radii the generator can make."""
-    return smallest_radius_m(particle) * math.sqrt(density_kg_m3 / young_pa)
+    return procedure.critical_timestep(smallest_radius_m(particle), density_kg_m3, young_pa)
 
 
 def check_box(ctx: Ctx, particle: ParticleMaterial, box: BoxGeometry, fidelity: Fidelity, where: str) -> None:

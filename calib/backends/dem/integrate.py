@@ -24,13 +24,14 @@ import numpy as np
 from numba import njit, prange
 
 from calib.backends.dem.config import CACHE, PARALLEL
+from calib.shear import procedure
 
 from calib.backends.dem.contact import P_DAMP, P_DT, P_GX, P_GZ, sgn  # noqa: F401
 
 
 def critical_timestep(radii_m: np.ndarray, density_kg_m3: float, young_pa: float) -> float:
-    """Eq. 23: min_i R_i sqrt(rho / E)."""
-    return float(np.min(radii_m) * math.sqrt(density_kg_m3 / young_pa))
+    """Eq. 23 over the smallest radius (calib.shear.procedure.critical_timestep)."""
+    return procedure.critical_timestep(float(np.min(radii_m)), density_kg_m3, young_pa)
 
 
 @njit(cache=CACHE)
