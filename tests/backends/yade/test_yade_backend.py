@@ -303,3 +303,17 @@ def test_one_sphere_under_the_plate_matches_the_closed_form(yade_exe):
     expected_mm = (2 * r - force_n / kn - (force_n + weight_n) / kn) * 1e3
     assert res.normal_stress_kpa[0] == pytest.approx(11.96, rel=0.02)
     assert res.plate_z_mm[0] == pytest.approx(expected_mm, abs=0.02 * (2 * force_n / kn) * 1e3)
+
+
+def test_by_default_the_yade_backend_starts_from_the_in_house_sample():
+    # switching a study's backend changes the engine that shears and nothing else:
+    # the same generator, the same deposition, the very same packing
+    fid = resolve({"preset": "smoke", "box_scale": 0.17, "deposit_max_steps": 1_000_000})
+    test = ShearTest(MATERIAL, 19.61, fidelity=fid, seed=5)
+    assert YadeBackend().deposit_with == "dem"
+    from calib.backends.dem import DemBackend
+
+    ours = YadeBackend(yade_executable="yade-that-does-not-exist-here").deposit(test)
+    theirs = DemBackend().deposit(test)
+    assert ours.digest() == theirs.digest()
+    assert ours.meta["unbalanced_force"] < fid.deposit_unbalanced
