@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 import signal
 import subprocess
 import sys
@@ -20,19 +19,9 @@ import yaml
 
 from calib.store import TrialStore
 
-ROOT = Path(__file__).resolve().parents[1]
-PLUGIN = ROOT / "tests" / "plugin"
+from tests.cli_driver import calib, env
 
 
-def env() -> dict[str, str]:
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(PLUGIN), e.get("PYTHONPATH", "")])
-    return e
-
-
-def calib(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "calib", *args], cwd=cwd, env=env(), capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def study_doc(budget: int = 4, sleep_s: float = 0.0, workers: int = 2) -> dict:

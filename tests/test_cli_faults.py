@@ -23,7 +23,8 @@ import pytest
 
 from calib.shear import load_label
 from calib.store import TrialState, TrialStore
-from tests.test_cli import calib, env, study_doc, write_study
+from tests.cli_driver import calib, env
+from tests.test_cli import study_doc, write_study
 
 
 def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:

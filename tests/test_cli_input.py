@@ -7,9 +7,6 @@ Runs use the closed-form backend double (tests/fakes.py) through the
 from __future__ import annotations
 
 import copy
-import os
-import subprocess
-import sys
 from pathlib import Path
 from typing import Callable
 
@@ -17,16 +14,10 @@ import pytest
 import yaml
 from sqlalchemy.engine import make_url
 
-ROOT = Path(__file__).resolve().parents[1]
-PLUGIN = ROOT / "tests" / "plugin"
+from tests.cli_driver import calib
 LOADS = (11.96, 19.61, 29.42)
 
 
-def calib(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(PLUGIN), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-m", "calib", *args], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def moisture(x: float, taus=(12.58, 17.78, 25.06), loads=LOADS) -> dict:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import html.parser
 import json
-import os
 import subprocess
 import sys
 import time
@@ -25,23 +24,13 @@ from calib.store import TrialStore
 from calib.store.store import make_lock_owner
 from tests import fakes
 
-ROOT = Path(__file__).resolve().parents[1]
-PLUGIN = ROOT / "tests" / "plugin"
+from tests.cli_driver import ROOT, calib, env
 MOISTURES = (11.2, 18.7, 28.2)
 
 
 # --------------------------------------------------------------------------- helpers (also used by test_report_browser)
 
 
-def env() -> dict[str, str]:
-    e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(PLUGIN), e.get("PYTHONPATH", "")])
-    return e
-
-
-def calib(*args: str, cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "calib", *args], cwd=cwd, env=env(), capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def study_doc(budget: int = 6, options: dict | None = None, sleep_s: float = 0.0) -> dict:
