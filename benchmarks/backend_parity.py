@@ -30,6 +30,10 @@ Yade - in-house of the mean over seeds, +- the standard error of the paired
   within 0.4 %. One difference is beyond the noise: at 11.96 kPa Yade's
   curve lies 19.5 +- 5.0 % below the in-house one at 2 mm (after the peak)
   and 9.9 +- 4.5 % above it at 0.5 mm.
+* backend_parity-weak.txt (sigma_coh = tau_coh = 5 kPa): tau_max -6.8 +- 7.3 %,
+  -10.1 +- 8.6 %, -9.9 +- 6.0 %; the mean stress over the curve -3.6 +- 5.1 %,
+  -7.9 +- 4.4 %, -7.2 +- 3.5 %: Yade lower at every load once nearly all
+  bonds have broken (445 of 447 by the end, the same in both).
 * backend_parity.txt (frictional: no bonds, so no moments either): tau_max
   -6.6 +- 6.4 %, +6.3 +- 6.1 %, +3.5 +- 5.5 %; the mean stress over the
   curve -2.2 +- 4.2 %, +2.5 +- 4.9 %, +3.1 +- 3.8 %; no difference beyond
@@ -73,6 +77,8 @@ MATERIALS = {
     "frictional": ParticleMaterial(eta_roll=0.05, eta_twist=0.05),
     # the same with bonds (sigma_coh = tau_coh, as the paper ties them)
     "cohesive": ParticleMaterial(cohesion_normal_pa=20e3, cohesion_shear_pa=20e3, eta_roll=0.05, eta_twist=0.05),
+    # weaker bonds (the 5 kPa of the issue's own Yade comparison)
+    "weak": ParticleMaterial(cohesion_normal_pa=5e3, cohesion_shear_pa=5e3, eta_roll=0.05, eta_twist=0.05),
 }
 
 
