@@ -19,6 +19,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -170,7 +171,9 @@ def open_page(html: Path, screenshot: Path | None = None, *, width: int = 1400, 
     if exe is None:
         raise FileNotFoundError("chromium is not installed (apt-get install chromium, or set CALIB_CHROMIUM)")
     url = Path(html).resolve().as_uri()
-    with tempfile.TemporaryDirectory(prefix="calib-chromium-") as profile:
+    # Chromium's helper processes may still be writing the profile as the browser goes: the whole
+    # process group is ended below, and a profile folder left behind is no error
+    with tempfile.TemporaryDirectory(prefix="calib-chromium-", ignore_cleanup_errors=True) as profile:
         proc = subprocess.Popen(
             [exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--remote-debugging-address=127.0.0.1",
              "--remote-debugging-port=0", f"--window-size={width},900", "about:blank"],
@@ -217,13 +220,33 @@ def open_page(html: Path, screenshot: Path | None = None, *, width: int = 1400, 
             finally:
                 dt.close()
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            _end_group(proc)
     return check
+
+
+def _end_group(proc: subprocess.Popen) -> None:
+    """End Chromium and its helpers (it runs in a session of its own) and wait for the browser."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=10)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    deadline = time.monotonic() + 5  # the helpers of the group, after the browser
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -170,7 +170,9 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
 
 
 def test_sigint_stops_cleanly_and_resume_finishes(tmp_path):
-    path = write_study(tmp_path, study_doc(budget=4, sleep_s=0.15))
+    # six trials of 3 x 0.3 s per moisture: after two are done the rest take seconds, so the
+    # signal always lands while the study is still running, however loaded the machine
+    path = write_study(tmp_path, study_doc(budget=6, sleep_s=0.3))
     db = tmp_path / "study.db"
     rc, err = _run_until_some_trials(path, db, at_least=2, sig=signal.SIGINT)
     assert rc == 130, err
@@ -178,11 +180,11 @@ def test_sigint_stops_cleanly_and_resume_finishes(tmp_path):
     r = calib("resume", str(path), "-q", cwd=tmp_path, timeout=300)
     assert r.returncode == 0, r.stderr
     got, runs = trials(db)
-    assert len(got) == 8 and all(t[2] == "COMPLETE" for t in got)
+    assert len(got) == 12 and all(t[2] == "COMPLETE" for t in got)
 
     status = calib("status", str(path), cwd=tmp_path)
     assert status.returncode == 0
-    assert "4 done / 0 failed / 4 budget" in status.stdout
+    assert "6 done / 0 failed / 6 budget" in status.stdout
 
     report = calib("report", str(path), "-o", str(tmp_path / "rep"), cwd=tmp_path, timeout=180)
     assert report.returncode == 0, report.stderr
