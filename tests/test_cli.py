@@ -9,9 +9,11 @@ from __future__ import annotations
 import csv
 import io
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -117,19 +119,26 @@ def test_status_of_a_study_never_run_names_the_command(tmp_path):
 # --------------------------------------------------------------------------- kill and resume
 
 
+def _finished_trials(db: Path) -> list[tuple]:
+    """Finished trials, read with plain sqlite3 in read-only mode while a coordinator writes."""
+    if not db.exists():
+        return []
+    try:
+        with closing(sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True, timeout=5)) as con:
+            return con.execute("SELECT moisture_pct, number FROM trials WHERE state != 'RUNNING'").fetchall()
+    except sqlite3.Error:  # the schema is being created
+        return []
+
+
 def _run_until_some_trials(path: Path, db: Path, at_least: int, sig: int) -> tuple[int, str]:
     proc = subprocess.Popen([sys.executable, "-m", "calib", "run", str(path), "-q"], cwd=path.parent, env=env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        time.sleep(0.2)
-        if db.exists():
-            try:
-                done = [t for t in trials(db)[0] if t[2] != "RUNNING"]
-            except Exception:  # schema being created, or study row not there yet
-                continue
-            if len(done) >= at_least:
-                break
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+        if len(_finished_trials(db)) >= at_least:
+            break
+    assert proc.poll() is None, f"the study ended before the signal could be sent: {proc.communicate()[1]}"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     return proc.returncode, err
