@@ -174,8 +174,10 @@ def test_an_installed_wheel_upgrades_a_new_database(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=300)
     py = venv / "bin" / "python"
-    subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True, capture_output=True,
-                   timeout=600)
+    # --ignore-installed: with calib already in the system's site-packages (CI installs it there when no venv
+    # is active) pip would call the requirement satisfied and install nothing into the venv
+    subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "--ignore-installed", "-q", str(wheel)], check=True,
+                   capture_output=True, timeout=600)
     work = tmp_path / "elsewhere"
     work.mkdir()
     where = subprocess.run([str(py), "-c", "import calib.store.migrate as m; print(m.script_location())"], cwd=work,
