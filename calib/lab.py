@@ -25,6 +25,10 @@ refused with both values named, never merged.
 
 Every error is a one-line :class:`~calib.errors.StudyError` that names the
 file, the row and the column.
+
+Measured shear curves (``lab.curves``) are read by :mod:`calib.lab_curves`
+with the same CSV reader (:func:`read_table`); a point measured with its
+curve keeps it in :attr:`LabPoint.curve`.
 """
 
 from __future__ import annotations
@@ -32,14 +36,17 @@ from __future__ import annotations
 import csv
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from calib.errors import StudyError
 from calib.shear.keys import LOAD_DECIMALS, MOISTURE_DECIMALS, load_key, moisture_key
+
+if TYPE_CHECKING:
+    from calib.lab_curves import LabCurve
 
 MATERIALS_COLUMNS = ("moisture_pct", "particle_density_kg_m3", "particle_friction_angle_deg")
 MATERIALS_OPTIONAL = ("timestep_us",)
@@ -51,10 +58,12 @@ _DECIMAL_COMMA = re.compile(r"^\s*[-+]?\d*,\d+(?:[eE][-+]?\d+)?\s*$")
 
 @dataclass(frozen=True)
 class LabPoint:
-    """One measured point of the failure envelope."""
+    """One measured point of the failure envelope, with its measured curve where the study gives one."""
 
     normal_stress_kpa: float
     tau_kpa: float  # measured peak shear stress (Eq. 2)
+    #: the shear stress-displacement curve of this test (``lab.curves``); not part of the point's identity
+    curve: "LabCurve | None" = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -75,6 +84,11 @@ class MoistureCase:
     @property
     def taus_kpa(self) -> list[float]:
         return [p.tau_kpa for p in self.points]
+
+    @property
+    def curves(self) -> "dict[float, LabCurve]":
+        """The measured curves of this moisture content by load key (:func:`calib.shear.keys.load_key`)."""
+        return {load_key(p.normal_stress_kpa): p.curve for p in self.points if p.curve is not None}
 
     def to_dict(self) -> dict:
         return {
@@ -153,13 +167,40 @@ def near_duplicate(kind: str, a: float, la: str, b: float, lb: str) -> str:
 # --------------------------------------------------------------------------- CSV files
 
 
+@dataclass(frozen=True)
+class CsvTable:
+    """A CSV file as read: the header, its line number, and (line number, row by column) pairs."""
+
+    header: list[str]
+    header_line: int
+    rows: list[tuple[int, dict[str, str | None]]]
+
+
 def _read_csv(path: Path, required: Sequence[str], where: str) -> tuple[list[str], list[tuple[int, dict[str, str]]]]:
-    """Header and (line number, row) pairs of a CSV file, columns checked.
+    table = read_table(path, required, where)
+    return table.header, table.rows
+
+
+def read_table(
+    path: Path,
+    required: Sequence[str],
+    where: str,
+    missing: Callable[[list[str]], list[str]] | None = None,
+) -> CsvTable:
+    """A CSV file's header and (line number, row) pairs, columns checked.
 
     Leading blank lines are skipped; the delimiter is ``;`` where the header
     holds the required columns only when split at semicolons (then decimal
     commas are turned into points), else ``,``.
+
+    Args:
+        required: the columns the file must hold, as named in messages.
+        missing: which of them a header lacks (default: the names of
+            ``required`` absent from it); a reader whose columns carry their
+            unit in the header (:mod:`calib.lab_curves`) passes its own.
     """
+    if missing is None:
+        missing = lambda header: [c for c in required if c not in header]  # noqa: E731
     if not path.is_file():
         raise StudyError(f"{where}: CSV file {path} not found")
     try:
@@ -170,7 +211,7 @@ def _read_csv(path: Path, required: Sequence[str], where: str) -> tuple[list[str
     start = next((i for i, line in enumerate(lines) if line.strip()), len(lines))
     head = lines[start] if start < len(lines) else ""
     delimiter = ","
-    if ";" in head and all(c in [h.strip() for h in head.split(";")] for c in required):
+    if ";" in head and not missing([h.strip() for h in head.split(";")]):
         delimiter = ";"
     try:
         reader = csv.reader(lines[start:], delimiter=delimiter)
@@ -185,11 +226,11 @@ def _read_csv(path: Path, required: Sequence[str], where: str) -> tuple[list[str
                 f"{where}: CSV file {path} has column {name} twice (columns {seen[name] + 1} and {i + 1}); keep one"
             )
         seen[name] = i
-    missing = [c for c in required if c not in header]
-    if missing:
+    lacking = missing(header)
+    if lacking:
         hint = "; columns are separated by ',' (or all by ';')" if ";" in head or "\t" in head else ""
         raise StudyError(
-            f"{where}: CSV file {path} lacks column(s) {', '.join(missing)}; "
+            f"{where}: CSV file {path} lacks column(s) {', '.join(lacking)} (header, line {start + 1}); "
             f"expected columns {', '.join(required)}, found {', '.join(h for h in header if h) or 'none'}{hint}"
         )
     rows: list[tuple[int, dict[str, str]]] = []
@@ -206,7 +247,7 @@ def _read_csv(path: Path, required: Sequence[str], where: str) -> tuple[list[str
         rows.append((offset, {h: (cells[i] if i < len(cells) else None) for i, h in enumerate(header)}))
     if not rows:
         raise StudyError(f"{where}: CSV file {path} has a header but no data rows")
-    return header, rows
+    return CsvTable(header, start + 1, rows)
 
 
 #: (key in the returned row, CSV column, parse_number checks) of each file

@@ -1,13 +1,22 @@
-"""The ``lab`` section of a study: inline moistures or the two CSV files, then the subset.
+"""The ``lab`` section of a study: inline moistures or the CSV files, the measured curves, then the subset.
 
 Reading the CSV files and turning rows into points is :mod:`calib.lab`'s
-job; this module maps the YAML structure onto it, names every problem by
-its field path or file line, and returns where each moisture content came
-from so that later checks (:mod:`calib.study.physics`) can name it too.
+job (:mod:`calib.lab_curves` for the curves); this module maps the YAML
+structure onto it, names every problem by its field path or file line, and
+returns where each moisture content came from so that later checks
+(:mod:`calib.study.physics`) can name it too.
+
+``lab.curves`` (optional) is one curve CSV or a list of them; an item is a
+path, or ``{file, moisture_pct, normal_stress_kpa}`` where the study gives
+the test's moisture and load for the whole file. A curve lends its test's
+point the curve; a test the table lacks becomes a point with tau_max from its
+curve (Eq. 2). With curves, ``lab.shear_strength`` and an inline moisture's
+``points`` may be left out.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -23,10 +32,11 @@ from calib.lab import (
     read_shear_strength,
     same_moisture,
 )
-from calib.shear import moisture_key
+from calib.lab_curves import LabCurve, attach_curves, read_curves
+from calib.shear import BoxGeometry, load_key, moisture_key
 from calib.study.toolkit import Ctx, Field, listing, mapping, num, read_fields, string
 
-LAB_KEYS = ("materials", "shear_strength", "moisture_pct", "moistures")
+LAB_KEYS = ("materials", "shear_strength", "moisture_pct", "moistures", "curves")
 #: a frictionless heap never comes to rest in the paper's gravity deposition (step 2):
 #: the particle friction angle must be above this [deg]
 MIN_FRICTION_DEG = 0.0
@@ -43,38 +53,59 @@ POINT_FIELDS = (
     Field("normal_stress_kpa", "number", "normal load sigma [kPa]", required=True, positive=True),
     Field("tau_kpa", "number", "measured peak shear stress tau_max [kPa] (Eq. 2)", required=True, positive=True),
 )
+CURVE_FIELDS = (
+    Field("file", "string", "curve CSV, relative to the study file", required=True),
+    Field("moisture_pct", "number", "moisture content [%] of every test in the file (else a moisture_pct column)",
+          nonnegative=True, below=100.0, why="a moisture content in %"),
+    Field("normal_stress_kpa", "number", "normal load [kPa] of every test in the file (else a normal_stress column)",
+          positive=True),
+)  # fmt: skip
 
 #: moisture key -> where its material values come from ("lab.moistures[2]", "lab.materials (m.csv) line 4")
 Where = dict[float, str]
 
 
-def parse_lab(ctx: Ctx, node: Any, base_dir: Path) -> tuple[tuple[MoistureCase, ...], Where]:
-    """The moisture cases (sorted by moisture) and where each comes from."""
+def parse_lab(
+    ctx: Ctx, node: Any, base_dir: Path, box: BoxGeometry | None = None
+) -> tuple[tuple[MoistureCase, ...], Where]:
+    """The moisture cases (sorted by moisture) and where each comes from.
+
+    Args:
+        box: the study's shear box (default: the paper's); its area turns
+            measured shear forces into stresses (Eq. 2).
+    """
     p = "lab"
+    box = box or BoxGeometry()
     lab = mapping(ctx, node, p, LAB_KEYS)
     inline = lab.get("moistures") is not None
+    has_curves = lab.get("curves") is not None
     files = [k for k in ("materials", "shear_strength") if lab.get(k) is not None]
     if inline and files:
         raise ctx.fail(p, f"gives both inline moistures and CSV file(s) ({', '.join(files)}); use one or the other")
     if not inline and not files:
         raise ctx.fail(p, "needs the lab data: either materials + shear_strength (CSV paths) or an inline moistures list")
     where: Where = {}
+    subset = lab.get("moisture_pct") is not None
     if inline:
-        cases, points_at = _parse_inline(ctx, lab["moistures"], f"{p}.moistures", where)
+        cases, points_at, labels = _parse_inline(ctx, lab["moistures"], f"{p}.moistures", where, has_curves)
     else:
-        for k in ("materials", "shear_strength"):
+        for k in ("materials",) if has_curves else ("materials", "shear_strength"):
             if lab.get(k) is None:
                 raise StudyError(f"{ctx.label}: {p}.{k} is required but missing (a CSV path relative to the study file)")
-        cases, points_at = _parse_csvs(ctx, lab, base_dir, where, subset=lab.get("moisture_pct") is not None)
+        cases, points_at, labels = _parse_csvs(ctx, lab, base_dir, where, subset=subset)
+    if has_curves:
+        cases = _with_curves(ctx, lab, base_dir, box, cases, points_at, labels, subset, inline)
     if lab.get("moisture_pct") is not None:
         cases = _select(ctx, cases, lab["moisture_pct"], f"{p}.moisture_pct")
     else:
-        shear_where = ctx.at(f"{p}.shear_strength ({lab.get('shear_strength')})")
+        shear_where = (ctx.at(f"{p}.shear_strength ({lab.get('shear_strength')})") if lab.get("shear_strength") is not None
+                       else ctx.at(f"{p}.moistures" if inline else f"{p}.materials ({lab.get('materials')})"))
         for c in cases:
             if not c.points:
+                rows = "no shear-strength rows and no curves" if has_curves else "no shear-strength rows"
                 raise StudyError(
                     f"{shear_where}: moisture_pct "
-                    f"{c.moisture_pct:g} has no shear-strength rows (a moisture without lab data); "
+                    f"{c.moisture_pct:g} has {rows} (a moisture without lab data); "
                     f"add its rows or leave it out with lab.moisture_pct"
                 )
     for c in cases:
@@ -117,30 +148,45 @@ def _check_duplicates(ctx: Ctx, cases: list[MoistureCase], path: str, labels: li
                 raise ctx.fail(path, f"gives {pair}; each moisture content once")
 
 
-def _parse_inline(ctx: Ctx, node: Any, path: str, where: Where) -> tuple[list[MoistureCase], Where]:
+#: moisture key -> where each of its points comes from, in the points' order ("lab.moistures[0].points[1]")
+Labels = dict[float, list[str]]
+
+
+def _point_labels(pairs: list[tuple[float, float]], labels: list[str]) -> list[str]:
+    """``labels`` in the order :func:`make_points` sorts ``pairs`` into."""
+    order = sorted(range(len(pairs)), key=lambda n: (load_key(pairs[n][0]), pairs[n][0]))
+    return [labels[n] for n in order]
+
+
+def _parse_inline(
+    ctx: Ctx, node: Any, path: str, where: Where, has_curves: bool = False
+) -> tuple[list[MoistureCase], Where, Labels]:
     items = listing(ctx, node, path)
     if not items:
         raise ctx.fail(path, "must hold at least one moisture content, got an empty list")
     cases = []
     points_at: Where = {}
+    point_labels: Labels = {}
     for i, item in enumerate(items):
         ip = f"{path}[{i}]"
         m = mapping(ctx, item, ip, [f.name for f in MOISTURE_FIELDS] + ["points"],
-                    [f.name for f in MOISTURE_FIELDS if f.required] + ["points"])
-        pts_node = listing(ctx, m["points"], f"{ip}.points")
-        if not pts_node:
+                    [f.name for f in MOISTURE_FIELDS if f.required] + ([] if has_curves else ["points"]))
+        pts_node = [] if m.get("points") is None else listing(ctx, m["points"], f"{ip}.points")
+        if not pts_node and not has_curves:
             raise ctx.fail(f"{ip}.points", "must hold at least one measured point, got an empty list (a moisture without lab data)")
         pairs = []
         for k, pt in enumerate(pts_node):
             pm = read_fields(ctx, pt, f"{ip}.points[{k}]", POINT_FIELDS)
             pairs.append((pm["normal_stress_kpa"], pm["tau_kpa"]))
-        points = make_points(pairs, ctx.at(f"{ip}.points"), [f"[{k}]" for k in range(len(pairs))])
+        labels = [f"[{k}]" for k in range(len(pairs))]
+        points = make_points(pairs, ctx.at(f"{ip}.points"), labels) if pairs else ()
         case = _case(ctx, ip, m, points)
         cases.append(case)
         where.setdefault(moisture_key(case.moisture_pct), ctx.at(ip))
         points_at.setdefault(moisture_key(case.moisture_pct), ctx.at(f"{ip}.points"))
+        point_labels.setdefault(moisture_key(case.moisture_pct), _point_labels(pairs, [f"{ip}.points{lb}" for lb in labels]))
     _check_duplicates(ctx, cases, path, [f"[{i}]" for i in range(len(cases))])
-    return cases, points_at
+    return cases, points_at, point_labels
 
 
 def _csv_path(ctx: Ctx, value: Any, path: str, base_dir: Path) -> Path:
@@ -150,24 +196,28 @@ def _csv_path(ctx: Ctx, value: Any, path: str, base_dir: Path) -> Path:
 
 def _parse_csvs(
     ctx: Ctx, lab: Mapping[str, Any], base_dir: Path, where: Where, subset: bool
-) -> tuple[list[MoistureCase], Where]:
-    """Cases from the two CSV files.
+) -> tuple[list[MoistureCase], Where, Labels]:
+    """Cases from the CSV files (the shear-strength file may be absent when curves are given).
 
     Shear-strength rows of a moisture absent from the materials file are an
     error unless ``lab.moisture_pct`` picks a subset (then only the picked
     moistures must be complete).
     """
     mat_path = _csv_path(ctx, lab["materials"], "lab.materials", base_dir)
-    shear_path = _csv_path(ctx, lab["shear_strength"], "lab.shear_strength", base_dir)
     mat_where = ctx.at(f"lab.materials ({lab['materials']})")
-    shear_where = ctx.at(f"lab.shear_strength ({lab['shear_strength']})")
     materials = read_materials(mat_path, mat_where)
-    shear = read_shear_strength(shear_path, shear_where)
-    groups = group_rows([r for _, r in shear], shear_where, [f"line {n}" for n, _ in shear])
+    if lab.get("shear_strength") is not None:
+        shear_path = _csv_path(ctx, lab["shear_strength"], "lab.shear_strength", base_dir)
+        shear_where = ctx.at(f"lab.shear_strength ({lab['shear_strength']})")
+        shear = read_shear_strength(shear_path, shear_where)
+        groups = group_rows([r for _, r in shear], shear_where, [f"line {n}" for n, _ in shear])
+    else:
+        shear_where, groups = ctx.at("lab.shear_strength (none)"), []
 
     cases: list[MoistureCase] = []
     labels: list[str] = []
     points_at: Where = {}
+    point_labels: Labels = {}
     for line, row in materials:
         x = row["moisture_pct"]
         group = next((g for g in groups if same_moisture(g[0], x)), None)
@@ -179,6 +229,7 @@ def _parse_csvs(
                 raise StudyError(f"{mat_where} and {shear_where} give {pair}; write the moisture content the same way in both files")
             points = make_points(pairs, f"{shear_where}: moisture_pct {x:g}", lines)
             points_at[moisture_key(x)] = f"{shear_where}: moisture_pct {x:g} ({', '.join(lines)})"
+            point_labels[moisture_key(x)] = _point_labels(pairs, [f"lab.shear_strength ({lab['shear_strength']}) {lb}" for lb in lines])
         cases.append(_case(ctx, f"lab.materials ({lab['materials']}) line {line}:", row, points, sep=" "))
         labels.append(f"line {line}")
         where.setdefault(moisture_key(x), f"{mat_where} line {line}")
@@ -189,7 +240,71 @@ def _parse_csvs(
             f"{shear_where}: moisture_pct {', '.join(f'{m:g}' for m in orphans)} has shear-strength rows but no row "
             f"in lab.materials ({lab['materials']}); add its density, friction angle and time step there"
         )
-    return cases, points_at
+    return cases, points_at, point_labels
+
+
+def _curve_entries(ctx: Ctx, node: Any, base_dir: Path) -> list[tuple[Path, str, float | None, float | None]]:
+    """``(path, name in messages, moisture_pct, normal_stress_kpa)`` of each curve file of ``lab.curves``."""
+    p = "lab.curves"
+    if isinstance(node, str):
+        return [(_csv_path(ctx, node, p, base_dir), f"{p} ({node.strip()})", None, None)]
+    items = listing(ctx, node, p)
+    if not items:
+        raise ctx.fail(p, "must name at least one curve CSV, got an empty list")
+    out = []
+    for i, item in enumerate(items):
+        ip = f"{p}[{i}]"
+        if isinstance(item, str):
+            out.append((_csv_path(ctx, item, ip, base_dir), f"{ip} ({item.strip()})", None, None))
+            continue
+        if not isinstance(item, dict):
+            raise ctx.fail(ip, "must be a CSV path or a mapping {file, moisture_pct, normal_stress_kpa}")
+        e = read_fields(ctx, item, ip, CURVE_FIELDS)
+        out.append((_csv_path(ctx, e["file"], f"{ip}.file", base_dir), f"{ip} ({e['file']})",
+                    e.get("moisture_pct"), e.get("normal_stress_kpa")))
+    return out
+
+
+def _with_curves(
+    ctx: Ctx,
+    lab: Mapping[str, Any],
+    base_dir: Path,
+    box: BoxGeometry,
+    cases: list[MoistureCase],
+    points_at: Where,
+    labels: Labels,
+    subset: bool,
+    inline: bool,
+) -> list[MoistureCase]:
+    """``cases`` with the curves of ``lab.curves`` attached (and the tests the table lacks added as points)."""
+    curves: list[LabCurve] = []
+    for path, source, m, s in _curve_entries(ctx, lab["curves"], base_dir):
+        curves.extend(read_curves(path, ctx.at(source), box, moisture_pct=m, normal_stress_kpa=s, source=source))
+    declared = "lab.moistures" if inline else f"lab.materials ({lab.get('materials')})"
+    out = []
+    for c in cases:
+        mine = [k for k in curves if same_moisture(k.moisture_pct, c.moisture_pct)]
+        for k in mine:
+            if k.moisture_pct != c.moisture_pct:
+                pair = near_duplicate("moisture_pct", c.moisture_pct, declared, k.moisture_pct, k.source)
+                raise StudyError(f"{ctx.label}: {k.source} and {declared} give {pair}; write the moisture content the same way in both")
+        if not mine:
+            out.append(c)
+            continue
+        key = moisture_key(c.moisture_pct)
+        points, point_labels = attach_curves(c.points, labels.get(key, []), mine, ctx.label)
+        out.append(dataclasses.replace(c, points=points))
+        added = [lb for lb in point_labels if lb not in labels.get(key, [])]
+        if added:
+            points_at[key] = f"{points_at[key]} and {', '.join(added)}" if key in points_at else ctx.at(", ".join(added))
+    orphans = [k for k in curves if not any(same_moisture(k.moisture_pct, c.moisture_pct) for c in cases)]
+    if orphans and not subset:
+        k = orphans[0]
+        raise StudyError(
+            f"{ctx.at(k.source)}: moisture_pct {k.moisture_pct:g} has a curve but no entry in {declared}; add its "
+            f"density, friction angle and time step there, or pick the moistures to calibrate with lab.moisture_pct"
+        )
+    return out
 
 
 def _select(ctx: Ctx, cases: list[MoistureCase], node: Any, path: str) -> list[MoistureCase]:

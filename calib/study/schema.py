@@ -135,14 +135,36 @@ def json_schema() -> dict[str, Any]:
     point = section_schema(lab_section.POINT_FIELDS, description="one measured point of the failure envelope")
     moisture = section_schema(
         lab_section.MOISTURE_FIELDS,
-        {"points": {"type": "array", "minItems": 2, "items": point, "description": "at least two distinct normal loads"}},
+        {"points": {"type": "array", "items": point,
+                    "description": "at least two distinct normal loads, with those of lab.curves; may be left out "
+                                   "where lab.curves gives this moisture's tests"}},
         "one moisture content (Table 1) with its measured points (Table 2)",
     )
-    moisture["required"] = [*moisture["required"], "points"]
+    curve_file = {"type": "string", "minLength": 1,
+                  "description": "curve CSV relative to the study file; each row names its test (moisture_pct, normal_stress_kpa)"}
+    curve_entry = section_schema(lab_section.CURVE_FIELDS, description="a curve CSV, with the moisture and load of every test in it")
+    curves = {
+        "description": (
+            "measured shear curves, one row per sample: moisture_pct, normal_stress_kpa (or _pa), shear_displacement_mm "
+            "(or _m), shear_force_n (or _kn) or shear_stress_kpa (or _pa), optionally vertical_displacement_mm (or _m, "
+            "the lid's rise); the unit is part of the header (shear_force_kn, 'shear force [kN]'). tau_max of a test "
+            "is F_max / (length_mm x width_mm) (Eq. 2); a test absent from the table adds a point, one in it must "
+            "agree with it within 1 %"
+        ),
+        "anyOf": [curve_file, {"type": "array", "minItems": 1, "items": {"anyOf": [curve_file, curve_entry]}}],
+    }
+    # without curves, every inline moisture holds its points (two loads at least), and the shear-strength table is needed
+    no_curves = {
+        "if": {"not": {"required": ["curves"]}},
+        "then": {
+            "properties": {"moistures": {"items": {"required": ["points"], "properties": {"points": {"minItems": 2}}}}},
+            "anyOf": [{"required": ["moistures"]}, {"required": ["materials", "shear_strength"]}],
+        },
+    }
     lab = {
         "type": "object",
         "additionalProperties": False,
-        "description": "the lab data: two CSV files beside the study, or inline moistures",
+        "description": "the lab data: CSV files beside the study, or inline moistures; measured curves optionally",
         "properties": {
             "materials": {"type": "string", "minLength": 1, "description": "CSV of Table 1, relative to the study file"},
             "shear_strength": {"type": "string", "minLength": 1, "description": "CSV of Table 2, relative to the study file"},
@@ -152,8 +174,10 @@ def json_schema() -> dict[str, Any]:
                           {"type": "array", "minItems": 1, "items": _number("a moisture content [%]", minimum=0)}],
             },
             "moistures": {"type": "array", "minItems": 1, "items": moisture},
+            "curves": curves,
         },
-        "anyOf": [{"required": ["moistures"]}, {"required": ["materials", "shear_strength"]}],
+        "anyOf": [{"required": ["moistures"]}, {"required": ["materials"]}],
+        **no_curves,
     }
     parameters = section_schema(
         sections.PARAMETER_FLAGS,
