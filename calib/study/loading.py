@@ -105,7 +105,7 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
     wall = sections.parse_wall(ctx, top.get("wall"))
     box, speed, distance, damping = sections.parse_apparatus(ctx, top.get("apparatus"))
     effects, young = sections.parse_effects(ctx, top.get("effects"))
-    cases, where = parse_lab(ctx, top["lab"], base_dir)
+    cases, where = parse_lab(ctx, top["lab"], base_dir, box=box)
     if young is not None:
         cases = _apply_young(ctx, cases, young, particle.young_pa)
     parameters = sections.parse_parameters(ctx, top["parameters"])
