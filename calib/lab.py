@@ -63,7 +63,7 @@ class LabPoint:
     normal_stress_kpa: float
     tau_kpa: float  # measured peak shear stress (Eq. 2)
     #: the shear stress-displacement curve of this test (``lab.curves``); not part of the point's identity
-    curve: "LabCurve | None" = field(default=None, compare=False, repr=False)
+    curve: LabCurve | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ class MoistureCase:
         return [p.tau_kpa for p in self.points]
 
     @property
-    def curves(self) -> "dict[float, LabCurve]":
+    def curves(self) -> dict[float, LabCurve]:
         """The measured curves of this moisture content by load key (:func:`calib.shear.keys.load_key`)."""
         return {load_key(p.normal_stress_kpa): p.curve for p in self.points if p.curve is not None}
 
@@ -200,7 +200,7 @@ def read_table(
             unit in the header (:mod:`calib.lab_curves`) passes its own.
     """
     if missing is None:
-        missing = lambda header: [c for c in required if c not in header]  # noqa: E731
+        missing = lambda header: [c for c in required if c not in header]
     if not path.is_file():
         raise StudyError(f"{where}: CSV file {path} not found")
     try:

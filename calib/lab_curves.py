@@ -115,6 +115,11 @@ def parse_header(name: str) -> Column | None:
     return None
 
 
+def _g(x: float) -> str:
+    """A measured value in a message: six significant digits (what a lab file holds, without float noise)."""
+    return f"{x:.6g}"
+
+
 def _spelled(quantity: str) -> str:
     """The header forms of a quantity, for messages: ``shear_force_n (or _kn)``."""
     units = list(UNITS[quantity])
@@ -146,7 +151,7 @@ class LabCurve:
         """``(moisture_key, load_key)`` of this test."""
         return moisture_key(self.moisture_pct), load_key(self.normal_stress_kpa)
 
-    def shape(self) -> "CurveShape":
+    def shape(self) -> CurveShape:
         return curve_shape(self.displacement_mm, self.shear_stress_kpa, self.vertical_mm)
 
 
@@ -380,7 +385,9 @@ def read_curves(
             if values[q] != first:
                 kind = "moisture_pct" if q == "moisture" else "normal_stress_kpa"
                 pair = near_duplicate(kind, first, f"line {test['lines'][0]}", values[q], f"line {line}")
-                raise StudyError(f"{where} line {line}: {cols[q].name} gives {pair}; write one test's value the same way on every row")
+                raise StudyError(
+                    f"{where} line {line}: column {cols[q].name} gives {pair}; write one test's value the same way on every row"
+                )
         test["lines"].append(line)
         test["rows"].append(values)
     return [_curve(t, cols, shear, where, source or where, box) for t in tests.values()]
@@ -400,20 +407,20 @@ def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, sourc
     for k in range(1, len(h)):
         if h[k] < h[k - 1]:
             raise StudyError(
-                f"{where} line {lines[k]}: {disp.name} goes backwards ({_fmt(h[k] / disp.factor())} after "
-                f"{_fmt(h[k - 1] / disp.factor())} on line {lines[k - 1]}) in the test at {name}; rows of a test are "
+                f"{where} line {lines[k]}: {disp.name} goes backwards ({_g(h[k] / disp.factor())} after "
+                f"{_g(h[k - 1] / disp.factor())} on line {lines[k - 1]}) in the test at {name}; rows of a test are "
                 f"in shear order, one test per moisture and load"
             )
     span = float(h[-1] - h[0])
     k_end = lines[-1]
     if span > box.length_mm:
         raise StudyError(
-            f"{where} line {k_end}: {disp.name} spans {_fmt(span)} mm, more than the box is long "
+            f"{where} line {k_end}: {disp.name} spans {_g(span)} mm, more than the box is long "
             f"({_fmt(box.length_mm)} mm): {_off_by_1000(disp, too_small=False)}"
         )
     if span < MIN_SPAN_OF_BOX * box.length_mm:
         raise StudyError(
-            f"{where} line {k_end}: {disp.name} spans only {_fmt(span)} mm, under {MIN_SPAN_OF_BOX:.0%} of the box "
+            f"{where} line {k_end}: {disp.name} spans only {_g(span)} mm, under {MIN_SPAN_OF_BOX:.0%} of the box "
             f"length ({_fmt(box.length_mm)} mm): {_off_by_1000(disp, too_small=True)}"
         )
     raw = np.array([r[shear.quantity] for r in rows])
@@ -431,10 +438,10 @@ def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, sourc
     if not STRESS_RATIO_LOW <= ratio <= STRESS_RATIO_HIGH:
         if shear.quantity == "shear_force":
             normal_n = s * area / 1000.0
-            what = (f"the peak shear force {_fmt(raw[i] / shear.factor())} {_SHOWN[shear.unit]} is "  # type: ignore[index]
+            what = (f"the peak shear force {_g(raw[i] / shear.factor())} {_SHOWN[shear.unit]} is "  # type: ignore[index]
                     f"{ratio:.3g} times the normal force ({_fmt(s)} kPa x {_fmt(area)} mm^2 = {normal_n:.4g} N)")
         else:
-            what = (f"the peak shear stress {_fmt(raw[i] / shear.factor())} {_SHOWN[shear.unit]} is "  # type: ignore[index]
+            what = (f"the peak shear stress {_g(raw[i] / shear.factor())} {_SHOWN[shear.unit]} is "  # type: ignore[index]
                     f"{ratio:.3g} times the normal stress {_fmt(s)} kPa")
         raise StudyError(
             f"{where} line {lines[i]}: {shear.name}: {what}, outside {_fmt(STRESS_RATIO_LOW)}-{_fmt(STRESS_RATIO_HIGH)} "
@@ -448,7 +455,7 @@ def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, sourc
         if v_span > box.height_mm:
             k = int(np.argmax(np.abs(vertical - vertical[0])))
             raise StudyError(
-                f"{where} line {lines[k]}: {vcol.name} spans {_fmt(v_span)} mm, more than the box is high "
+                f"{where} line {lines[k]}: {vcol.name} spans {_g(v_span)} mm, more than the box is high "
                 f"({_fmt(box.height_mm)} mm): {_off_by_1000(vcol, too_small=False)}"
             )
         vertical.setflags(write=False)

@@ -94,7 +94,7 @@ def parse_lab(
                 raise StudyError(f"{ctx.label}: {p}.{k} is required but missing (a CSV path relative to the study file)")
         cases, points_at, labels = _parse_csvs(ctx, lab, base_dir, where, subset=subset)
     if has_curves:
-        cases = _with_curves(ctx, lab, base_dir, box, cases, points_at, labels, subset, inline)
+        cases = _with_curves(ctx, lab, base_dir, box, cases, where, points_at, labels, subset, inline)
     if lab.get("moisture_pct") is not None:
         cases = _select(ctx, cases, lab["moisture_pct"], f"{p}.moisture_pct")
     else:
@@ -271,6 +271,7 @@ def _with_curves(
     base_dir: Path,
     box: BoxGeometry,
     cases: list[MoistureCase],
+    where: Where,
     points_at: Where,
     labels: Labels,
     subset: bool,
@@ -286,8 +287,9 @@ def _with_curves(
         mine = [k for k in curves if same_moisture(k.moisture_pct, c.moisture_pct)]
         for k in mine:
             if k.moisture_pct != c.moisture_pct:
-                pair = near_duplicate("moisture_pct", c.moisture_pct, declared, k.moisture_pct, k.source)
-                raise StudyError(f"{ctx.label}: {k.source} and {declared} give {pair}; write the moisture content the same way in both")
+                at = where.get(moisture_key(c.moisture_pct), declared).removeprefix(f"{ctx.label}: ")
+                pair = near_duplicate("moisture_pct", c.moisture_pct, at, k.moisture_pct, k.source)
+                raise StudyError(f"{ctx.label}: {declared} and lab.curves give {pair}; write the moisture content the same way in both")
         if not mine:
             out.append(c)
             continue
