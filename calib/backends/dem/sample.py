@@ -161,25 +161,14 @@ def generate(test: ShearTest, rng: np.random.Generator) -> tuple[np.ndarray, np.
     return out, rad, float(ncz * cell)
 
 
-def _fall(sim: Simulation, max_steps: int, strike_m: float) -> float:
-    """Stage A: fall with FALL_DAMPING until every sphere below the strike-off height
-    ``strike_m`` touches something and the unbalanced force is below DEPOSIT_SWITCH
-    (or max_steps); returns the unbalanced force.
-
-    Spheres above the strike-off height are about to be removed: waiting for the
-    last of them to stop bouncing on the heap cost 60-75 % of the fall's steps
-    (seen at quick: all spheres below touching by ~50 k steps, the last one
-    above at ~200 k). The rule holds because the heap overfills the box (the
-    sphere count fills it at a solid fraction above what deposition reaches:
-    about a fifth of the spheres end above the box), so a sphere still in the
-    air above the strike-off height lands above it.
-    """
+def _fall(sim: Simulation, max_steps: int) -> float:
+    """Stage A: fall with FALL_DAMPING until every sphere touches something and the
+    unbalanced force is below DEPOSIT_SWITCH (or max_steps); returns the unbalanced force."""
     unb = float("inf")
     while sim.steps < max_steps:
         sim.step(proc.DEPOSIT_CHECK_STEPS)
         unb = sim.unbalanced()
-        free = (sim.contact_counts() == 0) & (sim.pos[:, 2] <= strike_m)
-        if unb < DEPOSIT_SWITCH and not free.any():
+        if unb < DEPOSIT_SWITCH and (sim.contact_counts() == 0).sum() == 0:
             break
     return unb
 
@@ -235,7 +224,7 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     # fall; strike off as soon as the cloud has come down (the spheres left above
     # the box would only roll about on the surface: nothing resists rolling on an
     # unbonded contact), then relax what is left to the target
-    _fall(sim, max_steps, hl + hu)
+    _fall(sim, max_steps)
     steps_fall = sim.steps
     keep = sim.pos[:, 2] <= hl + hu
     removed = int((~keep).sum())
