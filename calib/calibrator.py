@@ -5,16 +5,18 @@ only writer of the store; workers (see :mod:`calib.executors`) only compute.
 
 Per moisture content:
 
-1. one sample is deposited once (common random numbers: every candidate and
-   every normal load of that moisture starts from the same packing), kept in
-   the store;
+1. ``backend.replicates`` samples (one by default) are deposited once each
+   (common random numbers: every candidate and every normal load of that
+   moisture starts from the same packings), kept in the store;
 2. the optimiser proposes a candidate (see :mod:`calib.optimizer` for the
    batch rule that keeps proposals independent of the number of workers);
 3. the trial is stored RUNNING *before* any job is dispatched, then its
-   normal loads go out as separate jobs; a run of the exact same test that
-   already finished is reused, never recomputed;
-4. when every load is back the trial is scored on Eq. 25 and stored COMPLETE,
-   or FAILED with the reason (a backend error, a timeout, a non-finite result).
+   normal loads on each replicate go out as separate jobs; a run of the exact
+   same test that already finished is reused, never recomputed;
+4. when every run is back the trial is scored on Eq. 25 of the mean tau per
+   load over the replicates (:mod:`calib.scoring`, with the objective's
+   standard error) and stored COMPLETE, or FAILED with the reason (a backend
+   error, a timeout, a non-finite result).
 
 Interrupted at any moment (SIGKILL included), the study resumes from the
 store: RUNNING trials keep their number and parameters, their finished runs
@@ -42,10 +44,11 @@ from typing import Any, Callable
 import numpy as np
 
 from calib import jobs
-from calib.envelope import fit_envelope, objective, relative_errors_pct
+from calib.envelope import fit_envelope
 from calib.errors import CalibError, ExecutorError, StoreError
 from calib.optimizer import CandidateOptimizer, Observation
 from calib.results import MoistureSummary, observations, summarize
+from calib.scoring import run_tau_kpa, score_replicates
 from calib.shear import Packing, ShearResult, ShearTest, load_key
 from calib.store import TrialState, TrialStore, make_lock_owner
 from calib.study import MoistureCase, Study
@@ -68,6 +71,7 @@ class _InFlight:
     trial_id: int | None = None
     normal_stress_kpa: float | None = None
     test_key: str | None = None
+    replicate: int = 0
 
 
 @dataclass
@@ -75,45 +79,75 @@ class _Case:
     case: MoistureCase
     optimizer: CandidateOptimizer
     trials: list = field(default_factory=list)  # TrialRecord, by number
-    sample: Packing | None = None
-    sample_key: str = ""
-    sample_error: str | None = None
-    depositing: bool = False
+    samples: list = field(default_factory=list)  # Packing | None, one per replicate
+    sample_keys: list = field(default_factory=list)
+    sample_errors: list = field(default_factory=list)  # str | None per replicate
+    depositing: set = field(default_factory=set)  # replicates being deposited
 
     def history(self) -> list[Observation]:
         return observations(self.trials)
 
+    @property
+    def ready(self) -> bool:
+        """Every replicate sample is deposited."""
+        return bool(self.samples) and all(p is not None for p in self.samples)
 
-def deposit_test(study: Study, case: MoistureCase) -> ShearTest:
-    """The test whose deposition gives the shared sample of ``case``.
+    @property
+    def sample_error(self) -> str | None:
+        """Why this moisture cannot run (the first replicate whose deposition failed), or None."""
+        for r, err in enumerate(self.sample_errors):
+            if err is not None:
+                return err if len(self.sample_errors) == 1 else f"replicate {r}: {err}"
+        return None
+
+
+def deposit_test(study: Study, case: MoistureCase, replicate: int = 0, *, seed: int | None = None) -> ShearTest:
+    """The test whose deposition gives replicate sample ``replicate`` of ``case`` (or the sample of ``seed``).
 
     Deposition does not depend on the candidate (bonds are set after it and the
     engine deposits with a fixed rolling resistance), so cohesion and eta are
     zeroed: the key, hence the sample, is the same for every candidate.
     """
     values = {d.name: d.low for d in study.parameters.dimensions}
-    test = study.shear_test(case, case.points[0].normal_stress_kpa, values)
+    test = study.shear_test(case, case.points[0].normal_stress_kpa, values, replicate=replicate, seed=seed)
     particle = dataclasses.replace(test.particle, cohesion_normal_pa=0.0, cohesion_shear_pa=0.0, eta_roll=0.0, eta_twist=0.0)
     return test.replace(particle=particle)
 
 
-def score(study: Study, case: MoistureCase, tau_sim_kpa: dict[float, float]) -> tuple[float, dict[str, Any]]:
-    """Objective (Eq. 25 errors reduced by the study's objective) and the details kept with the trial."""
+def score(study: Study, case: MoistureCase, tau_sim_kpa: dict[float, float] | dict[float, list[float]]
+          ) -> tuple[float, float | None, dict[str, Any]]:
+    """Objective, its standard error and the details kept with the trial.
+
+    ``tau_sim_kpa``: per load key, tau on each replicate (a list, in replicate
+    order) or one number (one replicate). Scored on the mean per load
+    (:func:`calib.scoring.score_replicates`).
+    """
     loads = [p.normal_stress_kpa for p in case.points]
     tau_lab = np.array([p.tau_kpa for p in case.points])
-    tau_sim = np.array([tau_sim_kpa[load_key(load)] for load in loads])
-    errors = relative_errors_pct(tau_sim, tau_lab)
-    value = objective(errors, study.objective)
-    env = fit_envelope(np.array(loads), tau_sim)
+    columns = [np.atleast_1d(np.asarray(tau_sim_kpa[load_key(load)], dtype=float)) for load in loads]
+    table = np.column_stack(columns)  # replicate x load
+    sc = score_replicates(table, tau_lab, study.objective)
+    env = fit_envelope(np.array(loads), sc.tau_kpa)
     details = {
         "normal_stress_kpa": loads,
         "tau_lab_kpa": tau_lab.tolist(),
-        "tau_sim_kpa": tau_sim.tolist(),
-        "rel_error_pct": errors.tolist(),
+        "tau_sim_kpa": sc.tau_kpa.tolist(),
+        "rel_error_pct": sc.errors_pct.tolist(),
         "friction_angle_deg": env.friction_angle_deg,
         "cohesion_kpa": env.cohesion_kpa,
+        "replicates": sc.replicates,
+        "peak": study.peak.statistic,
     }
-    return value, details
+    if sc.replicates > 1:
+        details["tau_se_kpa"] = sc.tau_se_kpa.tolist()
+        details["tau_replicates_kpa"] = table.tolist()
+        details["objective_se"] = sc.objective_se
+    return sc.objective, sc.objective_se, details
+
+
+def run_tau(study: Study, run) -> float:
+    """tau of one stored run under the study's peak statistic."""
+    return run_tau_kpa(run.result_data, run.tau_max_kpa, study.peak.statistic, study.peak.window_mm)
 
 
 class Calibrator:
@@ -152,11 +186,14 @@ class Calibrator:
     # ------------------------------------------------------------------ setup
     def _load_cases(self) -> None:
         self.cases = []
+        span = (self.study.moistures[0].moisture_pct, self.study.moistures[-1].moisture_pct)
         for case in self.study.moistures:
-            c = _Case(case, CandidateOptimizer(self.study.parameters, self.study.optimizer, case.moisture_pct))
+            c = _Case(case, CandidateOptimizer(self.study.parameters, self.study.optimizer, case.moisture_pct, span))
             c.trials = self.store.trials(self.study_id, case.moisture_pct)
-            c.sample_key = deposit_test(self.study, case).key()
-            c.sample = self.store.load_sample(c.sample_key)
+            k = self.study.backend.replicates
+            c.sample_keys = [deposit_test(self.study, case, r).key() for r in range(k)]
+            c.samples = [self.store.load_sample(key) for key in c.sample_keys]
+            c.sample_errors = [None] * k
             self.cases.append(c)
 
     def summary(self) -> list[MoistureSummary]:
@@ -171,42 +208,56 @@ class Calibrator:
         b = self.study.backend
         return b.name, dict(b.options), self.timeout.run_s
 
-    def _submit_deposit(self, c: _Case) -> None:
+    def _submit_deposit(self, c: _Case, replicate: int) -> None:
         name, options, timeout_s = self._backend_args()
-        test = deposit_test(self.study, c.case)
-        c.depositing = True
-        self._submit(f"deposit:{c.case.moisture_pct}", jobs.deposit, name, options, test.to_dict(), timeout_s,
-                     info=_InFlight("deposit", c.case.moisture_pct, time.monotonic()))
+        test = deposit_test(self.study, c.case, replicate)
+        c.depositing.add(replicate)
+        self._submit(f"deposit:{c.case.moisture_pct}:{replicate}", jobs.deposit, name, options, test.to_dict(), timeout_s,
+                     info=_InFlight("deposit", c.case.moisture_pct, time.monotonic(), replicate=replicate))
 
     def _dispatch_trial(self, c: _Case, trial) -> None:
-        """Send every load of ``trial`` that has no run yet (reusing identical finished runs)."""
+        """Send every (load, replicate) of ``trial`` that has no run yet (reusing identical finished runs)."""
         name, options, timeout_s = self._backend_args()
-        have = {load_key(r.normal_stress_kpa) for r in self.store.runs(trial_id=trial.id)}
-        busy = {load_key(i.normal_stress_kpa) for i in self.inflight.values() if i.trial_id == trial.id}
-        for point in c.case.points:
-            load = point.normal_stress_kpa
-            if load_key(load) in have or load_key(load) in busy:
-                continue
-            test = self.study.shear_test(c.case, load, dict(trial.params), packing=c.sample)
-            key = test.key()
-            previous = self.store.find_run(key)
-            if previous is not None:  # the exact same test finished before: reuse it
-                self.store.add_run(trial.id, load, previous.backend, key, "COMPLETE", result=previous.result(),
-                                   wall_s=previous.wall_s)
-                continue
-            self._submit(f"run:{c.case.moisture_pct}:{trial.number}:{load}", jobs.run_shear, name, options,
-                         test.to_dict(), timeout_s,
-                         info=_InFlight("run", c.case.moisture_pct, time.monotonic(), trial.id, load, key))
+        have = {(load_key(r.normal_stress_kpa), r.replicate) for r in self.store.runs(trial_id=trial.id)}
+        busy = {(load_key(i.normal_stress_kpa), i.replicate) for i in self.inflight.values() if i.trial_id == trial.id}
+        for r, sample in enumerate(c.samples):
+            for point in c.case.points:
+                load = point.normal_stress_kpa
+                if (load_key(load), r) in have or (load_key(load), r) in busy:
+                    continue
+                test = self.study.shear_test(c.case, load, dict(trial.params), packing=sample, replicate=r)
+                key = test.key()
+                previous = self.store.find_run(key)
+                if previous is not None:  # the exact same test finished before: reuse it
+                    self.store.add_run(trial.id, load, previous.backend, key, "COMPLETE", result=previous.result(),
+                                       wall_s=previous.wall_s, replicate=r)
+                    continue
+                self._submit(f"run:{c.case.moisture_pct}:{trial.number}:{load}:{r}", jobs.run_shear, name, options,
+                             test.to_dict(), timeout_s,
+                             info=_InFlight("run", c.case.moisture_pct, time.monotonic(), trial.id, load, key, r))
         self._maybe_finish(c, trial)
 
     def _propose(self, c: _Case) -> bool:
         """Create and dispatch the next trial of ``c`` if the budget and batch rule allow."""
-        if c.sample is None or len(c.trials) >= self.budget:
+        if not c.ready or len(c.trials) >= self.budget:
             return False
         history = c.history()
         if not c.optimizer.ready(history):
             return False
-        values = c.optimizer.propose(history)
+        others: list[tuple[float, Any]] = []
+        if c.optimizer.pooled(history):
+            # one surrogate over every moisture: proposal k waits for trials 0 .. k - batch of every moisture
+            # that can run (a moisture whose sample failed is left out), so that it is a function of the
+            # stored trials alone, whatever the timing
+            settled = c.optimizer.settled(len(history))
+            for o in self.cases:
+                if o is c or o.sample_error is not None:
+                    continue
+                theirs = o.history()[:settled]
+                if len(theirs) < settled or not all(h.finished for h in theirs):
+                    return False
+                others += [(o.case.moisture_pct, h) for h in theirs]
+        values = c.optimizer.propose(history, others)
         trial = self.store.create_trial(self.study_id, c.case.moisture_pct, values, number=len(c.trials))
         c.trials.append(trial)
         self._dispatch_trial(c, trial)
@@ -217,37 +268,52 @@ class Calibrator:
         return next(c for c in self.cases if c.case.moisture_pct == moisture_pct)
 
     def _maybe_finish(self, c: _Case, trial) -> None:
-        runs = self.store.runs(trial_id=trial.id)
-        if len({load_key(r.normal_stress_kpa) for r in runs}) < len(c.case.points):
+        k = len(c.samples)
+        runs = [r for r in self.store.runs(trial_id=trial.id) if r.replicate < k]
+        if len({(load_key(r.normal_stress_kpa), r.replicate) for r in runs}) < len(c.case.points) * k:
             return
         failed = [r for r in runs if r.status != "COMPLETE"]
         if failed:
-            reason = "; ".join(f"{r.normal_stress_kpa:g} kPa: {r.error}" for r in failed)
+            on = (lambda r: f" on replicate {r.replicate}") if k > 1 else (lambda r: "")
+            reason = "; ".join(f"{r.normal_stress_kpa:g} kPa{on(r)}: {r.error}" for r in failed)
             self.store.finish_trial(trial.id, TrialState.FAILED, error=reason)
         else:
-            value, details = score(self.study, c.case, {load_key(r.normal_stress_kpa): r.tau_max_kpa for r in runs})
-            if math.isfinite(value):
-                self.store.finish_trial(trial.id, TrialState.COMPLETE, objective=value, details=details)
-            else:
-                self.store.finish_trial(trial.id, TrialState.FAILED, error=f"objective is not finite ({value})",
-                                        details=details)
+            self._score_and_finish(c, trial, runs)
         c.trials = self.store.trials(self.study_id, c.case.moisture_pct)
         done = next(t for t in c.trials if t.id == trial.id)
         if self.on_trial is not None:
             self.on_trial(c.case.moisture_pct, done)
 
+    def _score_and_finish(self, c: _Case, trial, runs) -> None:
+        taus: dict[float, list[float]] = {}
+        for r in sorted(runs, key=lambda r: r.replicate):
+            taus.setdefault(load_key(r.normal_stress_kpa), []).append(run_tau(self.study, r))
+        try:
+            value, se, details = score(self.study, c.case, taus)
+        except ValueError as exc:  # a smoothed peak that cannot be read, a non-finite tau
+            self.store.finish_trial(trial.id, TrialState.FAILED, error=f"cannot score: {exc}")
+            return
+        if math.isfinite(value):
+            self.store.finish_trial(trial.id, TrialState.COMPLETE, objective=value, details=details, objective_se=se)
+        else:
+            self.store.finish_trial(trial.id, TrialState.FAILED, error=f"objective is not finite ({value})",
+                                    details=details)
+
     def _record(self, job, info: _InFlight, payload: dict[str, Any] | None, error: str | None) -> None:
         c = self._case(info.moisture_pct)
         if info.kind == "deposit":
-            c.depositing = False
+            r = info.replicate
+            c.depositing.discard(r)
             if payload is not None and payload.get("ok"):
-                c.sample = Packing.from_dict(payload["packing"])
-                self.store.save_sample(c.sample_key, self.study_id, c.case.moisture_pct, c.sample)
-                c.sample_error = None
+                c.samples[r] = Packing.from_dict(payload["packing"])
+                self.store.save_sample(c.sample_keys[r], self.study_id, c.case.moisture_pct, c.samples[r])
+                c.sample_errors[r] = None
             else:
-                c.sample_error = error or payload.get("error", "deposition failed")
-                self.store.record_deposit_failure(c.sample_key, self.study_id, c.case.moisture_pct, c.sample_error)
-                log.error("moisture %g: deposition failed: %s", c.case.moisture_pct, c.sample_error)
+                c.sample_errors[r] = error or payload.get("error", "deposition failed")
+                self.store.record_deposit_failure(c.sample_keys[r], self.study_id, c.case.moisture_pct,
+                                                  c.sample_errors[r])
+                log.error("moisture %g: deposition of replicate %d failed: %s", c.case.moisture_pct, r,
+                          c.sample_errors[r])
             return
         name = self.study.backend.name
         trial = next(t for t in c.trials if t.id == info.trial_id)
@@ -257,11 +323,11 @@ class Calibrator:
         if payload is not None and payload.get("ok"):
             result = ShearResult.from_dict(payload["result"])
             self.store.add_run(trial.id, info.normal_stress_kpa, result.backend or name, info.test_key, "COMPLETE",
-                               result=result, wall_s=payload.get("wall_s"))
+                               result=result, wall_s=payload.get("wall_s"), replicate=info.replicate)
         else:
             reason = error or payload.get("error", "unknown failure")
             self.store.add_run(trial.id, info.normal_stress_kpa, name, info.test_key, "FAILED", error=reason,
-                               wall_s=None if payload is None else payload.get("wall_s"))
+                               wall_s=None if payload is None else payload.get("wall_s"), replicate=info.replicate)
         self._maybe_finish(c, trial)
 
     def _collect(self, timeout: float) -> None:
@@ -346,9 +412,10 @@ class Calibrator:
 
     def _fill(self) -> None:
         for c in self.cases:
-            if c.sample is None and not c.depositing and c.sample_error is None:
-                self._submit_deposit(c)
-            elif c.sample is not None:
+            for r, sample in enumerate(c.samples):
+                if sample is None and r not in c.depositing and c.sample_errors[r] is None:
+                    self._submit_deposit(c, r)
+            if c.ready:
                 for t in c.trials:  # a sample that just arrived: dispatch trials waiting for it
                     if t.state is TrialState.RUNNING and not any(i.trial_id == t.id for i in self.inflight.values()):
                         self._dispatch_trial(c, t)

@@ -61,6 +61,7 @@ class Observation:
     values: dict[str, float]
     objective: float | None
     finished: bool
+    objective_se: float | None = None  # standard error over replicate samples (None: unknown)
 
 
 def _random_state(seed: int, moisture_pct: float) -> int:
@@ -233,10 +234,12 @@ class CandidateOptimizer:
         moisture_pct: the moisture content this optimiser serves (enters the seed).
     """
 
-    def __init__(self, space: ParameterSpace, spec: OptimizerSpec, moisture_pct: float) -> None:
+    def __init__(self, space: ParameterSpace, spec: OptimizerSpec, moisture_pct: float,
+                 moisture_range: tuple[float, float] | None = None) -> None:
         self.space = space
         self.spec = spec
         self.moisture_pct = moisture_pct
+        self.moisture_range = moisture_range or (moisture_pct, moisture_pct)
         self.random_state = _random_state(spec.seed, moisture_pct)
         self._pristine = None  # skopt Optimizer with its initial design drawn, copied per proposal
         # checkpoint fits, keyed by the exact data they were fitted on (a cache, never a source of truth)
@@ -270,14 +273,29 @@ class CandidateOptimizer:
                 ys.append(min(ys) if ys else FAILED_PENALTY)
         return ys
 
-    def propose(self, history: Sequence[Observation]) -> dict[str, float]:
+    def pooled(self, history: Sequence[Observation]) -> bool:
+        """Whether proposal ``len(history)`` comes from the surrogate shared by every moisture."""
+        return self.spec.share_moistures and len(history) >= self.spec.initial_points
+
+    def settled(self, k: int) -> int:
+        """How many leading trials proposal ``k`` needs finished (of every moisture, when pooled)."""
+        return max(k - self.spec.batch_size + 1, 0)
+
+    def propose(self, history: Sequence[Observation],
+                others: Sequence[tuple[float, Observation]] = ()) -> dict[str, float]:
         """Proposal number ``len(history)``, given every earlier trial in order.
+
+        ``others``: with ``share_moistures``, the settled trials of the other
+        moisture contents (number < :meth:`settled`), as (moisture_pct, trial).
 
         Raises:
             ValueError: if :meth:`ready` is false for this history.
         """
         if not self.ready(history):
             raise ValueError("proposal requested before the batch window allows it")
+        if self.pooled(history):
+            with threadpool_limits(limits=1, user_api="blas"):
+                return self._propose_pooled(history, others)
         names = self.space.names
         # one BLAS thread: the proposal's matrices are small, and on a machine whose
         # cores run simulations extra threads only fight them (and round differently)
@@ -287,6 +305,9 @@ class CandidateOptimizer:
             if history:
                 xs = [[float(h.values[n]) for n in names] for h in history]
                 ys = self.told(history)
+                alpha = self._alpha(history, ys)
+                if alpha is not None:  # the replicates' standard errors: known noise on the diagonal
+                    opt.base_estimator_.set_params(alpha=alpha)
                 try:
                     self._tell(opt, xs, ys)
                 except np.linalg.LinAlgError:
@@ -309,6 +330,71 @@ class CandidateOptimizer:
         if k < REFIT_EVERY_BELOW or k < self.spec.initial_points:
             return None
         return self._checkpoint_fit(history, checkpoint(k))
+
+    def _alpha(self, history: Sequence[Observation], ys: Sequence[float],
+               extra: Sequence[float | None] = ()) -> np.ndarray | None:
+        """Per-trial noise variance in the GP's normalised units, or None when no trial knows its error.
+
+        A settled trial with a standard error ``se`` adds ``(se / sd(y))^2``
+        to its diagonal (skopt normalises the objective to unit variance);
+        lies, penalties and trials of unknown error add the usual 1e-10.
+        """
+        settled = self.settled(len(history))
+        ses = [h.objective_se if i < settled and h.objective is not None else None for i, h in enumerate(history)]
+        ses += list(extra)
+        if all(se is None for se in ses):
+            return None
+        sd = float(np.std(np.asarray(ys, dtype=float)))
+        if not sd > 0:
+            return None
+        return np.array([1e-10 if se is None or not math.isfinite(se) else max((se / sd) ** 2, 1e-10) for se in ses])
+
+    def _moisture_feature(self, moisture_pct: float) -> float:
+        lo, hi = self.moisture_range
+        return 0.0 if hi <= lo else (float(moisture_pct) - lo) / (hi - lo)
+
+    def _propose_pooled(self, history: Sequence[Observation], others: Sequence[tuple[float, Observation]]) -> dict[str, float]:
+        """Expected improvement at this moisture on one GP over (parameters, moisture).
+
+        Fitted on this moisture's history (told as :meth:`told` tells it) and
+        the other moistures' settled COMPLETE trials, moisture scaled to [0, 1]
+        over the study's range as one more input with its own length scale: a
+        trial at a neighbouring moisture informs this one as far as the fitted
+        length scale says the landscape carries over. Candidates: ACQ_POINTS
+        random points of the space (seeded by the proposal number) plus every
+        other moisture's trial parameters (their optima are the first
+        places to look). A function of the trials alone, as the rest.
+        """
+        from skopt.acquisition import gaussian_ei
+        from skopt.space import Real
+
+        names = self.space.names
+        space = self._optimizer(None).space
+        own_u = self._moisture_feature(self.moisture_pct)
+        ys = self.told(history)
+        rows = [space.transform([[float(h.values[n]) for n in names]])[0].tolist() + [own_u] for h in history]
+        done = [(m, h) for m, h in others if h.finished and h.objective is not None and math.isfinite(h.objective)]
+        rows += [space.transform([[float(h.values[n]) for n in names]])[0].tolist() + [self._moisture_feature(m)]
+                 for m, h in done]
+        y = np.array(list(ys) + [float(h.objective) for _, h in done], dtype=float)
+        dims = _dimensions(self.space) + [Real(0.0, 1.0, name="moisture")]
+        gp = _gp(dims, self.random_state)
+        alpha = self._alpha(history, y, extra=[h.objective_se for _, h in done])
+        if alpha is not None:
+            gp.set_params(alpha=alpha)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            gp.fit(np.array(rows), y)
+        seed = int(self.random_state + 7919 * len(history)) & 0x7FFFFFFF
+        cand = space.transform(space.rvs(ACQ_POINTS, random_state=seed))
+        if done:
+            cand = np.vstack([cand, space.transform([[float(h.values[n]) for n in names] for _, h in done])])
+        X = np.hstack([np.asarray(cand, dtype=float), np.full((len(cand), 1), own_u)])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ei = gaussian_ei(X, gp, y_opt=float(np.min(ys)), xi=0.01)
+        best = space.inverse_transform(np.asarray(cand)[[int(np.argmax(ei))]])[0]
+        return {n: float(v) for n, v in zip(names, best)}
 
     # ------------------------------------------------------------------ internals
     def _optimizer(self, estimator):

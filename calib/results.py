@@ -37,7 +37,8 @@ class MoistureSummary:
 
 def observations(trials: Iterable[TrialRecord]) -> list[Observation]:
     """Stored trials (in number order) as the optimiser sees them."""
-    return [Observation(dict(t.params), t.objective if t.state is TrialState.COMPLETE else None, t.state.is_finished())
+    return [Observation(dict(t.params), t.objective if t.state is TrialState.COMPLETE else None, t.state.is_finished(),
+                        t.objective_se if t.state is TrialState.COMPLETE else None)
             for t in trials]
 
 

@@ -35,10 +35,15 @@ def analytic_tau_kpa(normal_stress_kpa: float, cohesion_pa: float, eta: float) -
     return c_kpa + normal_stress_kpa * math.tan(phi)
 
 
+def sample_offset(seed: int, normal_stress_kpa: float) -> float:
+    """A standard-normal offset of the sample ``seed`` at one load (common to every candidate on that sample)."""
+    return float(np.random.default_rng([seed, int(round(normal_stress_kpa * 1000))]).standard_normal())
+
+
 class AnalyticBackend(Backend):
     name = "analytic"
     supported_effects = frozenset()
-    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit"}
+    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit", "seed_noise_kpa"}
 
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
         p = test.particle
@@ -48,6 +53,8 @@ class AnalyticBackend(Backend):
             raise BackendError(f"bond strength {p.cohesion_normal_pa:.3g} Pa blew the packing apart (test double)")
         nan_above = self.options.get("nan_above_pa")
         tau = analytic_tau_kpa(test.normal_stress_kpa, p.cohesion_normal_pa, p.eta_roll)
+        if self.options.get("seed_noise_kpa"):  # a sample's own offset: the same for every candidate on it
+            tau += float(self.options["seed_noise_kpa"]) * sample_offset(test.seed, test.normal_stress_kpa)
         if self.options.get("sleep_s"):
             time.sleep(float(self.options["sleep_s"]))
         x = np.linspace(0.0, 3.0, 31)

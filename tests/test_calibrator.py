@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -30,7 +31,7 @@ def analytic_backend():
 
 
 def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict | None = None, moistures=(11.2, 18.7),
-               objective: str = "mean", timeout_s: float = 600):
+               objective: str = "mean", timeout_s: float = 600, backend: dict | None = None, extra: dict | None = None):
     cases = {
         11.2: (1379, 42.2, 4.7, [(11.96, 14.42), (19.61, 17.42), (29.42, 25.47)]),
         18.7: (1393, 41.6, 4.8, [(11.96, 12.58), (19.61, 17.78), (29.42, 25.06)]),
@@ -46,8 +47,10 @@ def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict
         "parameters": {"cohesion_pa": {"low": 1e3, "high": 1e6, "scale": "log"}, "eta": {"low": 0.0, "high": 0.3}},
         "objective": objective,
         "optimizer": {"initial_points": 3, "budget": budget, "seed": 7, "batch_size": batch},
-        "backend": {"name": "analytic", "fidelity": "smoke", "options": options or {}, "timeout_s": timeout_s},
+        "backend": {"name": "analytic", "fidelity": "smoke", "options": options or {}, "timeout_s": timeout_s,
+                    **(backend or {})},
         "storage": "sqlite:///unit.db",
+        **(extra or {}),
     }
     tmp_path.mkdir(parents=True, exist_ok=True)
     return study_from_dict(data, base_dir=tmp_path, source="unit.yaml")
@@ -223,3 +226,81 @@ def test_a_backend_workdir_is_removed_unless_kept(tmp_path):
     with backend.workdir("deposit") as extra:
         assert extra.is_dir() and extra.name.startswith("calib-analytic-deposit-")
     assert sorted(p.name.split("-")[2] != "deposit" for p in (tmp_path / "kept").iterdir()) == [False, True]
+
+
+def test_replicates_score_the_mean_over_samples_with_its_standard_error(tmp_path):
+    from calib.scoring import score_replicates
+
+    study = make_study(tmp_path, budget=4, moistures=(11.2,), options={"seed_noise_kpa": 1.5},
+                       backend={"replicates": 3, "seed": 5})
+    run_study(study, executor=fakes.InlineExecutor(slots=3))
+    case = study.moistures[0]
+    with TrialStore(study.storage_url, create=False) as store:
+        sid = store.find_study("unit").id
+        trials = store.trials(sid)
+        runs = store.runs(study_id=sid)
+        samples = [store.load_sample(deposit_test(study, case, r).key()) for r in range(3)]
+    assert all(p is not None for p in samples)
+    assert len({p.digest() for p in samples}) == 3
+    assert len(runs) == 4 * 3 * 3 and {r.replicate for r in runs} == {0, 1, 2}
+    assert len({r.test_key for r in runs}) == len(runs)  # every (trial, load, replicate) is its own test
+    loads = [p.normal_stress_kpa for p in case.points]
+    lab = [p.tau_kpa for p in case.points]
+    for t in trials:
+        c, eta = t.params["cohesion_pa"], t.params["eta"]
+        table = np.array([[fakes.analytic_tau_kpa(s, c, eta) + 1.5 * fakes.sample_offset(5 + r, s) for s in loads]
+                          for r in range(3)])
+        expected = score_replicates(table, lab, "mean")
+        assert t.objective == pytest.approx(expected.objective, rel=1e-6)
+        assert t.objective_se == pytest.approx(expected.objective_se, rel=1e-6)
+        assert t.details["tau_sim_kpa"] == pytest.approx(table.mean(axis=0).tolist(), rel=1e-6)
+        assert t.details["tau_se_kpa"] == pytest.approx(expected.tau_se_kpa.tolist(), rel=1e-6)
+        assert t.details["replicates"] == 3
+
+
+def test_one_replicate_keeps_the_standard_error_unknown(tmp_path):
+    study = make_study(tmp_path, budget=2, moistures=(11.2,))
+    run_study(study, executor=fakes.InlineExecutor())
+    with TrialStore(study.storage_url, create=False) as store:
+        trials = store.trials(store.find_study("unit").id)
+    assert all(t.objective_se is None and "tau_se_kpa" not in t.details for t in trials)
+
+
+def test_the_smoothed_peak_scores_the_windowed_curve(tmp_path):
+    from calib.scoring import smoothed_peak
+
+    study = make_study(tmp_path, budget=2, moistures=(11.2,), extra={"peak": {"statistic": "smoothed", "window_mm": 1.0}})
+    run_study(study, executor=fakes.InlineExecutor())
+    with TrialStore(study.storage_url, create=False) as store:
+        sid = store.find_study("unit").id
+        t = store.trials(sid)[0]
+        runs = [r for r in store.runs(study_id=sid) if r.trial_id == t.id]
+    for r, tau in zip(runs, t.details["tau_sim_kpa"]):
+        curve = r.result()
+        assert tau == pytest.approx(smoothed_peak(curve.displacement_mm, curve.shear_stress_kpa, 1.0)[0])
+        assert tau < r.tau_max_kpa  # the double's curve rises to a plateau: the window averages in the rise
+
+
+def test_shared_moistures_propose_from_one_surrogate_and_resume_exactly(tmp_path):
+    import dataclasses
+
+    ref = make_study(tmp_path / "ref", budget=6)
+
+    def shared(path):
+        st = make_study(path, budget=6)
+        return dataclasses.replace(st, optimizer=dataclasses.replace(st.optimizer, share_moistures=True))
+
+    a = shared(tmp_path / "a")
+    run_study(a, executor=fakes.InlineExecutor(slots=2))
+    b = shared(tmp_path / "b")
+    with pytest.raises(Interrupted):
+        run_study(b, executor=_Interrupting(after=20, slots=2))
+    run_study(b, executor=fakes.InlineExecutor(slots=1), require_existing=True)
+    got_a, _ = trial_table(a.storage_url)
+    got_b, _ = trial_table(b.storage_url)
+    assert got_a == got_b  # the same trials whatever the slots and the interruption
+    # and they differ from separate surrogates after the initial design
+    run_study(ref, executor=fakes.InlineExecutor(slots=2))
+    got_ref, _ = trial_table(ref.storage_url)
+    assert [t[3] for t in got_ref if t[1] < 3] == [t[3] for t in got_a if t[1] < 3]
+    assert [t[3] for t in got_ref if t[1] >= 3] != [t[3] for t in got_a if t[1] >= 3]

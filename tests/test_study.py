@@ -393,7 +393,7 @@ MALFORMED = [
     ("budget-zero", _set("optimizer.budget", 0), ["optimizer.budget must be >= 1, got 0"]),
     ("initial-zero", _set("optimizer.initial_points", 0), ["optimizer.initial_points must be >= 1, got 0"]),
     ("backend-name", _set("backend.name", "dme"), ["backend.name must be one of dem, yade, got 'dme'", "did you mean 'dem'?"]),
-    ("fidelity-preset", _set("backend.fidelity", "fast"), ["backend.fidelity: unknown preset 'fast'", "smoke, quick, medium, paper"]),
+    ("fidelity-preset", _set("backend.fidelity", "fast"), ["backend.fidelity: unknown preset 'fast'", "expected one of smoke, quick, medium"]),
     ("fidelity-field", _set("backend.fidelity", {"preset": "quick", "box_scal": 0.4}),
      ["backend.fidelity.box_scal: unknown fidelity field", "did you mean 'box_scale'?"]),
     ("fidelity-value", _set("backend.fidelity", {"preset": "quick", "box_scale": -1}), ["backend.fidelity.box_scale must be > 0, got -1"]),
@@ -408,6 +408,14 @@ MALFORMED = [
     ("std-too-big", _set("material.diameter_std_mm", 1.0), ["material.diameter_std_mm must be < diameter_mm / 2"]),
     ("effects-basis", _set("effects", {"rolling_stiffness_basis": "kt"}), ["effects.rolling_stiffness_basis must be one of ks, kn"]),
     ("effects-unknown", _set("effects", {"bond_reform": True}), ["unknown key effects.bond_reform", "did you mean 'bond_reformation'?"]),
+    ("replicates-zero", _set("backend.replicates", 0), ["backend.replicates must be >= 1, got 0"]),
+    ("replicates-text", _set("backend.replicates", "two"), ["backend.replicates must be an integer"]),
+    ("peak-window-wide", _set("peak", {"statistic": "smoothed", "window_mm": 50.0}),
+     ["peak.window_mm is 50 mm, not below the shear distance", "give a narrower window"]),
+    ("peak-window-without-smoothing", _set("peak", {"window_mm": 0.5}), ["peak.window_mm applies to statistic: smoothed only"]),
+    ("peak-statistic", _set("peak", {"statistic": "mean"}), ["peak.statistic must be one of max, smoothed"]),
+    ("validation-zero", _set("validation", {"samples": 0}), ["validation.samples must be >= 1, got 0"]),
+    ("share-text", _set("optimizer.share_moistures", "yes"), ["optimizer.share_moistures must be"]),
 ]
 
 
@@ -555,3 +563,15 @@ def test_study_is_frozen() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         study.name = "x"  # type: ignore[misc]
     assert isinstance(study, Study)
+
+
+def test_defaults_of_replicates_and_peak_leave_the_spec_hash_of_older_studies(workdir: Path, base: dict) -> None:
+    plain = load_study(write(workdir, base))
+    assert "replicates" not in plain.spec()["backend"] and "peak" not in plain.spec()
+    data = copy.deepcopy(base)
+    data["backend"]["replicates"] = 1
+    data["peak"] = {"statistic": "max"}
+    data["validation"] = {"samples": 5}
+    assert load_study(write(workdir, data)).spec_hash() == plain.spec_hash()
+    data["backend"]["replicates"] = 2
+    assert load_study(write(workdir, data)).spec_hash() != plain.spec_hash()

@@ -94,6 +94,7 @@ class TrialRow(Base):
         nullable=False,
     )
     objective: Mapped[float | None] = mapped_column(Float, nullable=True)
+    objective_se: Mapped[float | None] = mapped_column(Float, nullable=True)  # None: unknown (one replicate)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     details_json: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
@@ -106,11 +107,14 @@ class TrialRow(Base):
 
 class RunRow(Base):
     __tablename__ = "runs"
-    __table_args__ = (UniqueConstraint("trial_id", "normal_stress_kpa", name="uq_runs_trial_load"),)
+    __table_args__ = (
+        UniqueConstraint("trial_id", "normal_stress_kpa", "replicate", name="uq_runs_trial_load_replicate"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", name="fk_runs_trial"), nullable=False, index=True)
     normal_stress_kpa: Mapped[float] = mapped_column(Float, nullable=False)
+    replicate: Mapped[int] = mapped_column(Integer, nullable=False, server_default="0")  # which sample of the moisture
     backend: Mapped[str] = mapped_column(String(64), nullable=False)
     test_key: Mapped[str] = mapped_column(String(64), nullable=False, index=True)
     status: Mapped[str] = mapped_column(String(16), nullable=False)

@@ -80,6 +80,7 @@ class TrialRecord:
     created_at: datetime
     finished_at: datetime | None
     heartbeat_at: datetime | None
+    objective_se: float | None = None  # standard error over replicate samples; None: unknown
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ class RunRecord:
     error: str | None
     created_at: datetime | None = None
     result_data: dict[str, Any] | None = field(default=None, repr=False, compare=False)
+    replicate: int = 0  # which replicate sample of the moisture it ran on
 
     def result(self) -> ShearResult:
         """The stored ShearResult (whole curve; ``packing`` is None: samples are kept apart).
@@ -236,6 +238,7 @@ def _trial_record(r: TrialRow) -> TrialRecord:
         created_at=_aware(r.created_at),
         finished_at=_aware(r.finished_at),
         heartbeat_at=_aware(r.heartbeat_at),
+        objective_se=r.objective_se,
     )
 
 
@@ -253,6 +256,7 @@ def _run_record(r: RunRow) -> RunRecord:
         error=r.error,
         created_at=_aware(r.created_at),
         result_data=r.result_json,
+        replicate=int(r.replicate or 0),
     )
 
 
@@ -587,11 +591,14 @@ class TrialStore:
         objective: float | None = None,
         error: str | None = None,
         details: dict[str, Any] | None = None,
+        objective_se: float | None = None,
     ) -> None:
         """Close a RUNNING trial as COMPLETE, FAILED or PRUNED.
 
         A COMPLETE trial needs a finite objective (a NaN one is a FAILED trial
         with its reason); a non-finite objective of another state is stored as None.
+        ``objective_se``: the objective's standard error over replicate samples
+        (None, or non-finite: unknown).
 
         Raises:
             StoreError: unknown trial or state, trial not RUNNING, or COMPLETE without a finite objective.
@@ -617,6 +624,8 @@ class TrialStore:
             row.objective = obj
             row.error = error
             row.details_json = details_json
+            row.objective_se = (None if objective_se is None or not math.isfinite(float(objective_se))
+                                else float(objective_se))
             row.finished_at = now
             row.heartbeat_at = now
 
@@ -648,10 +657,11 @@ class TrialStore:
         result: ShearResult | None = None,
         error: str | None = None,
         wall_s: float | None = None,
+        replicate: int = 0,
     ) -> RunRecord:
-        """Record one finished backend call of a trial at one normal load.
+        """Record one finished backend call of a trial at one normal load on one replicate sample.
 
-        A FAILED run at that (trial, load) is replaced by this one (a retry);
+        A FAILED run at that (trial, load, replicate) is replaced by this one (a retry);
         a COMPLETE one is never replaced. ``wall_s`` defaults to
         ``result.wall_s['total']``. The result's packing is not stored here
         (see :meth:`save_sample`).
@@ -686,31 +696,32 @@ class TrialStore:
         with self._session(write=True) as s:
             if s.get(TrialRow, trial_id) is None:
                 raise StoreError(f"add_run: no trial with id {trial_id} in {self._safe}")
-            row = s.scalar(select(RunRow).where(RunRow.trial_id == trial_id, RunRow.normal_stress_kpa == load))
+            row = s.scalar(select(RunRow).where(RunRow.trial_id == trial_id, RunRow.normal_stress_kpa == load,
+                                                RunRow.replicate == int(replicate)))
             if row is not None:
                 if row.status == "COMPLETE":
                     raise StoreError(
-                        f"trial {trial_id} already has a COMPLETE run at {load} kPa (run {row.id}); "
+                        f"trial {trial_id} already has a COMPLETE run at {load} kPa on replicate {replicate} (run {row.id}); "
                         f"a finished run is never recomputed or replaced"
                     )
                 for k, v in values.items():
                     setattr(row, k, v)
                 row.created_at = _now()
             else:
-                row = RunRow(trial_id=trial_id, normal_stress_kpa=load, created_at=_now(), **values)
+                row = RunRow(trial_id=trial_id, normal_stress_kpa=load, replicate=int(replicate), created_at=_now(), **values)
                 s.add(row)
             s.flush()
             return _run_record(row)
 
     def runs(self, trial_id: int | None = None, study_id: int | None = None) -> list[RunRecord]:
-        """Runs of one trial, or of every trial of a study (or all), by trial then load."""
+        """Runs of one trial, or of every trial of a study (or all), by trial, load, then replicate."""
         q = select(RunRow)
         if trial_id is not None:
             q = q.where(RunRow.trial_id == trial_id)
         if study_id is not None:
             q = q.join(TrialRow, TrialRow.id == RunRow.trial_id).where(TrialRow.study_id == study_id)
         with self._session() as s:
-            return [_run_record(r) for r in s.scalars(q.order_by(RunRow.trial_id, RunRow.normal_stress_kpa)).all()]
+            return [_run_record(r) for r in s.scalars(q.order_by(RunRow.trial_id, RunRow.normal_stress_kpa, RunRow.replicate)).all()]
 
     def find_run(self, test_key: str) -> RunRecord | None:
         """The first COMPLETE run of exactly this test (any trial), to reuse instead of recomputing."""

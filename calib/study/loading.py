@@ -113,6 +113,7 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
     optimizer = sections.parse_optimizer(ctx, top.get("optimizer"), "optimizer")
     backend = sections.parse_backend(ctx, top["backend"])
     executor = sections.parse_executor(ctx, top.get("executor"), "executor")
+    validation = sections.parse_validation(ctx, top.get("validation"))
     if top.get("storage") is None:
         storage_url = sections.default_storage(base_dir, path.stem if path is not None else name)
     else:
@@ -137,7 +138,9 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
         effects=effects,
         description=description,
         young_modulus_moisture=young,
+        validation=validation,
     )
+    study = dataclasses.replace(study, peak=sections.parse_peak(ctx, top.get("peak"), study.fidelity.shear_distance_mm))
     physics.check_depositable(
         ctx, particle, box, study.fidelity, "backend.fidelity", cases, where, parameters, backend.timestep
     )

@@ -24,6 +24,8 @@ from calib.study.specs import (
     ExecutorSpec,
     OptimizerSpec,
     ParameterSpace,
+    PeakSpec,
+    ValidationSpec,
     YoungModulusMoisture,
 )
 from calib.study.toolkit import Ctx, hint, jsonable
@@ -51,6 +53,8 @@ class Study:
     effects: Effects
     description: str = ""
     young_modulus_moisture: YoungModulusMoisture | None = None
+    peak: PeakSpec = PeakSpec()
+    validation: ValidationSpec = ValidationSpec()
 
     # ------------------------------------------------------------------ lookups
     def moisture(self, moisture_pct: float) -> MoistureCase:
@@ -102,8 +106,16 @@ class Study:
         normal_stress_kpa: float,
         values: Mapping[str, float],
         packing: Packing | None = None,
+        *,
+        replicate: int = 0,
+        seed: int | None = None,
     ) -> ShearTest:
-        """The exact backend input for one load of one moisture content and candidate."""
+        """The exact backend input for one load of one moisture content and candidate.
+
+        The sample is replicate ``replicate`` of the moisture content (its seed
+        :meth:`BackendSpec.sample_seed`), or the one of ``seed`` if given
+        (`calib validate`'s fresh samples).
+        """
         return ShearTest(
             particle=self.particle_for(case, values),
             normal_stress_kpa=float(normal_stress_kpa),
@@ -113,7 +125,7 @@ class Study:
             effects=self.effects,
             damping=self.damping,
             timestep_s=case.timestep_s if self.backend.timestep == "lab" else None,
-            seed=self.backend.seed,
+            seed=self.backend.sample_seed(replicate) if seed is None else int(seed),
             threads=self.backend.threads,
             packing=packing,
         )
@@ -128,7 +140,8 @@ class Study:
 
         Lab data are inlined (no file paths). Left out because they may change
         between runs without changing any result: storage_url, executor,
-        optimizer.budget, backend.timeout_s, backend.threads, description.
+        optimizer.budget, backend.timeout_s, backend.threads, description,
+        validation (it runs after the search and keeps its runs apart).
         """
         particle = {
             k: getattr(self.particle, k)
@@ -157,7 +170,10 @@ class Study:
                 "options": jsonable(self.backend.options),
                 "seed": self.backend.seed,
                 "timestep": self.backend.timestep,
+                # only when set: a study from before replicates keeps its spec hash
+                **({"replicates": self.backend.replicates} if self.backend.replicates != 1 else {}),
             },
+            **({"peak": dataclasses.asdict(self.peak)} if not self.peak.is_default() else {}),
             "effects": dataclasses.asdict(self.effects),
             "model": CONTACT_MODEL,
             "young_modulus_moisture": None
@@ -199,6 +215,9 @@ class Study:
                 physics.check_box(Ctx("override"), self.particle, self.box, fid, "--fidelity")
                 physics.check_timestep_factor(Ctx("override"), fid, "--fidelity")
                 backend["fidelity"] = fid
+                if self.peak.statistic == "smoothed" and not self.peak.window_mm < fid.shear_distance_mm:
+                    raise StudyError(f"--fidelity {fid.name}: its shear distance {fid.shear_distance_mm:g} mm is not above "
+                                     f"peak.window_mm ({self.peak.window_mm:g} mm); narrow the window or pick another fidelity")
             elif key in fields:
                 top[key] = value
             else:

@@ -223,5 +223,7 @@ def json_schema() -> dict[str, Any]:
             "executor": section_schema(sections.EXECUTOR_FIELDS, description="where the simulations run", nullable=True),
             "storage": {"type": "string", "minLength": 1, "description": "SQLAlchemy URL of the trial store (default sqlite:///<study>.db beside the file)"},
             "effects": effects,
+            "peak": section_schema(sections.PEAK_FIELDS, description="how tau_max is read from a shear curve (default: Eq. 2's maximum)", nullable=True),
+            "validation": section_schema(sections.VALIDATION_FIELDS, description="`calib validate`: fresh samples per moisture", nullable=True),
         },
     }

@@ -29,13 +29,17 @@ from calib.study.specs import (
     ETA_UNTIED,
     EXECUTORS,
     INITIAL_POINT_GENERATORS,
+    PEAK_STATISTICS,
     SCALES,
+    VALIDATION_SEED_OFFSET,
     TIMESTEP_SOURCES,
     BackendSpec,
     Dimension,
     ExecutorSpec,
     OptimizerSpec,
     ParameterSpace,
+    PeakSpec,
+    ValidationSpec,
     YoungModulusMoisture,
 )
 from calib.study.toolkit import (
@@ -54,7 +58,7 @@ from calib.study.toolkit import (
 
 TOP_KEYS = (
     "name", "description", "material", "wall", "apparatus", "lab", "parameters",
-    "objective", "optimizer", "backend", "executor", "storage", "effects",
+    "objective", "optimizer", "backend", "executor", "storage", "effects", "peak", "validation",
 )  # fmt: skip
 TOP_REQUIRED = ("name", "material", "lab", "parameters", "backend")
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -98,11 +102,16 @@ OPTIMIZER_FIELDS = (
     Field("batch_size", "integer", "candidates proposed at a time per moisture content", minimum=1),
     Field("initial_point_generator", "choice", "space-filling design that continues on resume",
           choices=INITIAL_POINT_GENERATORS),
+    Field("share_moistures", "boolean", "after its initial design, each moisture content's proposals come from one "
+          "surrogate over moisture x parameters fitted on every moisture's settled trials (the parameters move "
+          "smoothly with moisture); proposal k waits until every moisture has settled trials 0 .. k - batch_size"),
 )
 BACKEND_FIELDS = (
     Field("timeout_s", "number", "time limit of one simulation [s]", positive=True),
     Field("seed", "integer", "sample seed (one sample per moisture content)", minimum=0),
     Field("threads", "integer", "engine threads per simulation", minimum=1),
+    Field("replicates", "integer", "replicate samples per moisture content, each deposited once and shared by every "
+          "candidate (seeds seed .. seed + replicates - 1); a trial is scored on the mean tau per load", minimum=1),
     Field("timestep", "choice", "lab: Table 1's time step per moisture; fidelity: the fidelity's factor of Eq. 23",
           choices=TIMESTEP_SOURCES),
 )
@@ -327,7 +336,46 @@ def parse_backend(ctx: Ctx, node: Any) -> BackendSpec:
         seed=b.get("seed", d.seed),
         threads=b.get("threads", d.threads),
         timestep=b.get("timestep", d.timestep),
+        replicates=_replicates(ctx, b.get("replicates", d.replicates), f"{p}.replicates"),
     )
+
+
+def _replicates(ctx: Ctx, k: int, path: str) -> int:
+    if k >= VALIDATION_SEED_OFFSET:
+        raise ctx.fail(path, f"must be below {VALIDATION_SEED_OFFSET} (validation seeds start there), got {k}")
+    return k
+
+
+PEAK_FIELDS = (
+    Field("statistic", "choice", "max: Eq. 2's largest sampled shear stress (default); smoothed: the largest value of "
+          "the curve averaged over window_mm of shear displacement", choices=PEAK_STATISTICS),
+    Field("window_mm", "number", "width of the smoothing window [mm] (statistic: smoothed), below the shear distance",
+          positive=True),
+)
+VALIDATION_FIELDS = (
+    Field("samples", "integer", "fresh samples per moisture content that `calib validate` runs the calibrated "
+          "parameters on (seeds never used by the search)", minimum=1),
+)
+
+
+def parse_peak(ctx: Ctx, node: Any, shear_distance_mm: float) -> PeakSpec:
+    """The ``peak:`` section; the window must fit in the shear distance."""
+    if node is None:
+        return PeakSpec()
+    v = read_fields(ctx, node, "peak", PEAK_FIELDS)
+    spec = dataclasses.replace(PeakSpec(), **v)
+    if "window_mm" in v and spec.statistic != "smoothed":
+        raise ctx.fail("peak.window_mm", "applies to statistic: smoothed only; add statistic: smoothed or remove it")
+    if spec.statistic == "smoothed" and not spec.window_mm < shear_distance_mm:
+        raise ctx.fail("peak.window_mm", f"is {spec.window_mm:g} mm, not below the shear distance of "
+                       f"{shear_distance_mm:g} mm; give a narrower window")
+    return spec
+
+
+def parse_validation(ctx: Ctx, node: Any) -> ValidationSpec:
+    if node is None:
+        return ValidationSpec()
+    return dataclasses.replace(ValidationSpec(), **read_fields(ctx, node, "validation", VALIDATION_FIELDS))
 
 
 def parse_executor(ctx: Ctx, node: Any, p: str) -> ExecutorSpec:

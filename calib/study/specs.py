@@ -124,6 +124,7 @@ class OptimizerSpec:
     seed: int = 0
     batch_size: int = 1
     initial_point_generator: str = "lhs"
+    share_moistures: bool = False  # one surrogate over moisture x parameters (see calib.optimizer)
 
 
 def _default_fidelity() -> Fidelity:
@@ -146,6 +147,44 @@ class BackendSpec:
     seed: int = 0  # sample seed (common random numbers: one sample per moisture)
     threads: int = 1
     timestep: str = "lab"  # "lab" | "fidelity"
+    replicates: int = 1  # samples per moisture content (seeds seed .. seed + replicates - 1)
+
+    def sample_seed(self, replicate: int) -> int:
+        """The seed of replicate sample ``replicate`` (0-based) of every moisture content."""
+        return self.seed + int(replicate)
+
+    def validation_seed(self, index: int) -> int:
+        """The seed of fresh sample ``index`` of `calib validate`: never one the search uses."""
+        return self.seed + VALIDATION_SEED_OFFSET + int(index)
+
+
+#: validation samples use seeds from here on (relative to backend.seed); replicates stay below
+VALIDATION_SEED_OFFSET = 1_000_000
+
+PEAK_STATISTICS = ("max", "smoothed")
+
+
+@dataclass(frozen=True)
+class PeakSpec:
+    """How tau_max is read from a shear curve.
+
+    ``max``: Eq. 2, the largest sampled shear stress (the paper's, the default).
+    ``smoothed``: the largest value of the curve averaged over a sliding
+    displacement window of ``window_mm`` (less sensitive to one force spike).
+    """
+
+    statistic: str = "max"
+    window_mm: float = 0.5
+
+    def is_default(self) -> bool:
+        return self.statistic == "max"
+
+
+@dataclass(frozen=True)
+class ValidationSpec:
+    """`calib validate`: the calibrated parameters run on ``samples`` fresh samples per moisture."""
+
+    samples: int = 3
 
 
 @dataclass(frozen=True)
