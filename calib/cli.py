@@ -48,6 +48,8 @@ def _not_run(s) -> str | None:
 def _print_summary(summaries) -> None:
     for s in summaries:
         best = "-" if s.best_objective is None else f"{s.best_objective:.2f} %"
+        if s.best_objective is not None:
+            best += f" +- {s.best_objective_se:.2f}" if s.best_objective_se is not None else " (se unknown)"
         params = "" if not s.best_params else "  " + ", ".join(f"{k}={v:.4g}" for k, v in s.best_params.items())
         why = _not_run(s)
         extra = f"  {why}" if why else ""
@@ -146,6 +148,58 @@ def cmd_status(args) -> int:
         store.close()
     print(f"study '{study.name}' ({study.storage_url}), objective: {study.objective} relative error")
     _print_summary(summaries)
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from calib.store import TrialStore
+    from calib.validate import Validator, format_validation
+    from calib.executors import make_executor
+
+    study = _load(args)
+    if args.samples is not None and args.samples < 1:
+        raise StudyError(f"--samples {args.samples}: must be an integer >= 1")
+    from calib.results import open_results
+
+    probe, _ = open_results(study)  # read-only: no store, a changed spec or no study is refused before any work
+    probe.close()
+    store = TrialStore(study.storage_url, create=False)
+    executor = None
+    try:
+        bar = None
+        validator = Validator(study, store, None, samples=args.samples)
+        todo = validator.missing_runs()
+        print(f"validating study '{study.name}' on {validator.samples} fresh samples per moisture "
+              f"(seeds {study.backend.validation_seed(0)}..{study.backend.validation_seed(validator.samples - 1)}): "
+              f"{todo} runs to do", flush=True)
+        if todo:
+            spec = study.executor
+            executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
+            validator.executor = executor
+            if not args.quiet:
+                from tqdm import tqdm
+
+                bar = tqdm(total=todo, desc="validate", unit="run", file=sys.stderr, dynamic_ncols=True)
+                validator.on_run = lambda done, _: bar.update(1)
+            try:
+                results = validator.run()
+            except KeyboardInterrupt:
+                print(f"calib: interrupted; finished runs are kept. Continue with `calib validate {study.path or 'STUDY.yaml'}`",
+                      file=sys.stderr)
+                return EXIT_INTERRUPTED
+            finally:
+                if bar is not None:
+                    bar.close()
+        else:
+            from calib.validate import summarize
+
+            results = summarize(study, store, validator.study_id, validator.samples)
+    finally:
+        if executor is not None:
+            executor.close()
+        store.close()
+    for v in results:
+        print(format_validation(v))
     return 0
 
 
@@ -294,6 +348,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp = study_cmd("status", "per moisture: trials done / failed / budget, best objective and parameters")
     sp.add_argument("--budget", type=int, help="budget to show (default: the study's)")
     sp.set_defaults(func=cmd_status)
+
+    sp = study_cmd("validate", "run each moisture's calibrated parameters on fresh samples (seeds the search never "
+                               "used) and print the out-of-sample error with its standard error")
+    sp.add_argument("--samples", type=int, help="fresh samples per moisture (default: the study's validation.samples, 3)")
+    sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sp.set_defaults(func=cmd_validate)
 
     sp = study_cmd("export", "the calibrated parameter table with fits against moisture")
     sp.add_argument("--format", choices=FORMATS, default="csv",

@@ -2,8 +2,13 @@
 
 One row per moisture content: the best COMPLETE trial's parameters, the
 Mohr–Coulomb envelope of its simulated points, the lab envelope, the Eq. 25
-relative error at each normal load, mean and max error, and how many trials
-were used. The fits are second-order polynomials of each calibrated parameter
+relative error at each normal load, mean and max error, the objective's
+standard error over replicate samples (empty: unknown, one sample), an
+interval on each searched parameter (``interval_low_<name>`` /
+``interval_high_<name>``, :mod:`calib.intervals`), the out-of-sample error
+of `calib validate` with its standard error (``oos_error_pct``,
+``oos_error_se_pct``, ``oos_samples``; empty before validation) and how
+many trials were used. The fits are second-order polynomials of each calibrated parameter
 against moisture (lower order when fewer moisture contents are calibrated).
 
 Formats: ``csv`` is the table alone, a plain CSV (``pandas.read_csv`` reads
@@ -65,11 +70,15 @@ def error_column(normal_stress_kpa: float) -> str:
 def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
     import pandas as pd
 
+    from calib.intervals import parameter_intervals
     from calib.results import best_trial
+    from calib.shear import moisture_key
     from calib.store import TrialState
+    from calib.validate import summarize as validation_summary
 
     rows: list[dict[str, Any]] = []
     best_ids: dict[float, int] = {}
+    oos = {moisture_key(v.moisture_pct): v for v in validation_summary(study, store, study_id)}
     for case in study.moistures:
         trials = store.trials(study_id, case.moisture_pct)
         best = best_trial(trials)
@@ -103,6 +112,21 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
             mean_error_pct=float(np.mean(errors)),
             max_error_pct=float(np.max(errors)),
             objective=best.objective,
+            objective_se=np.nan if best.objective_se is None else best.objective_se,
+            replicates=int(d.get("replicates", 1)),
+        )
+        intervals = parameter_intervals(study.parameters, trials, seed=study.optimizer.seed) or {}
+        for name in study.parameters.names:
+            low, high = intervals.get(name, (np.nan, np.nan))
+            row[f"interval_low_{name}"] = low
+            row[f"interval_high_{name}"] = high
+        v = oos.get(moisture_key(case.moisture_pct))
+        row.update(
+            oos_error_pct=np.nan if v is None or v.error_pct is None else v.error_pct,
+            oos_error_se_pct=np.nan if v is None or v.error_se_pct is None else v.error_se_pct,
+            oos_samples=0 if v is None else v.samples,
+        )
+        row.update(
             trials_used=used,
             trials_failed=failed,
             best_trial=best.number,

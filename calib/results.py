@@ -28,6 +28,7 @@ class MoistureSummary:
     best_params: dict[str, float] | None
     best_trial: int | None
     sample_error: str | None = None
+    best_objective_se: float | None = None  # over replicate samples; None: unknown
 
     @property
     def calibrated(self) -> bool:
@@ -62,6 +63,7 @@ def summarize(moisture_pct: float, trials: Sequence[TrialRecord], budget: int,
         best_params=None if best is None else dict(best.params),
         best_trial=None if best is None else best.number,
         sample_error=sample_error,
+        best_objective_se=None if best is None else best.objective_se,
     )
 
 

@@ -1,4 +1,5 @@
-"""Replicate samples: a run belongs to (trial, load, replicate); a trial keeps its objective's standard error.
+"""Replicates and validation: a run belongs to (trial, load, replicate); a trial keeps its objective's
+standard error; `calib validate` keeps its runs on fresh samples in their own table.
 
 Revision ID: 0004
 Revises: 0003
@@ -28,9 +29,28 @@ def upgrade() -> None:
         batch.create_unique_constraint("uq_runs_trial_load_replicate", ["trial_id", "normal_stress_kpa", "replicate"])
     with op.batch_alter_table("trials") as batch:
         batch.add_column(sa.Column("objective_se", sa.Float, nullable=True))
+    op.create_table(
+        "validation_runs",
+        sa.Column("id", sa.Integer, primary_key=True),
+        sa.Column("trial_id", sa.Integer, sa.ForeignKey("trials.id", name="fk_validation_runs_trial"), nullable=False),
+        sa.Column("seed", sa.Integer, nullable=False),
+        sa.Column("normal_stress_kpa", sa.Float, nullable=False),
+        sa.Column("backend", sa.String(64), nullable=False),
+        sa.Column("test_key", sa.String(64), nullable=False),
+        sa.Column("status", sa.String(16), nullable=False),
+        sa.Column("tau_max_kpa", sa.Float, nullable=True),
+        sa.Column("result_json", sa.JSON, nullable=True),
+        sa.Column("wall_s", sa.Float, nullable=True),
+        sa.Column("error", sa.Text, nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.UniqueConstraint("trial_id", "seed", "normal_stress_kpa", name="uq_validation_runs_trial_seed_load"),
+    )
+    op.create_index("ix_validation_runs_trial_id", "validation_runs", ["trial_id"])
 
 
 def downgrade() -> None:
+    op.drop_index("ix_validation_runs_trial_id", table_name="validation_runs")
+    op.drop_table("validation_runs")
     with op.batch_alter_table("trials") as batch:
         batch.drop_column("objective_se")
     with op.batch_alter_table("runs") as batch:

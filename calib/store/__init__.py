@@ -16,6 +16,7 @@ from calib.store.store import (
     StudyRecord,
     TrialRecord,
     TrialStore,
+    ValidationRunRecord,
     make_lock_owner,
 )
 
@@ -27,6 +28,7 @@ __all__ = [
     "TrialRecord",
     "TrialState",
     "TrialStore",
+    "ValidationRunRecord",
     "current_revision",
     "head_revision",
     "make_lock_owner",

@@ -128,6 +128,29 @@ class RunRow(Base):
     trial: Mapped[TrialRow] = relationship(back_populates="runs")
 
 
+class ValidationRunRow(Base):
+    """A run of a calibrated trial's parameters on a fresh sample (`calib validate`), kept apart from the search."""
+
+    __tablename__ = "validation_runs"
+    __table_args__ = (
+        UniqueConstraint("trial_id", "seed", "normal_stress_kpa", name="uq_validation_runs_trial_seed_load"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", name="fk_validation_runs_trial"), nullable=False,
+                                          index=True)
+    seed: Mapped[int] = mapped_column(Integer, nullable=False)  # the fresh sample's seed
+    normal_stress_kpa: Mapped[float] = mapped_column(Float, nullable=False)
+    backend: Mapped[str] = mapped_column(String(64), nullable=False)
+    test_key: Mapped[str] = mapped_column(String(64), nullable=False)
+    status: Mapped[str] = mapped_column(String(16), nullable=False)
+    tau_max_kpa: Mapped[float | None] = mapped_column(Float, nullable=True)
+    result_json: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    wall_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+
+
 class SampleRow(Base):
     """A deposited sample (Packing), shared by every candidate of one moisture."""
 

@@ -44,7 +44,18 @@ from calib.errors import SchemaOutdated, StoreError, StudyConflict
 from calib.shear import Packing, ShearResult, load_key, moisture_key
 from calib.store import migrate
 from calib.store.engine import make_engine, one_line, safe_url, sqlite_path
-from calib.store.models import RUN_STATES, TRIAL_STATES, DepositFailureRow, LockRow, RunRow, SampleRow, StudyRow, TrialRow, TrialState
+from calib.store.models import (
+    RUN_STATES,
+    TRIAL_STATES,
+    DepositFailureRow,
+    LockRow,
+    RunRow,
+    SampleRow,
+    StudyRow,
+    TrialRow,
+    TrialState,
+    ValidationRunRow,
+)
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +119,23 @@ class RunRecord:
         if self.result_data is None:
             raise StoreError(f"run {self.id} (trial {self.trial_id}, {self.normal_stress_kpa} kPa) is {self.status} and has no result")
         return ShearResult.from_dict(self.result_data)
+
+
+@dataclass(frozen=True)
+class ValidationRunRecord:
+    """A calibrated trial's parameters run at one load on the fresh sample of ``seed``."""
+
+    id: int
+    trial_id: int
+    seed: int
+    normal_stress_kpa: float
+    backend: str
+    test_key: str
+    status: str
+    tau_max_kpa: float | None
+    wall_s: float | None
+    error: str | None
+    result_data: dict[str, Any] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -729,6 +757,51 @@ class TrialStore:
         with self._session() as s:
             row = s.scalar(q)
             return None if row is None else _run_record(row)
+
+    # ------------------------------------------------------------------ validation
+    def add_validation_run(self, trial_id: int, seed: int, normal_stress_kpa: float, backend: str, test_key: str,
+                           status: str, result: ShearResult | None = None, error: str | None = None,
+                           wall_s: float | None = None) -> None:
+        """Record one validation run; a FAILED one at that (trial, seed, load) is replaced, a COMPLETE one never.
+
+        Raises:
+            StoreError: unknown trial or status, COMPLETE without a result, or a COMPLETE run already stored.
+        """
+        if status not in RUN_STATES:
+            raise StoreError(f"add_validation_run: status must be COMPLETE or FAILED, got {status!r}")
+        if status == "COMPLETE" and result is None:
+            raise StoreError(f"add_validation_run: a COMPLETE run of trial {trial_id} needs its result")
+        load = load_key(normal_stress_kpa)
+        result_json = tau = None
+        if result is not None:
+            d = result.to_dict()
+            d.pop("packing", None)
+            result_json, tau = to_json(d, "result"), float(result.tau_max_kpa)
+            if wall_s is None:
+                wall_s = result.wall_s.get("total")
+        values = dict(backend=backend, test_key=test_key, status=status, tau_max_kpa=tau, result_json=result_json,
+                      wall_s=None if wall_s is None else float(wall_s), error=error, created_at=_now())
+        with self._session(write=True) as s:
+            if s.get(TrialRow, trial_id) is None:
+                raise StoreError(f"add_validation_run: no trial with id {trial_id} in {self._safe}")
+            row = s.scalar(select(ValidationRunRow).where(ValidationRunRow.trial_id == trial_id,
+                                                          ValidationRunRow.seed == int(seed),
+                                                          ValidationRunRow.normal_stress_kpa == load))
+            if row is not None:
+                if row.status == "COMPLETE":
+                    raise StoreError(f"trial {trial_id} already has a COMPLETE validation run at {load} kPa on seed {seed}")
+                for k, v in values.items():
+                    setattr(row, k, v)
+            else:
+                s.add(ValidationRunRow(trial_id=trial_id, seed=int(seed), normal_stress_kpa=load, **values))
+
+    def validation_runs(self, trial_id: int) -> list[ValidationRunRecord]:
+        """The validation runs of one trial, by seed then load."""
+        q = select(ValidationRunRow).where(ValidationRunRow.trial_id == trial_id)
+        with self._session() as s:
+            rows = s.scalars(q.order_by(ValidationRunRow.seed, ValidationRunRow.normal_stress_kpa)).all()
+            return [ValidationRunRecord(r.id, r.trial_id, r.seed, r.normal_stress_kpa, r.backend, r.test_key, r.status,
+                                        r.tau_max_kpa, r.wall_s, r.error, r.result_json) for r in rows]
 
     # ------------------------------------------------------------------ samples
     def save_sample(self, key: str, study_id: int, moisture_pct: float, packing: Packing) -> None:

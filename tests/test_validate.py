@@ -1,0 +1,117 @@
+"""`calib validate`: calibrated parameters on fresh samples, the out-of-sample error, resumable, exported."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from calib.calibrator import run_study
+from calib.export import calibration
+from calib.scoring import score_replicates
+from calib.store import TrialStore
+from calib.validate import Validator, validate_study
+from tests import fakes
+from tests.cli_driver import calib
+from tests.test_calibrator import make_study
+
+
+@pytest.fixture(autouse=True)
+def analytic_backend():
+    undo = fakes.register_analytic()
+    fakes.CALLS.clear()
+    yield
+    undo()
+
+
+def calibrated(tmp_path, **kw):
+    study = make_study(tmp_path, budget=6, options={"seed_noise_kpa": 1.0}, backend={"seed": 3}, **kw)
+    run_study(study, executor=fakes.InlineExecutor(slots=2))
+    return study
+
+
+def test_validation_runs_fresh_seeds_and_scores_the_mean_over_them(tmp_path):
+    study = calibrated(tmp_path)
+    search_calls = len(fakes.CALLS)
+    results = validate_study(study, samples=4, executor=fakes.InlineExecutor(slots=2))
+    assert len(fakes.CALLS) - search_calls == 2 * 4 * 3  # moistures x samples x loads
+    seeds = [study.backend.validation_seed(j) for j in range(4)]
+    assert min(seeds) >= 3 + 1_000_000
+    with TrialStore(study.storage_url, create=False) as store:
+        sid = store.find_study("unit").id
+        for v, case in zip(results, study.moistures):
+            best = min((t for t in store.trials(sid, case.moisture_pct) if t.objective is not None),
+                       key=lambda t: (t.objective, t.number))
+            assert v.trial_number == best.number and v.samples == 4
+            runs = store.validation_runs(best.id)
+            assert sorted({r.seed for r in runs}) == seeds
+            loads = [p.normal_stress_kpa for p in case.points]
+            c, eta = best.params["cohesion_pa"], best.params["eta"]
+            table = np.array([[fakes.analytic_tau_kpa(s, c, eta) + fakes.sample_offset(seed, s) for s in loads]
+                              for seed in seeds])
+            expected = score_replicates(table, [p.tau_kpa for p in case.points], "mean")
+            assert v.error_pct == pytest.approx(expected.objective, rel=1e-6)
+            assert v.error_se_pct == pytest.approx(expected.objective_se, rel=1e-6)
+        table = calibration(study, store, sid).table
+    assert table["oos_samples"].tolist() == [4, 4]
+    assert table["oos_error_pct"].to_numpy() == pytest.approx([v.error_pct for v in results])
+    assert table["oos_error_se_pct"].to_numpy() == pytest.approx([v.error_se_pct for v in results])
+    # every searched parameter gets an interval around its calibrated value
+    for name in ("cohesion_pa", "eta"):
+        low, high = table[f"interval_low_{name}"], table[f"interval_high_{name}"]
+        assert (low <= high).all()
+
+
+def test_validation_resumes_without_recomputing(tmp_path):
+    study = calibrated(tmp_path)
+
+    class Stop(fakes.InlineExecutor):
+        def submit(self, key, fn, /, *args, **kwargs):
+            if len(self.submitted) == 5:
+                raise KeyboardInterrupt
+            return super().submit(key, fn, *args, **kwargs)
+
+    with pytest.raises(KeyboardInterrupt):
+        validate_study(study, samples=3, executor=Stop())
+    before = list(fakes.CALLS)
+    validate_study(study, samples=3, executor=fakes.InlineExecutor())
+    new = fakes.CALLS[len(before):]
+    assert len(set(before) | set(new)) == len(before) + len(new)  # nothing run twice
+    with TrialStore(study.storage_url, create=False) as store:
+        v = Validator(study, store, fakes.InlineExecutor(), samples=3)
+        assert v.missing_runs() == 0
+
+
+def test_a_failed_validation_run_is_recorded_and_retried(tmp_path):
+    study = calibrated(tmp_path)
+    with TrialStore(study.storage_url, create=False) as store:
+        v = Validator(study, store, fakes.InlineExecutor(), samples=2)
+        plan = v.plan()
+        case, best, seed = plan[0]
+        store.add_validation_run(best.id, seed, case.points[0].normal_stress_kpa, "analytic", "k", "FAILED",
+                                 error="the packing blew apart")
+        assert v.missing_runs() == len(plan) * 3
+    results = validate_study(study, samples=2, executor=fakes.InlineExecutor())
+    assert all(r.samples == 2 and r.failed_runs == 0 for r in results)
+
+
+def test_cli_validate_prints_the_error_and_refuses_a_study_never_run(tmp_path):
+    from tests.test_cli import study_doc, write_study
+
+    path = write_study(tmp_path, study_doc(budget=3))
+    refused = calib("validate", str(path), cwd=tmp_path)
+    assert refused.returncode == 1 and refused.stderr.count("\n") == 1 and "calib run" in refused.stderr
+    assert not (tmp_path / "study.db").exists()
+    assert calib("run", str(path), "-q", cwd=tmp_path).returncode == 0
+    bad = calib("validate", str(path), "--samples", "0", cwd=tmp_path)
+    assert bad.returncode == 1 and "--samples 0" in bad.stderr
+    proc = calib("validate", str(path), "--samples", "2", "-q", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "12 runs to do" in proc.stdout and proc.stdout.count("out-of-sample error") == 2
+    again = calib("validate", str(path), "--samples", "2", "-q", cwd=tmp_path)
+    assert "0 runs to do" in again.stdout and again.stdout.count("out-of-sample error") == 2
+    exported = calib("export", str(path), "--format", "yaml", cwd=tmp_path)
+    rows = yaml.safe_load(exported.stdout)["table"]
+    assert [r["oos_samples"] for r in rows] == [2, 2]
+    status = calib("status", str(path), cwd=tmp_path)
+    assert "se unknown" in status.stdout  # one replicate: the standard error is not known
