@@ -19,8 +19,9 @@ and step loop), ``sample`` (generation, deposition, packing cache),
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Iterator
 
 import numba
 
@@ -84,17 +85,19 @@ class DemBackend(Backend):
     def deposit(self, test: ShearTest) -> Packing:
         """Steps 1-2 (generation and gravity deposition), cached by content."""
         from calib.backends.dem.sample import deposit
-        from calib.backends.dem.shearbox import set_threads
 
         self.validate(test) if test.normal_stress_kpa > 0 else None
-        set_threads(test.threads)
-        return deposit(test, self.cache_dir)
+        with _threads(test.threads):
+            return deposit(test, self.cache_dir)
 
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
-        from calib.backends.dem.sample import deposit
-        from calib.backends.dem.shearbox import run_shear, set_threads
+        with _threads(test.threads):
+            return self._simulate_threaded(test)
 
-        set_threads(test.threads)
+    def _simulate_threaded(self, test: ShearTest) -> ShearResult:
+        from calib.backends.dem.sample import deposit
+        from calib.backends.dem.shearbox import run_shear
+
         made = None
         packing = test.packing
         if packing is None:
@@ -107,6 +110,19 @@ class DemBackend(Backend):
             result.wall_s["deposit"] = float(made.meta.get("wall_s", 0.0))
             result.steps["deposit"] = int(made.meta.get("steps", 0))
         return result
+
+
+@contextmanager
+def _threads(threads: int) -> Iterator[int]:
+    """Run the engine on ``threads`` threads (< 1: every core of this process), then as before."""
+    from calib.backends.dem import engine
+    from calib.backends.dem.shearbox import set_threads
+
+    before = engine.get_threads()
+    try:
+        yield set_threads(threads)
+    finally:
+        engine.set_threads(before)
 
 
 def _value(test: ShearTest, dotted: str) -> Any:

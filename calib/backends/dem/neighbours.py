@@ -6,10 +6,21 @@ half the skin since the last build. Pairs are stored sorted by (i, j), so
 the pair state of surviving pairs is carried over by a sorted merge and the
 whole build is deterministic. Each particle also gets a short list of the
 walls within R + skin.
+
+Spatial order (``cell_order``, ``remap_pairs``): the engine renumbers its
+particles in the order of the cells of this grid so that the particles a
+loop visits one after another, and their neighbours, lie close in memory;
+``remap_pairs`` carries the pair list and its state through a renumbering.
+
+Each kernel that loops over particles or pairs with ``prange`` also exists
+as a ``*_par`` twin compiled with Numba's parallel backend (``parallel_copy``),
+used when the engine runs with more than one thread; both give the same
+numbers (every slot is written by one iteration only).
 """
 
 from __future__ import annotations
 
+import types
 
 import numpy as np
 from numba import njit, prange
@@ -19,6 +30,25 @@ from calib.backends.dem.config import CACHE, PARALLEL
 from calib.backends.dem.walls import closest_point
 
 MAX_WALLS_PER_PARTICLE = 6
+
+
+def parallel_copy(kernel, name: str, parallel: bool = True, **callees):
+    """A twin of the jitted ``kernel`` compiled with ``parallel=True`` under its own name.
+
+    ``callees`` replace globals of the kernel's body (a step loop's kernels by
+    their parallel twins; the loop itself, which has no parallel loop, is
+    copied with ``parallel=False``). The twin has its own qualified name, so Numba's
+    on-disk cache keeps it apart from the serial kernel (a cached caller embeds
+    its callees). It compiles on its first call only: a serial run never pays
+    for it.
+    """
+    fn = kernel.py_func
+    glb = dict(fn.__globals__)
+    glb.update(callees)
+    twin = types.FunctionType(fn.__code__, glb, name, fn.__defaults__, fn.__closure__)
+    twin.__qualname__ = name
+    twin.__doc__ = fn.__doc__
+    return njit(cache=CACHE, parallel=parallel)(twin)
 
 
 @njit(cache=CACHE)
@@ -195,11 +225,15 @@ def wall_candidates(n, pos, rad, skin, axis, geom, group, on, goff, cand, ncand,
             cand[i, s] = -1
 
 
-def build_pairs(pos: np.ndarray, rad: np.ndarray, skin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Verlet pairs (i < j within Ri + Rj + skin), sorted; returns (ptr, pi, pj)."""
+_count_par = parallel_copy(_count, "_count_par")
+_fill_par = parallel_copy(_fill, "_fill_par")
+_transfer_par = parallel_copy(_transfer, "_transfer_par")
+wall_candidates_par = parallel_copy(wall_candidates, "wall_candidates_par")
+
+
+def grid(pos: np.ndarray, rad: np.ndarray, skin: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """The cell grid over the particles: (lower corner, cell size, cells per axis)."""
     n = pos.shape[0]
-    if n == 0:
-        return np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
     csize = 2.0 * float(rad.max()) + skin
     lo = pos.min(axis=0) - 1e-9
     hi = pos.max(axis=0) + 1e-9
@@ -208,13 +242,117 @@ def build_pairs(pos: np.ndarray, rad: np.ndarray, skin: float) -> tuple[np.ndarr
     while int(nc[0]) * int(nc[1]) * int(nc[2]) > 8 * n + 64:
         csize *= 1.25
         nc = np.maximum(1, np.ceil((hi - lo) / csize).astype(np.int64))
+    return lo, csize, nc
+
+
+def build_pairs(pos: np.ndarray, rad: np.ndarray, skin: float, parallel: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Verlet pairs (i < j within Ri + Rj + skin), sorted; returns (ptr, pi, pj)."""
+    n = pos.shape[0]
+    if n == 0:
+        return np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    lo, csize, nc = grid(pos, rad, skin)
     cell_of, start, items = build_cells(n, pos, lo, csize, nc)
     counts = np.zeros(n, np.int64)
-    _count(n, pos, rad, skin, cell_of, start, items, nc, counts)
+    (_count_par if parallel else _count)(n, pos, rad, skin, cell_of, start, items, nc, counts)
     ptr = np.zeros(n + 1, np.int64)
     np.cumsum(counts, out=ptr[1:])
     m = int(ptr[-1])
     pi = np.empty(m, np.int64)
     pj = np.empty(m, np.int64)
-    _fill(n, pos, rad, skin, cell_of, start, items, nc, ptr, pi, pj)
+    (_fill_par if parallel else _fill)(n, pos, rad, skin, cell_of, start, items, nc, ptr, pi, pj)
     return ptr, pi, pj
+
+
+# --------------------------------------------------------------------------- spatial order
+
+
+@njit(cache=CACHE)
+def _cell_keys(n, pos, lo, csize, nc, slow, mid, fast):
+    """Each particle's cell, numbered with axis ``fast`` varying fastest and ``slow`` slowest."""
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        c0 = min(max(int((pos[i, slow] - lo[slow]) / csize), 0), nc[slow] - 1)
+        c1 = min(max(int((pos[i, mid] - lo[mid]) / csize), 0), nc[mid] - 1)
+        c2 = min(max(int((pos[i, fast] - lo[fast]) / csize), 0), nc[fast] - 1)
+        key[i] = (c0 * nc[mid] + c1) * nc[fast] + c2
+    return key
+
+
+@njit(cache=CACHE)
+def _counting_order(n, key, nkeys):
+    """Stable counting sort: the particles by key, ascending index within a key."""
+    counts = np.zeros(nkeys + 1, np.int64)
+    for i in range(n):
+        counts[key[i] + 1] += 1
+    for c in range(nkeys):
+        counts[c + 1] += counts[c]
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[counts[key[i]]] = i
+        counts[key[i]] += 1
+    return order
+
+
+def cell_order(pos: np.ndarray, rad: np.ndarray, skin: float) -> np.ndarray:
+    """The particles in the order of the neighbour grid's cells: ``order[k]`` is the k-th particle.
+
+    Cells are numbered with the grid's shortest axis varying fastest and its
+    longest slowest (a shear box is a slab: its height is the short axis), so
+    that the 27 cells around a particle span the fewest particles in index
+    space. Within a cell the particles keep their current relative order: the
+    result depends only on the state, and a sorted state sorts to itself.
+    """
+    n = pos.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    lo, csize, nc = grid(pos, rad, skin)
+    slow, mid, fast = (int(a) for a in np.argsort(-nc, kind="stable"))
+    key = _cell_keys(n, pos, lo, csize, nc, slow, mid, fast)
+    return _counting_order(n, key, int(nc[0] * nc[1] * nc[2]))
+
+
+@njit(cache=CACHE)
+def remap_pairs(n, new_of_old, pi, pj):
+    """Renumber a sorted pair list: particle i becomes ``new_of_old[i]``.
+
+    Returns (ptr, pi, pj, src, flip): the renumbered pairs sorted by (i, j)
+    with i < j again, the old pair each new one comes from, and 1 where the
+    two ends swapped (the pair's normal, shear force and moments change sign).
+    """
+    m = pi.shape[0]
+    a = np.empty(m, np.int64)
+    b = np.empty(m, np.int64)
+    sw = np.zeros(m, np.int8)
+    ptr = np.zeros(n + 1, np.int64)
+    for p in range(m):
+        x = new_of_old[pi[p]]
+        y = new_of_old[pj[p]]
+        if x > y:
+            x, y = y, x
+            sw[p] = 1
+        a[p] = x
+        b[p] = y
+        ptr[x + 1] += 1
+    for i in range(n):
+        ptr[i + 1] += ptr[i]
+    fill = ptr[:-1].copy()
+    src = np.empty(m, np.int64)
+    for p in range(m):
+        src[fill[a[p]]] = p
+        fill[a[p]] += 1
+    for i in range(n):  # each particle's partners by j (insertion sort, short lists)
+        for u in range(ptr[i] + 1, ptr[i + 1]):
+            v = src[u]
+            w = u - 1
+            while w >= ptr[i] and b[src[w]] > b[v]:
+                src[w + 1] = src[w]
+                w -= 1
+            src[w + 1] = v
+    npi = np.empty(m, np.int64)
+    npj = np.empty(m, np.int64)
+    flip = np.empty(m, np.int8)
+    for q in range(m):
+        npi[q] = a[src[q]]
+        npj[q] = b[src[q]]
+        flip[q] = sw[src[q]]
+    return ptr, npi, npj, src, flip

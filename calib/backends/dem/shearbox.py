@@ -23,14 +23,15 @@ box at the shear speed, sampling the mean force on the upper box over each
 from __future__ import annotations
 
 import math
+import os
 import time
 
-import numba
 import numpy as np
 
 from calib.shear import Packing, ShearResult, ShearTest
 from calib.shear import procedure as proc
 from calib.backends.dem import contact as C
+from calib.backends.dem import engine
 from calib.backends.dem.engine import A_PLATE_Z, A_STEPS, A_UPPER_X, G_FRAME, G_LOWER, G_PLATE, G_UPPER, S_ALPHA, S_KREF, S_ON, S_TARGET, S_VMAX, Simulation
 from calib.backends.dem.walls import WallSet
 from calib.errors import BackendError
@@ -124,9 +125,22 @@ def inertial_number(test: ShearTest, mean_d_m: float) -> float:
 
 
 def set_threads(threads: int) -> int:
-    k = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
-    numba.set_num_threads(k)
-    return k
+    """The engine's thread count for the next runs (see ``engine.set_threads``); returns it.
+
+    ``threads`` < 1 ("auto", what a job resolves before it gets here) takes
+    every core this process may run on.
+    """
+    if int(threads) < 1:
+        threads = available_cores()
+    return engine.set_threads(int(threads))
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
