@@ -408,7 +408,8 @@ def _moisture_section(plt, study: Study, store, case, row: dict[str, Any], trial
     if best is None:
         summary = f"No complete trial yet: {done} finished ({len(failed)} failed), {running} running."
     else:
-        summary = (f"Best trial #{best.number}: {study.objective} error {format_value(best.objective)} % "
+        se = "" if best.objective_se is None else f" ± {format_value(best.objective_se)}"
+        summary = (f"Best trial #{best.number}: {study.objective} error {format_value(best.objective)}{se} % "
                    f"({_params_text(study, best.params)}); {done} trials finished, {len(failed)} failed"
                    + (f", {running} running" if running else "") + ".")
     figures = []

@@ -144,6 +144,15 @@ def _columns(records: Sequence[dict[str, Any]]) -> list[_Column]:
     take("error", "mean [%]", "mean_error_pct")
     take("error", "max [%]", "max_error_pct")
     take("error", "objective [%]", "objective")
+    take("error", "± se [%]", "objective_se")
+    take("error", "replicates", "replicates")
+    take("out of sample", "error [%]", "oos_error_pct")
+    take("out of sample", "± se [%]", "oos_error_se_pct")
+    take("out of sample", "samples", "oos_samples")
+    for k in sorted(k for k in left if k.startswith("interval_low_")):
+        name = k[len("interval_low_"):]
+        take(f"interval of {name}", "low", k)
+        take(f"interval of {name}", "high", f"interval_high_{name}")
     take("trials", "used", "trials_used")
     take("trials", "failed", "trials_failed")
     take("trials", "best #", "best_trial")

@@ -420,12 +420,23 @@ def test_tied_parameters_share_a_cell_and_untied_ones_do_not():
 
 def test_columns_the_table_does_not_know_are_shown_under_their_export_names():
     html_ = calibration_table(_doc([{"moisture_pct": 11.2, "mean_error_pct": 3.0,
-                                     "cohesion_pa_interval_low": 1.5e3, "oos_error_pct": 4.25}]))
+                                     "cohesion_pa_interval_low": 1.5e3, "gap_kpa": 4.25}]))
     cells = _cells(html_)
     assert [c["columns"] for c in cells] == [["moisture_pct"], ["mean_error_pct"], ["cohesion_pa_interval_low"],
-                                             ["oos_error_pct"]]
+                                             ["gap_kpa"]]
     assert [c["value"] for c in cells] == [11.2, 3.0, 1.5e3, 4.25]
-    assert ">cohesion_pa_interval_low<" in html_ and ">oos_error_pct<" in html_
+    assert ">cohesion_pa_interval_low<" in html_ and ">gap_kpa<" in html_
+
+
+def test_standard_errors_out_of_sample_errors_and_intervals_have_their_groups():
+    html_ = calibration_table(_doc([{"moisture_pct": 11.2, "objective": 3.0, "objective_se": 0.5,
+                                     "oos_error_pct": 4.25, "oos_error_se_pct": 0.75, "oos_samples": 3,
+                                     "interval_low_eta": 0.02, "interval_high_eta": 0.09}]))
+    cells = _cells(html_)
+    assert [c["columns"] for c in cells] == [["moisture_pct"], ["objective"], ["objective_se"], ["oos_error_pct"],
+                                             ["oos_error_se_pct"], ["oos_samples"], ["interval_low_eta"],
+                                             ["interval_high_eta"]]
+    assert ">out of sample<" in html_ and ">interval of eta<" in html_
 
 
 def test_format_value():
