@@ -115,3 +115,24 @@ def test_cli_validate_prints_the_error_and_refuses_a_study_never_run(tmp_path):
     assert [r["oos_samples"] for r in rows] == [2, 2]
     status = calib("status", str(path), cwd=tmp_path)
     assert "se unknown" in status.stdout  # one replicate: the standard error is not known
+
+
+def test_a_study_stored_before_replicates_upgrades_resumes_and_exports(tmp_path):
+    from alembic import command
+
+    from calib.store.migrate import alembic_config, current_revision
+    from tests.test_cli import study_doc, write_study
+
+    path = write_study(tmp_path, study_doc(budget=2))
+    assert calib("run", str(path), "-q", cwd=tmp_path).returncode == 0
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    command.downgrade(alembic_config(url), "0003")  # the store as calib left it before replicates
+    assert current_revision(url) == "0003"
+    assert calib("db", "upgrade", str(path), cwd=tmp_path).returncode == 0
+    resumed = calib("run", str(path), "-q", "--budget", "3", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    exported = calib("export", str(path), "--format", "yaml", cwd=tmp_path)
+    assert exported.returncode == 0, exported.stderr
+    rows = yaml.safe_load(exported.stdout)["table"]
+    assert [r["trials_used"] for r in rows] == [3, 3]
+    assert all(r["objective_se"] is None and r["replicates"] == 1 and r["oos_samples"] == 0 for r in rows)
