@@ -18,6 +18,11 @@ Per moisture content:
    standard error) and stored COMPLETE, or FAILED with the reason (a backend
    error, a timeout, a non-finite result).
 
+With ``optimizer.refine``, once a moisture's search has used its budget its
+refine trials follow, one at a time, on the larger box of the refine fidelity
+(its own samples, deposited once per replicate like the search's); what they
+run is :func:`calib.refine.propose` of the stored trials.
+
 Interrupted at any moment (SIGKILL included), the study resumes from the
 store: RUNNING trials keep their number and parameters, their finished runs
 are reused and only the missing loads are run again.
@@ -44,10 +49,11 @@ from typing import Any, Callable
 import numpy as np
 
 from calib import jobs
+from calib import refine as refine_mod
 from calib.envelope import fit_envelope
 from calib.errors import CalibError, ExecutorError, StoreError
 from calib.optimizer import CandidateOptimizer, Observation
-from calib.results import MoistureSummary, observations, summarize
+from calib.results import MoistureSummary, is_refine, observations, search_best, split_trials, summarize
 from calib.scoring import run_tau_kpa, score_replicates
 from calib.shear import Packing, ShearResult, ShearTest, load_key
 from calib.store import TrialState, TrialStore, make_lock_owner
@@ -72,6 +78,7 @@ class _InFlight:
     normal_stress_kpa: float | None = None
     test_key: str | None = None
     replicate: int = 0
+    large: bool = False  # a deposition of the refine fidelity's sample
 
 
 @dataclass
@@ -83,6 +90,7 @@ class _Case:
     sample_keys: list = field(default_factory=list)
     sample_errors: list = field(default_factory=list)  # str | None per replicate
     depositing: set = field(default_factory=set)  # replicates being deposited
+    large: "_Case | None" = None  # the refine fidelity's samples (the same fields), with optimizer.refine
 
     def history(self) -> list[Observation]:
         return observations(self.trials)
@@ -182,6 +190,8 @@ class Calibrator:
         self.inflight: dict[Any, _InFlight] = {}
         self.cases: list[_Case] = []
         self._last_beat = 0.0
+        self.refine_study = study.refine_study() if study.optimizer.refine is not None else None
+        self._proposals: dict[int, refine_mod.Proposal] = {}  # refine trial id -> how it was chosen
 
     # ------------------------------------------------------------------ setup
     def _load_cases(self) -> None:
@@ -194,6 +204,11 @@ class Calibrator:
             c.sample_keys = [deposit_test(self.study, case, r).key() for r in range(k)]
             c.samples = [self.store.load_sample(key) for key in c.sample_keys]
             c.sample_errors = [None] * k
+            if self.refine_study is not None:
+                c.large = _Case(case, None)
+                c.large.sample_keys = [deposit_test(self.refine_study, case, r).key() for r in range(k)]
+                c.large.samples = [self.store.load_sample(key) for key in c.large.sample_keys]
+                c.large.sample_errors = [None] * k
             self.cases.append(c)
 
     def summary(self) -> list[MoistureSummary]:
@@ -208,24 +223,33 @@ class Calibrator:
         b = self.study.backend
         return b.name, dict(b.options), self.timeout.run_s
 
-    def _submit_deposit(self, c: _Case, replicate: int) -> None:
+    def _submit_deposit(self, c: _Case, replicate: int, large: bool = False) -> None:
         name, options, timeout_s = self._backend_args()
-        test = deposit_test(self.study, c.case, replicate)
+        test = deposit_test(self.refine_study if large else self.study, c.case, replicate)
         c.depositing.add(replicate)
-        self._submit(f"deposit:{c.case.moisture_pct}:{replicate}", jobs.deposit, name, options, test.to_dict(), timeout_s,
-                     info=_InFlight("deposit", c.case.moisture_pct, time.monotonic(), replicate=replicate))
+        tag = ":refine" if large else ""
+        self._submit(f"deposit:{c.case.moisture_pct}:{replicate}{tag}", jobs.deposit, name, options, test.to_dict(),
+                     timeout_s, info=_InFlight("deposit", c.case.moisture_pct, time.monotonic(), replicate=replicate,
+                                               large=large))
+
+    def _level(self, c: _Case, trial) -> tuple[_Case, Study]:
+        """The samples and the study (hence fidelity) that ``trial`` runs with: the refine ones for a refine trial."""
+        if c.large is not None and is_refine(trial, self.budget):
+            return c.large, self.refine_study
+        return c, self.study
 
     def _dispatch_trial(self, c: _Case, trial) -> None:
         """Send every (load, replicate) of ``trial`` that has no run yet (reusing identical finished runs)."""
         name, options, timeout_s = self._backend_args()
         have = {(load_key(r.normal_stress_kpa), r.replicate) for r in self.store.runs(trial_id=trial.id)}
         busy = {(load_key(i.normal_stress_kpa), i.replicate) for i in self.inflight.values() if i.trial_id == trial.id}
-        for r, sample in enumerate(c.samples):
+        holder, study = self._level(c, trial)
+        for r, sample in enumerate(holder.samples):
             for point in c.case.points:
                 load = point.normal_stress_kpa
                 if (load_key(load), r) in have or (load_key(load), r) in busy:
                     continue
-                test = self.study.shear_test(c.case, load, dict(trial.params), packing=sample, replicate=r)
+                test = study.shear_test(c.case, load, dict(trial.params), packing=sample, replicate=r)
                 key = test.key()
                 previous = self.store.find_run(key)
                 if previous is not None:  # the exact same test finished before: reuse it
@@ -239,7 +263,10 @@ class Calibrator:
 
     def _propose(self, c: _Case) -> bool:
         """Create and dispatch the next trial of ``c`` if the budget and batch rule allow."""
-        if not c.ready or len(c.trials) >= self.budget:
+        search, refined = split_trials(c.trials, self.budget)
+        if refined or len(search) >= self.budget:  # the search is over (a refine that started ends it for good)
+            return self._propose_refine(c, search, refined)
+        if not c.ready:
             return False
         history = c.history()
         if not c.optimizer.ready(history):
@@ -263,6 +290,28 @@ class Calibrator:
         self._dispatch_trial(c, trial)
         return True
 
+    def _propose_refine(self, c: _Case, search, refined) -> bool:
+        """The next refine trial of ``c`` (optimizer.refine), once every earlier trial has finished."""
+        spec = self.study.optimizer.refine
+        if spec is None or len(refined) >= spec.trials or not c.large.ready:
+            return False
+        if not all(t.state.is_finished() for t in c.trials) or search_best(search) is None:
+            return False
+        proposal = refine_mod.propose(self.study, c.case, search, refined)
+        trial = self.store.create_trial(self.study_id, c.case.moisture_pct, proposal.params, number=len(c.trials))
+        self._proposals[trial.id] = proposal
+        c.trials.append(trial)
+        self._dispatch_trial(c, trial)
+        return True
+
+    def _marker(self, c: _Case, trial) -> dict[str, Any] | None:
+        """What a refine trial's details carry (None for a search trial): see :func:`calib.refine.details`."""
+        if c.large is None or not is_refine(trial, self.budget):
+            return None
+        search, refined = split_trials([t for t in c.trials if t.number < trial.number], self.budget)
+        proposal = self._proposals.get(trial.id) or refine_mod.propose(self.study, c.case, search, refined)
+        return refine_mod.details(self.study, proposal)
+
     # ------------------------------------------------------------------ results
     def _case(self, moisture_pct: float) -> _Case:
         return next(c for c in self.cases if c.case.moisture_pct == moisture_pct)
@@ -276,7 +325,7 @@ class Calibrator:
         if failed:
             on = (lambda r: f" on replicate {r.replicate}") if k > 1 else (lambda r: "")
             reason = "; ".join(f"{r.normal_stress_kpa:g} kPa{on(r)}: {r.error}" for r in failed)
-            self.store.finish_trial(trial.id, TrialState.FAILED, error=reason)
+            self.store.finish_trial(trial.id, TrialState.FAILED, error=reason, details=self._marker(c, trial))
         else:
             self._score_and_finish(c, trial, runs)
         c.trials = self.store.trials(self.study_id, c.case.moisture_pct)
@@ -291,8 +340,10 @@ class Calibrator:
         try:
             value, se, details = score(self.study, c.case, taus)
         except ValueError as exc:  # a smoothed peak that cannot be read, a non-finite tau
-            self.store.finish_trial(trial.id, TrialState.FAILED, error=f"cannot score: {exc}")
+            self.store.finish_trial(trial.id, TrialState.FAILED, error=f"cannot score: {exc}",
+                                    details=self._marker(c, trial))
             return
+        details.update(self._marker(c, trial) or {})
         if math.isfinite(value):
             self.store.finish_trial(trial.id, TrialState.COMPLETE, objective=value, details=details, objective_se=se)
         else:
@@ -303,17 +354,18 @@ class Calibrator:
         c = self._case(info.moisture_pct)
         if info.kind == "deposit":
             r = info.replicate
-            c.depositing.discard(r)
+            h = c.large if info.large else c  # the samples of the refine fidelity, or of the search
+            h.depositing.discard(r)
             if payload is not None and payload.get("ok"):
-                c.samples[r] = Packing.from_dict(payload["packing"])
-                self.store.save_sample(c.sample_keys[r], self.study_id, c.case.moisture_pct, c.samples[r])
-                c.sample_errors[r] = None
+                h.samples[r] = Packing.from_dict(payload["packing"])
+                self.store.save_sample(h.sample_keys[r], self.study_id, c.case.moisture_pct, h.samples[r])
+                h.sample_errors[r] = None
             else:
-                c.sample_errors[r] = error or payload.get("error", "deposition failed")
-                self.store.record_deposit_failure(c.sample_keys[r], self.study_id, c.case.moisture_pct,
-                                                  c.sample_errors[r])
-                log.error("moisture %g: deposition of replicate %d failed: %s", c.case.moisture_pct, r,
-                          c.sample_errors[r])
+                h.sample_errors[r] = error or payload.get("error", "deposition failed")
+                self.store.record_deposit_failure(h.sample_keys[r], self.study_id, c.case.moisture_pct,
+                                                  h.sample_errors[r])
+                log.error("moisture %g: deposition of replicate %d%s failed: %s", c.case.moisture_pct, r,
+                          " at the refine fidelity (no refine trials)" if info.large else "", h.sample_errors[r])
             return
         name = self.study.backend.name
         trial = next(t for t in c.trials if t.id == info.trial_id)
@@ -412,12 +464,13 @@ class Calibrator:
 
     def _fill(self) -> None:
         for c in self.cases:
-            for r, sample in enumerate(c.samples):
-                if sample is None and r not in c.depositing and c.sample_errors[r] is None:
-                    self._submit_deposit(c, r)
-            if c.ready:
-                for t in c.trials:  # a sample that just arrived: dispatch trials waiting for it
-                    if t.state is TrialState.RUNNING and not any(i.trial_id == t.id for i in self.inflight.values()):
+            for h in (c, c.large) if c.large is not None else (c,):
+                for r, sample in enumerate(h.samples):
+                    if sample is None and r not in h.depositing and h.sample_errors[r] is None:
+                        self._submit_deposit(c, r, large=h is c.large)
+            for t in c.trials:  # a sample that just arrived: dispatch trials waiting for it
+                if t.state is TrialState.RUNNING and not any(i.trial_id == t.id for i in self.inflight.values()):
+                    if self._level(c, t)[0].ready:
                         self._dispatch_trial(c, t)
         progressed = True
         while progressed and self._jobs_running() < self.executor.slots:

@@ -50,6 +50,7 @@ def _print_summary(summaries) -> None:
         best = "-" if s.best_objective is None else f"{s.best_objective:.2f} %"
         if s.best_objective is not None:
             best += f" +- {s.best_objective_se:.2f}" if s.best_objective_se is not None else " (se unknown)"
+            best += f" at {s.best_fidelity} (refine, {s.refined} trials)" if s.best_fidelity else ""
         params = "" if not s.best_params else "  " + ", ".join(f"{k}={v:.4g}" for k, v in s.best_params.items())
         why = _not_run(s)
         extra = f"  {why}" if why else ""

@@ -8,7 +8,13 @@ interval on each searched parameter (``interval_low_<name>`` /
 ``interval_high_<name>``, :mod:`calib.intervals`), the out-of-sample error
 of `calib validate` with its standard error (``oos_error_pct``,
 ``oos_error_se_pct``, ``oos_samples``; empty before validation) and how
-many trials were used. The fits are second-order polynomials of each calibrated parameter
+many trials were used. With ``optimizer.refine`` (:mod:`calib.refine`)
+``fidelity`` names the fidelity the row's trial ran at (the refine fidelity
+once a refine trial finished, else the study's), ``search_error_pct`` is the
+objective of the search's best trial on the study's own (cheap) box and
+``refine_before_error_pct`` that same trial's objective on the large box
+(refine trial 0), so before and after the correction are side by side;
+``trials_used`` counts the refine trials too. The fits are second-order polynomials of each calibrated parameter
 against moisture (lower order when fewer moisture contents are calibrated).
 
 Formats: ``csv`` is the table alone, a plain CSV (``pandas.read_csv`` reads
@@ -71,7 +77,7 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
     import pandas as pd
 
     from calib.intervals import parameter_intervals
-    from calib.results import best_trial
+    from calib.results import best_trial, refine_index, search_best, split_trials, trial_fidelity
     from calib.shear import moisture_key
     from calib.store import TrialState
     from calib.validate import summarize as validation_summary
@@ -115,7 +121,17 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
             objective_se=np.nan if best.objective_se is None else best.objective_se,
             replicates=int(d.get("replicates", 1)),
         )
-        intervals = parameter_intervals(study.parameters, trials, seed=study.optimizer.seed) or {}
+        search, refined = split_trials(trials, study.optimizer.budget)
+        cheap = search_best(search)
+        row.update(
+            fidelity=trial_fidelity(best) or study.fidelity.name,
+            search_error_pct=np.nan if cheap is None else cheap.objective,
+        )
+        if study.optimizer.refine is not None:
+            before = next((t for t in refined if refine_index(t) == 0 and t.objective is not None), None)
+            row["refine_before_error_pct"] = np.nan if before is None else before.objective
+        # the surrogate's interval is of the search's box: refine trials (another box) are left out
+        intervals = parameter_intervals(study.parameters, search, seed=study.optimizer.seed) or {}
         for name in study.parameters.names:
             low, high = intervals.get(name, (np.nan, np.nan))
             row[f"interval_low_{name}"] = low

@@ -29,6 +29,8 @@ class MoistureSummary:
     best_trial: int | None
     sample_error: str | None = None
     best_objective_se: float | None = None  # over replicate samples; None: unknown
+    best_fidelity: str | None = None  # the refine fidelity if the best trial is a refine trial; None: the study's
+    refined: int = 0  # finished refine trials (optimizer.refine)
 
     @property
     def calibrated(self) -> bool:
@@ -36,27 +38,78 @@ class MoistureSummary:
         return self.best_trial is not None
 
 
+def refine_index(trial: TrialRecord) -> int | None:
+    """k of a finished refine trial (``optimizer.refine``, :mod:`calib.refine`), from its details; else None."""
+    k = (trial.details or {}).get("refine")
+    return None if k is None else int(k)
+
+
+def is_refine(trial: TrialRecord, budget: int | None = None) -> bool:
+    """Whether ``trial`` is a refine trial: its details say so (written when it finishes), or, still
+    RUNNING without details, its number is at or beyond the search ``budget`` (refine trials are
+    numbered after it)."""
+    if refine_index(trial) is not None:
+        return True
+    return budget is not None and trial.details is None and trial.state is TrialState.RUNNING and trial.number >= budget
+
+
+def split_trials(trials: Iterable[TrialRecord], budget: int | None = None
+                 ) -> tuple[list[TrialRecord], list[TrialRecord]]:
+    """(search trials, refine trials), each in number order; see :func:`is_refine`."""
+    search: list[TrialRecord] = []
+    refine: list[TrialRecord] = []
+    for t in trials:
+        (refine if is_refine(t, budget) else search).append(t)
+    return search, refine
+
+
+def trial_fidelity(trial: TrialRecord) -> str | None:
+    """The fidelity a refine trial ran at (its details); None for a search trial (the study's fidelity)."""
+    return (trial.details or {}).get("fidelity") if refine_index(trial) is not None else None
+
+
 def observations(trials: Iterable[TrialRecord]) -> list[Observation]:
-    """Stored trials (in number order) as the optimiser sees them."""
+    """Stored search trials (in number order) as the optimiser sees them.
+
+    Refine trials are left out: they ran on another box, and the search's
+    surrogate models the study's own fidelity.
+    """
     return [Observation(dict(t.params), t.objective if t.state is TrialState.COMPLETE else None, t.state.is_finished(),
                         t.objective_se if t.state is TrialState.COMPLETE else None)
-            for t in trials]
+            for t in trials if refine_index(t) is None]
 
 
-def best_trial(trials: Iterable[TrialRecord]) -> TrialRecord | None:
-    """The COMPLETE trial with the lowest objective (the earliest on a tie), or None."""
+def _lowest(trials: Iterable[TrialRecord]) -> TrialRecord | None:
     done = [t for t in trials if t.state is TrialState.COMPLETE and t.objective is not None]
     return min(done, key=lambda t: (t.objective, t.number)) if done else None
 
 
+def best_trial(trials: Iterable[TrialRecord]) -> TrialRecord | None:
+    """The calibrated trial: the COMPLETE trial with the lowest objective (the earliest on a tie), or None.
+
+    Once a refine trial has finished, the best is taken among the refine
+    trials only: their objective is the large box's error, and a large-box
+    answer replaces the cheap one.
+    """
+    trials = list(trials)
+    refined = _lowest(t for t in trials if refine_index(t) is not None)
+    return refined if refined is not None else _lowest(trials)
+
+
+def search_best(trials: Iterable[TrialRecord]) -> TrialRecord | None:
+    """The best search trial (the study's own fidelity), refine trials left out."""
+    return _lowest(t for t in trials if refine_index(t) is None)
+
+
 def summarize(moisture_pct: float, trials: Sequence[TrialRecord], budget: int,
               sample_error: str | None = None) -> MoistureSummary:
-    """Counts and best trial of one moisture content."""
+    """Counts (of the search trials; refine trials in ``refined``) and best trial of one moisture content."""
     best = best_trial(trials)
+    search, refine = split_trials(trials, budget)
     return MoistureSummary(
         moisture_pct,
-        complete=sum(t.state is TrialState.COMPLETE and t.objective is not None for t in trials),
-        failed=sum(t.state is TrialState.FAILED for t in trials),
+        complete=sum(t.state is TrialState.COMPLETE and t.objective is not None for t in search),
+        failed=sum(t.state is TrialState.FAILED for t in search),
         running=sum(t.state is TrialState.RUNNING for t in trials),
         budget=budget,
         best_objective=None if best is None else best.objective,
@@ -64,6 +117,8 @@ def summarize(moisture_pct: float, trials: Sequence[TrialRecord], budget: int,
         best_trial=None if best is None else best.number,
         sample_error=sample_error,
         best_objective_se=None if best is None else best.objective_se,
+        best_fidelity=None if best is None else trial_fidelity(best),
+        refined=sum(t.state.is_finished() for t in refine),
     )
 
 

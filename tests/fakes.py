@@ -40,10 +40,17 @@ def sample_offset(seed: int, normal_stress_kpa: float) -> float:
     return float(np.random.default_rng([seed, int(round(normal_stress_kpa * 1000))]).standard_normal())
 
 
+def box_factor(box_bias: float, box_scale: float) -> float:
+    """tau at ``box_scale`` over tau on the full box: 1 + box_bias at the smoke box (0.25), 1 at scale 1,
+    linear in 1 / box_scale between (option ``box_bias``)."""
+    return 1.0 + box_bias * (1.0 / box_scale - 1.0) / 3.0
+
+
 class AnalyticBackend(Backend):
     name = "analytic"
     supported_effects = frozenset()
-    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit", "seed_noise_kpa"}
+    option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit", "seed_noise_kpa",
+                                                "box_bias"}
 
     def _simulate(self, test: ShearTest, workdir: Path) -> ShearResult:
         p = test.particle
@@ -55,6 +62,8 @@ class AnalyticBackend(Backend):
         tau = analytic_tau_kpa(test.normal_stress_kpa, p.cohesion_normal_pa, p.eta_roll)
         if self.options.get("seed_noise_kpa"):  # a sample's own offset: the same for every candidate on it
             tau += float(self.options["seed_noise_kpa"]) * sample_offset(test.seed, test.normal_stress_kpa)
+        if self.options.get("box_bias"):  # a small box overstates tau, like the real engine's 11-38 %
+            tau *= box_factor(float(self.options["box_bias"]), test.fidelity.box_scale)
         if self.options.get("sleep_s"):
             time.sleep(float(self.options["sleep_s"]))
         x = np.linspace(0.0, 3.0, 31)

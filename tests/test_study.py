@@ -416,6 +416,18 @@ MALFORMED = [
     ("peak-statistic", _set("peak", {"statistic": "mean"}), ["peak.statistic must be one of max, smoothed"]),
     ("validation-zero", _set("validation", {"samples": 0}), ["validation.samples must be >= 1, got 0"]),
     ("share-text", _set("optimizer.share_moistures", "yes"), ["optimizer.share_moistures must be"]),
+    ("refine-same-box", _set("optimizer.refine", {"fidelity": "quick", "trials": 2}),
+     ["optimizer.refine.fidelity has box_scale 0.35, not larger than backend.fidelity's 0.35"]),
+    ("refine-smaller-box", _set("optimizer.refine", {"fidelity": "smoke", "trials": 2}),
+     ["optimizer.refine.fidelity has box_scale 0.25, not larger than backend.fidelity's 0.35"]),
+    ("refine-trials-zero", _set("optimizer.refine", {"fidelity": "medium", "trials": 0}),
+     ["optimizer.refine.trials must be >= 1, got 0"]),
+    ("refine-trials-missing", _set("optimizer.refine", {"fidelity": "medium"}), ["optimizer.refine.trials is required"]),
+    ("refine-fidelity-missing", _set("optimizer.refine", {"trials": 2}), ["optimizer.refine.fidelity is required"]),
+    ("refine-preset", _set("optimizer.refine", {"fidelity": "huge", "trials": 2}),
+     ["optimizer.refine.fidelity: unknown preset 'huge'"]),
+    ("refine-key", _set("optimizer.refine", {"fidelity": "medium", "trial": 2}),
+     ["unknown key optimizer.refine.trial", "did you mean 'trials'?"]),
 ]
 
 

@@ -94,7 +94,7 @@ def test_the_tables_cover_the_model() -> None:
     fields = lambda cls: {f.name for f in dataclasses.fields(cls)}  # noqa: E731
     assert {f.name for f in sections.EFFECTS_FIELDS} == fields(Effects)
     assert {f.name for f in sections.WALL_FIELDS} == fields(WallMaterial)
-    assert {f.name for f in sections.OPTIMIZER_FIELDS} == fields(OptimizerSpec)
+    assert {f.name for f in sections.OPTIMIZER_FIELDS} | set(sections.OPTIMIZER_OWN) == fields(OptimizerSpec)
     assert {f.name for f in sections.MATERIAL_FIELDS} <= fields(ParticleMaterial)
     assert fields(BoxGeometry) <= {f.name for f in sections.APPARATUS_FIELDS}
     schema = json_schema()

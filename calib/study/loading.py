@@ -144,4 +144,5 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
     physics.check_depositable(
         ctx, particle, box, study.fidelity, "backend.fidelity", cases, where, parameters, backend.timestep
     )
+    sections.check_refine(ctx, study, where)
     return study

@@ -134,14 +134,29 @@ class Study:
         """One test per lab load of ``case``, in order of normal stress."""
         return [self.shear_test(case, p.normal_stress_kpa, values) for p in case.points]
 
+    def refine_study(self) -> "Study":
+        """This study at the refine fidelity (``optimizer.refine``), for the refine trials' tests and samples.
+
+        The apparatus' shear speed and distance apply as they do to :attr:`fidelity`.
+
+        Raises:
+            StudyError: the study has no ``optimizer.refine``.
+        """
+        refine = self.optimizer.refine
+        if refine is None:
+            raise StudyError(f"study '{self.name}' has no optimizer.refine")
+        return dataclasses.replace(self, backend=dataclasses.replace(self.backend, fidelity=refine.fidelity),
+                                   optimizer=dataclasses.replace(self.optimizer, refine=None))
+
     # ------------------------------------------------------------------ identity
     def spec(self) -> dict[str, Any]:
         """Everything that changes results, as canonical JSON-able data.
 
         Lab data are inlined (no file paths). Left out because they may change
         between runs without changing any result: storage_url, executor,
-        optimizer.budget, backend.timeout_s, backend.threads, description,
-        validation (it runs after the search and keeps its runs apart).
+        optimizer.budget, optimizer.refine.trials, backend.timeout_s,
+        backend.threads, description, validation (it runs after the search and
+        keeps its runs apart).
         """
         particle = {
             k: getattr(self.particle, k)
@@ -149,6 +164,11 @@ class Study:
         }
         optimizer = dataclasses.asdict(self.optimizer)
         optimizer.pop("budget")
+        # the refine section only when present (a study without one keeps its spec hash), and of it only the
+        # fidelity: like the budget, more refine trials continue the same sequence
+        optimizer.pop("refine")
+        if self.optimizer.refine is not None:
+            optimizer["refine"] = {"fidelity": dataclasses.asdict(self.refine_study().fidelity)}
         return {
             "spec_version": SPEC_VERSION,
             "name": self.name,
@@ -215,6 +235,11 @@ class Study:
                 physics.check_box(Ctx("override"), self.particle, self.box, fid, "--fidelity")
                 physics.check_timestep_factor(Ctx("override"), fid, "--fidelity")
                 backend["fidelity"] = fid
+                refine = self.optimizer.refine
+                if refine is not None and not refine.fidelity.box_scale > fid.box_scale:
+                    raise StudyError(f"--fidelity {fid.name}: box_scale {fid.box_scale:g} is not below "
+                                     f"optimizer.refine.fidelity's {refine.fidelity.box_scale:g}; the search must run "
+                                     f"on the smaller box: pick a smaller fidelity or change optimizer.refine.fidelity")
                 if self.peak.statistic == "smoothed" and not self.peak.window_mm < fid.shear_distance_mm:
                     raise StudyError(f"--fidelity {fid.name}: its shear distance {fid.shear_distance_mm:g} mm is not above "
                                      f"peak.window_mm ({self.peak.window_mm:g} mm); narrow the window or pick another fidelity")
@@ -225,7 +250,9 @@ class Study:
                 raise StudyError(f"unknown study override '{key}'{hint(key, choices)}")
         if opt:
             merged = {**dataclasses.asdict(self.optimizer), **opt}
-            top["optimizer"] = sections.parse_optimizer(Ctx("override"), merged, "optimizer")
+            merged.pop("refine")  # already a parsed RefineSpec: kept as it is
+            parsed = sections.parse_optimizer(Ctx("override"), merged, "optimizer")
+            top["optimizer"] = dataclasses.replace(parsed, refine=self.optimizer.refine)
         if exe:
             merged = {**dataclasses.asdict(self.executor), **exe}
             top["executor"] = sections.parse_executor(Ctx("override"), merged, "executor")

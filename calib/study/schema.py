@@ -46,6 +46,9 @@ def field_schema(f: Field, nullable: bool | None = None) -> dict[str, Any]:
         s = {"type": ["integer"]}
         if f.minimum is not None:
             s["minimum"] = f.minimum
+        if f.choices:  # or one of these words
+            s["type"] = ["integer", "string"]
+            s["pattern"] = "^(" + "|".join(f.choices) + ")$"
     elif f.kind == "boolean":
         s = {"type": ["boolean"]}
     elif f.kind == "string":
@@ -218,7 +221,12 @@ def json_schema() -> dict[str, Any]:
             "lab": lab,
             "parameters": parameters,
             "objective": {"enum": [*OBJECTIVES, None], "description": "how the relative errors of Eq. 25 over the loads combine"},
-            "optimizer": section_schema(sections.OPTIMIZER_FIELDS, description="the Bayesian optimiser", nullable=True),
+            "optimizer": section_schema(sections.OPTIMIZER_FIELDS, {"refine": {
+                **section_schema(sections.REFINE_FIELDS, {"fidelity": _fidelity_schema()}),
+                "required": ["fidelity", "trials"],
+                "description": "after each moisture's budget, `trials` more trials on the larger box of `fidelity` "
+                               "(box_scale above backend.fidelity's), correcting the cheap result by output space mapping"}},
+                description="the Bayesian optimiser", nullable=True),
             "backend": backend,
             "executor": section_schema(sections.EXECUTOR_FIELDS, description="where the simulations run", nullable=True),
             "storage": {"type": "string", "minLength": 1, "description": "SQLAlchemy URL of the trial store (default sqlite:///<study>.db beside the file)"},

@@ -39,6 +39,7 @@ from calib.study.specs import (
     OptimizerSpec,
     ParameterSpace,
     PeakSpec,
+    RefineSpec,
     ValidationSpec,
     YoungModulusMoisture,
 )
@@ -106,6 +107,12 @@ OPTIMIZER_FIELDS = (
           "surrogate over moisture x parameters fitted on every moisture's settled trials (the parameters move "
           "smoothly with moisture); proposal k waits until every moisture has settled trials 0 .. k - batch_size"),
 )
+OPTIMIZER_OWN = ("refine",)  # read by _parse_refine
+REFINE_FIELDS = (
+    Field("trials", "integer", "trials per moisture content at the refine fidelity, after the search budget", minimum=1,
+          required=True),
+)
+REFINE_OWN = ("fidelity",)  # a preset name or a mapping, read by calib.fidelity.resolve
 BACKEND_FIELDS = (
     Field("timeout_s", "number", "time limit of one simulation [s]", positive=True),
     Field("seed", "integer", "sample seed (one sample per moisture content)", minimum=0),
@@ -273,9 +280,45 @@ def parse_optimizer(ctx: Ctx, node: Any, p: str) -> OptimizerSpec:
             f"{p}.initial_point_generator",
             "is 'random', which does not continue its sequence on resume; use lhs (the default), sobol, halton, hammersly or grid",
         )
-    spec = dataclasses.replace(OptimizerSpec(), **read_fields(ctx, node, p, OPTIMIZER_FIELDS))
+    values = read_fields(ctx, node, p, OPTIMIZER_FIELDS, extra=OPTIMIZER_OWN)
+    if "refine" in values:
+        values["refine"] = _parse_refine(ctx, values["refine"], f"{p}.refine")
+    spec = dataclasses.replace(OptimizerSpec(), **values)
     check_initial_points(ctx, spec, p)
     return spec
+
+
+def _parse_refine(ctx: Ctx, node: Any, p: str) -> RefineSpec:
+    """``optimizer.refine: {fidelity: NAME_OR_MAPPING, trials: N}`` (both required)."""
+    r = read_fields(ctx, node, p, REFINE_FIELDS, extra=REFINE_OWN)
+    if r.get("fidelity") is None:
+        raise StudyError(f"{ctx.label}: {p}.fidelity is required but missing (a fidelity preset with a larger "
+                         f"box_scale than backend.fidelity's, or a mapping)")
+    return RefineSpec(fidelity_mod.resolve(r["fidelity"], where=ctx.at(f"{p}.fidelity")), r["trials"])
+
+
+def check_refine(ctx: Ctx, study: Any, where: Any, p: str = "optimizer.refine") -> None:
+    """The refine fidelity is a larger box than the search's, and a sample forms and shears there.
+
+    ``study``: the :class:`~calib.study.model.Study` being built; ``where``:
+    the lab section's places of each moisture (for the time-step messages).
+    """
+    from calib.study import physics
+
+    refine = study.optimizer.refine
+    if refine is None:
+        return
+    search, large = study.fidelity, refine.fidelity
+    if not large.box_scale > search.box_scale:
+        raise ctx.fail(f"{p}.fidelity", f"has box_scale {large.box_scale:g}, not larger than backend.fidelity's "
+                       f"{search.box_scale:g} ({search.name}); the refine trials correct the search on a larger box: "
+                       f"give a preset or box_scale above {search.box_scale:g}")
+    physics.check_depositable(ctx, study.particle, study.box, large, f"{p}.fidelity", study.moistures, where,
+                              study.parameters, study.backend.timestep)
+    distance = study.refine_study().fidelity.shear_distance_mm
+    if study.peak.statistic == "smoothed" and not study.peak.window_mm < distance:
+        raise ctx.fail(f"{p}.fidelity", f"shears {distance:g} mm, not more than peak.window_mm "
+                       f"({study.peak.window_mm:g} mm); narrow the window or pick another refine fidelity")
 
 
 def check_initial_points(ctx: Ctx, spec: OptimizerSpec, p: str = "optimizer") -> None:

@@ -106,6 +106,19 @@ class ParameterSpace:
 
 
 @dataclass(frozen=True)
+class RefineSpec:
+    """``optimizer.refine``: after a moisture's search budget, ``trials`` more trials at a larger box.
+
+    The search runs at the study's (cheap) fidelity; the refine trials run at
+    ``fidelity``, whose box_scale must be larger, and correct the cheap result
+    by output space mapping (see :mod:`calib.refine`).
+    """
+
+    fidelity: Fidelity
+    trials: int = 3
+
+
+@dataclass(frozen=True)
 class OptimizerSpec:
     """How candidates are proposed for each moisture content.
 
@@ -125,6 +138,7 @@ class OptimizerSpec:
     batch_size: int = 1
     initial_point_generator: str = "lhs"
     share_moistures: bool = False  # one surrogate over moisture x parameters (see calib.optimizer)
+    refine: RefineSpec | None = None  # multi-fidelity refine after the budget (see calib.refine)
 
 
 def _default_fidelity() -> Fidelity:
