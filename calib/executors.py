@@ -32,6 +32,10 @@ Contract of every :class:`Executor`:
   deadline counts from.
 * **Orphans.** A local worker whose coordinator died (``kill -9``) notices
   within a second (its parent pid changes) and exits, even mid-job.
+* **Cores.** A worker learns how many cores each of its jobs may use (the
+  machine's cores over the executor's workers, at least 1) from the
+  environment variable :data:`CORES_PER_JOB_ENV`; a job with ``threads:
+  auto`` takes that many threads (:func:`calib.jobs.job_threads`).
 * **Order.** Jobs start in submission order (a resubmitted job goes first);
   they finish in whatever order they finish. Which candidate runs on which
   worker is not recorded in results, so results do not depend on the number of
@@ -62,9 +66,25 @@ from typing import Any, Callable, Iterable
 
 from calib.errors import ExecutorError
 
-__all__ = ["Job", "Executor", "LocalExecutor", "DaskExecutor", "EXECUTORS", "make_executor"]
+__all__ = ["Job", "Executor", "LocalExecutor", "DaskExecutor", "EXECUTORS", "make_executor", "CORES_PER_JOB_ENV"]
 
 log = logging.getLogger(__name__)
+
+#: set in each worker: the cores one job may use (this machine's cores over the executor's workers)
+CORES_PER_JOB_ENV = "CALIB_CORES_PER_JOB"
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def cores_per_job(workers: int) -> int:
+    """The cores each of ``workers`` jobs running at once may use: one per process when they fill the machine."""
+    return max(1, available_cores() // max(1, workers))
 
 
 # --------------------------------------------------------------------------- job handle
@@ -302,11 +322,13 @@ def _exit_when_orphaned(parent_pid: int) -> None:
             os._exit(70)
 
 
-def _worker_main(conn: mpc.Connection) -> None:
+def _worker_main(conn: mpc.Connection, cores: int = 1) -> None:
     """Entry point of a local worker process: run payloads until told to stop.
 
     An empty message, or the coordinator's end of the pipe closing, stops it.
+    ``cores``: what each job may use (:data:`CORES_PER_JOB_ENV`).
     """
+    os.environ[CORES_PER_JOB_ENV] = str(cores)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
     threading.Thread(target=_exit_when_orphaned, args=(os.getppid(),), name="calib-orphan-watch", daemon=True).start()
     try:
@@ -353,9 +375,9 @@ class _Slot:
 
     __slots__ = ("process", "conn", "job", "ready")
 
-    def __init__(self, ctx: Any) -> None:
+    def __init__(self, ctx: Any, cores: int = 1) -> None:
         parent, child = ctx.Pipe(duplex=True)
-        self.process = ctx.Process(target=_worker_main, args=(child,), name="calib-worker", daemon=True)
+        self.process = ctx.Process(target=_worker_main, args=(child, cores), name="calib-worker", daemon=True)
         self.process.start()
         child.close()
         self.conn = parent
@@ -401,6 +423,7 @@ class LocalExecutor(Executor):
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise ExecutorError(f"workers must be an integer >= 1, got {workers!r}")
         self._workers = workers
+        self._cores = cores_per_job(workers)
         self._ctx = multiprocessing.get_context("spawn")
         self._lock = threading.Lock()
         self._queue: collections.deque[Job] = collections.deque()
@@ -410,7 +433,7 @@ class LocalExecutor(Executor):
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)  # a full pipe already means "wake up"
-        self._slots = [_Slot(self._ctx) for _ in range(workers)]
+        self._slots = [_Slot(self._ctx, self._cores) for _ in range(workers)]
         self._manager = threading.Thread(target=self._manage, name="calib-local-executor", daemon=True)
         self._manager.start()
 
@@ -528,7 +551,7 @@ class LocalExecutor(Executor):
                     slot.process.kill()  # SIGKILL also ends a stopped (SIGSTOP) process
                     slot.process.join(timeout=5)
                     slot.conn.close()
-                    self._slots[i] = _Slot(self._ctx)
+                    self._slots[i] = _Slot(self._ctx, self._cores)
                     log.warning("job %r cancelled (%s); its worker was killed and replaced", job.key, job.cancelled)
             job.started = None
             if not job._future.done():
@@ -583,7 +606,7 @@ class LocalExecutor(Executor):
         slot.conn.close()
         job = slot.job
         slot.job = None
-        self._slots[i] = _Slot(self._ctx)
+        self._slots[i] = _Slot(self._ctx, self._cores)
         if job is not None:
             job.started = None
             job._reasons.append(reason)
@@ -716,6 +739,7 @@ class DaskExecutor(Executor):
                     # loopback port instead of 8787 (which another cluster may hold)
                     scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                     silence_logs=logging.ERROR,
+                    env={CORES_PER_JOB_ENV: str(cores_per_job(workers))},  # passed to each worker's nanny
                 )
             self._client = distributed.Client(self._cluster, set_as_default=False)
             self._client.wait_for_workers(workers, timeout=120)

@@ -17,6 +17,9 @@ Python delivers once the engine is back in Python code (between two compiled
 kernel calls). A worker that cannot be reached either way (stopped, stuck
 inside one call) is the coordinator's: its deadline cancels the job and
 replaces the worker.
+
+Threads: a test with ``threads`` < 1 (a study's ``backend.threads: auto``)
+runs on the cores its executor leaves each job (:func:`job_threads`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from typing import Any, Callable, Iterator
 from calib.backends.base import Backend
 from calib.backends.registry import backend_class
 from calib.errors import BackendTimeout
+from calib.executors import CORES_PER_JOB_ENV, available_cores
 from calib.shear import ShearTest
 from calib.timeouts import Timeout
 
@@ -138,11 +142,39 @@ def _guarded(field: str, call: Callable[[Backend], Any], backend_name: str, opti
     return {"ok": True, field: value, "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
 
 
+def job_threads(requested: int) -> int:
+    """The threads of one job: ``requested`` if >= 1; for "auto" (< 1) the cores its executor leaves it.
+
+    A worker of this package's executors knows them (:data:`~calib.executors.CORES_PER_JOB_ENV`:
+    the machine's cores over the workers, so a pool that fills the cores gets one thread per
+    job and a single worker all of them); a worker of a Dask cluster started elsewhere, whose
+    layout is unknown, runs one thread; a job run in the coordinator's own process (no
+    executor) takes every core it may run on.
+    """
+    if requested >= 1:
+        return int(requested)
+    told = os.environ.get(CORES_PER_JOB_ENV, "")
+    if told.isdigit() and int(told) >= 1:
+        return int(told)
+    try:
+        from distributed import get_worker
+
+        get_worker()
+        return 1
+    except (ImportError, ValueError):
+        return available_cores()
+
+
+def _test(test: dict[str, Any]) -> ShearTest:
+    t = ShearTest.from_dict(test)
+    return t if t.threads >= 1 else t.replace(threads=job_threads(t.threads))
+
+
 def run_shear(backend_name: str, options: dict[str, Any], test: dict[str, Any], timeout_s: float | None) -> dict[str, Any]:
     """Run one shear test; return ``{"ok": True, "result": ShearResult dict}`` or the error."""
-    return _guarded("result", lambda b: b.run(ShearTest.from_dict(test)), backend_name, options, timeout_s)
+    return _guarded("result", lambda b: b.run(_test(test)), backend_name, options, timeout_s)
 
 
 def deposit(backend_name: str, options: dict[str, Any], test: dict[str, Any], timeout_s: float | None) -> dict[str, Any]:
     """Deposit the shared sample of one moisture content; return ``{"ok": True, "packing": Packing dict}`` or the error."""
-    return _guarded("packing", lambda b: b.deposit(ShearTest.from_dict(test)), backend_name, options, timeout_s)
+    return _guarded("packing", lambda b: b.deposit(_test(test)), backend_name, options, timeout_s)

@@ -31,6 +31,7 @@ from calib.study.specs import (
     INITIAL_POINT_GENERATORS,
     PEAK_STATISTICS,
     SCALES,
+    THREADS_AUTO,
     VALIDATION_SEED_OFFSET,
     TIMESTEP_SOURCES,
     BackendSpec,
@@ -116,7 +117,9 @@ REFINE_OWN = ("fidelity",)  # a preset name or a mapping, read by calib.fidelity
 BACKEND_FIELDS = (
     Field("timeout_s", "number", "time limit of one simulation [s]", positive=True),
     Field("seed", "integer", "sample seed (one sample per moisture content)", minimum=0),
-    Field("threads", "integer", "engine threads per simulation", minimum=1),
+    Field("threads", "integer", "engine threads per simulation (default 1), or auto: the cores the executor leaves each "
+          "job (its machine's cores over its workers: one thread per job when the workers fill the cores)", minimum=1,
+          choices=("auto",)),
     Field("replicates", "integer", "replicate samples per moisture content, each deposited once and shared by every "
           "candidate (seeds seed .. seed + replicates - 1); a trial is scored on the mean tau per load", minimum=1),
     Field("timestep", "choice", "lab: Table 1's time step per moisture; fidelity: the fidelity's factor of Eq. 23",
@@ -377,7 +380,7 @@ def parse_backend(ctx: Ctx, node: Any) -> BackendSpec:
         options=options,
         timeout_s=b.get("timeout_s", d.timeout_s),
         seed=b.get("seed", d.seed),
-        threads=b.get("threads", d.threads),
+        threads=THREADS_AUTO if b.get("threads") == "auto" else b.get("threads", d.threads),
         timestep=b.get("timestep", d.timestep),
         replicates=_replicates(ctx, b.get("replicates", d.replicates), f"{p}.replicates"),
     )

@@ -145,6 +145,10 @@ def _default_fidelity() -> Fidelity:
     return fidelity_mod.PRESETS["paper"]
 
 
+#: ``backend.threads: auto`` as a ShearTest carries it (threads < 1: chosen by the job)
+THREADS_AUTO = 0
+
+
 @dataclass(frozen=True)
 class BackendSpec:
     """Which backend runs the shear tests, at which fidelity.
@@ -159,7 +163,7 @@ class BackendSpec:
     options: dict = field(default_factory=dict)  # passed to the backend constructor (e.g. cache_dir)
     timeout_s: float = 3600.0
     seed: int = 0  # sample seed (common random numbers: one sample per moisture)
-    threads: int = 1
+    threads: int = 1  # >= 1, or THREADS_AUTO ("auto"): the cores the executor leaves each job (calib.jobs.job_threads)
     timestep: str = "lab"  # "lab" | "fidelity"
     replicates: int = 1  # samples per moisture content (seeds seed .. seed + replicates - 1)
 

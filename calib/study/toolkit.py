@@ -155,7 +155,8 @@ class Field:
 
     ``kind`` is ``number``, ``integer``, ``boolean``, ``string``, ``choice``
     or ``angle`` (degrees in [0, 90)). ``below`` is an exclusive upper bound
-    of a number, ``why`` the reason quoted when it is broken.
+    of a number, ``why`` the reason quoted when it is broken. An ``integer``
+    with ``choices`` also takes those words (``threads: auto``).
     """
 
     name: str
@@ -179,6 +180,12 @@ class Field:
                 raise ctx.fail(path, f"must be in [{low}, {self.below:g}){why}, got {x:g}")
             return x
         if self.kind == "integer":
+            if self.choices and isinstance(value, str):  # an integer or one of these words
+                if value in self.choices:
+                    return value
+                words = " or ".join(self.choices)
+                raise ctx.fail(path, f"must be an integer{'' if self.minimum is None else f' >= {self.minimum}'} or {words}, "
+                                     f"got '{value}'")
             return integer(ctx, value, path, self.minimum)
         if self.kind == "boolean":
             return boolean(ctx, value, path)

@@ -23,9 +23,9 @@ box at the shear speed, sampling the mean force on the upper box over each
 from __future__ import annotations
 
 import math
-import os
 import time
 
+import numba
 import numpy as np
 
 from calib.shear import Packing, ShearResult, ShearTest
@@ -127,20 +127,12 @@ def inertial_number(test: ShearTest, mean_d_m: float) -> float:
 def set_threads(threads: int) -> int:
     """The engine's thread count for the next runs (see ``engine.set_threads``); returns it.
 
-    ``threads`` < 1 ("auto", what a job resolves before it gets here) takes
-    every core this process may run on.
+    ``threads`` < 1 ("auto"; a job of an executor resolves it before, see
+    ``calib.jobs.job_threads``) takes Numba's whole pool (by default every core).
     """
     if int(threads) < 1:
-        threads = available_cores()
+        threads = numba.config.NUMBA_NUM_THREADS
     return engine.set_threads(int(threads))
-
-
-def available_cores() -> int:
-    """Cores this process may run on (its CPU affinity), at least 1."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
@@ -246,6 +238,7 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
         "coordination_end": sim.coordination(),
         "packing_unbalanced_force": float(packing.meta.get("unbalanced_force", float("nan"))),
         "run_s": time.perf_counter() - t_start,
+        "threads": float(engine.get_threads()),
     }
     return ShearResult(
         displacement_mm=d_mm,
