@@ -29,6 +29,14 @@ PRESETS: dict[str, Fidelity] = {
     "medium": Fidelity("medium", box_scale=0.5, shear_speed_mm_s=2.0, shear_distance_mm=4.0,
                        timestep_factor=0.5, mass_scale=10.0, deposit_unbalanced=1e-3,
                        deposit_max_steps=6_000_000, sample_interval_mm=0.1),
+    # the paper's full 60 x 60 x 30 mm box (~21 000 spheres generated) at the quick physics:
+    # the quick preset's mass scaling (x100), shear speed (2.5 mm/s) and timestep factor, which
+    # benchmarks/fidelity.txt measures at -2.5 % in tau_max against the paper's physics on the quick
+    # box; the paper's shear distance (6 mm) and sampling, and deposition like medium/paper (to 1e-3).
+    # Minutes per run (benchmarks/dem_speed.txt), where the paper preset takes hours.
+    "full": Fidelity("full", box_scale=1.0, shear_speed_mm_s=2.5, shear_distance_mm=6.0,
+                     timestep_factor=0.5, mass_scale=100.0, deposit_unbalanced=1e-3,
+                     deposit_max_steps=10_000_000, sample_interval_mm=0.1),
     # the paper: 60 x 60 x 30 mm, ~21 000 spheres, 1 mm/s, real inertia (hours per run)
     "paper": Fidelity("paper", box_scale=1.0, shear_speed_mm_s=1.0, shear_distance_mm=6.0,
                       timestep_factor=0.6, mass_scale=1.0, deposit_unbalanced=1e-3,

@@ -222,7 +222,7 @@ def test_malformed_storage_url_is_one_line(tmp_path: Path, doc: dict) -> None:
 @pytest.mark.parametrize(
     "fidelity, fragment",
     [
-        ({"preset": ["smoke"]}, "backend.fidelity.preset must be a preset name (smoke, quick, medium, paper), got a list ['smoke']"),
+        ({"preset": ["smoke"]}, "backend.fidelity.preset must be a preset name (smoke, quick, medium, full, paper), got a list ['smoke']"),
         ({"preset": "smoke", 1: 0.3}, "backend.fidelity has a key 1 that is not a name; keys are preset, box_scale"),
         ({"preset": "smoke", "box_scale": "big"}, "backend.fidelity.box_scale must be a number, got str 'big'"),
         ({"preset": "smoke", "mass_scale": [1]}, "backend.fidelity.mass_scale must be a number, got a list [1]"),
