@@ -28,7 +28,7 @@ import numpy as np
 from calib import jobs
 from calib.calibrator import deposit_test, run_tau
 from calib.errors import CalibError, ExecutorError, StoreError
-from calib.results import best_trial
+from calib.results import best_trial, trial_fidelity
 from calib.scoring import score_replicates
 from calib.shear import Packing, ShearResult, load_key
 from calib.store import TrialStore
@@ -142,12 +142,16 @@ class Validator:
         return summarize(self.study, self.store, self.study_id, self.samples)
 
     # ------------------------------------------------------------------ internals
+    def _at(self, best) -> Study:
+        """The study at the fidelity ``best`` ran at: the refine fidelity for a refine trial (optimizer.refine)."""
+        return self.study.refine_study() if trial_fidelity(best) is not None else self.study
+
     def _start(self, case, best, seed: int, b) -> None:
         """Submit the deposition of the sample of ``seed`` (or, if stored, its missing runs)."""
-        key = deposit_test(self.study, case, seed=seed).key()
+        key = deposit_test(self._at(best), case, seed=seed).key()
         sample = self.store.load_sample(key)
         if sample is None:
-            test = deposit_test(self.study, case, seed=seed)
+            test = deposit_test(self._at(best), case, seed=seed)
             job = self.executor.submit(f"validate-deposit:{case.moisture_pct}:{seed}", jobs.deposit, b.name,
                                        dict(b.options), test.to_dict(), self.timeout.run_s)
             self.inflight[job] = {"kind": "deposit", "case": case, "best": best, "seed": seed, "key": key}
@@ -160,7 +164,7 @@ class Validator:
         for p in case.points:
             if load_key(p.normal_stress_kpa) in have:
                 continue
-            test = self.study.shear_test(case, p.normal_stress_kpa, dict(best.params), packing=sample, seed=seed)
+            test = self._at(best).shear_test(case, p.normal_stress_kpa, dict(best.params), packing=sample, seed=seed)
             job = self.executor.submit(f"validate:{case.moisture_pct}:{seed}:{p.normal_stress_kpa}", jobs.run_shear,
                                        b.name, dict(b.options), test.to_dict(), self.timeout.run_s)
             self.inflight[job] = {"kind": "run", "case": case, "best": best, "seed": seed,

@@ -203,3 +203,31 @@ def test_status_line_names_the_refine_fidelity(tmp_path, capsys):
     _print_summary([summarize(18.7, trials, BUDGET)])
     line = capsys.readouterr().out
     assert f"trials {BUDGET} done" in line and "at medium (refine, 3 trials)" in line
+
+
+def test_validation_of_a_refined_moisture_runs_on_the_large_box(tmp_path):
+    from calib.validate import validate_study
+
+    study = refine_study(tmp_path)
+    run_study(study, executor=fakes.InlineExecutor())
+    trials, _ = stored(study)
+    best = best_trial(trials)
+    [v] = validate_study(study, samples=2, executor=fakes.InlineExecutor())
+    # the double has no sample noise here: fresh samples give the large-box error of the refined parameters,
+    # where the search's box would give it times the bias
+    assert v.trial_number == best.number
+    assert v.error_pct == pytest.approx(large_box_error(study, best.params), rel=1e-9)
+
+
+def test_the_schema_takes_the_refine_section():
+    import jsonschema
+
+    from calib.study import json_schema
+
+    schema = json_schema()
+    refine = schema["properties"]["optimizer"]["properties"]["refine"]
+    ok = {"fidelity": {"preset": "quick", "box_scale": 0.4}, "trials": 2}
+    jsonschema.validate(ok, refine)
+    for bad in ({"fidelity": "quick", "trials": 0}, {"fidelity": "quick"}, {"trials": 2}, {"fidelity": "huge", "trials": 1}):
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(bad, refine)
