@@ -14,13 +14,20 @@ budget, ``optimizer.refine.trials`` more trials of the same moisture run at
    parameters, fitted on the search's COMPLETE trials (log-scaled parameters
    on a log scale, each mapped to [0, 1]);
 3. a per-load correction ratio ``r_i = tau_large_i / tau_cheap_i(x)`` at the
-   newest COMPLETE refine trial ``x`` (tau_cheap_i the surrogate's mean there,
-   so that the corrected surrogate ``r_i * tau_cheap_i`` passes exactly through
-   the newest large-box point: the zeroth-order consistency of space mapping);
+   best COMPLETE refine trial so far ``x`` (the newest one when it improved;
+   tau_cheap_i the surrogate's mean there, so that the corrected surrogate
+   ``r_i * tau_cheap_i`` passes exactly through that large-box point: the
+   zeroth-order consistency of space mapping);
 4. refine trial ``k >= 1`` runs the parameters that minimise, on the cheap
    surrogate, the study's objective of the Eq. 25 errors of
    ``r_i * tau_cheap_i(x)`` against the lab: the point where the large box is
-   predicted to hit the lab. It runs on the large box, which gives the next ratio.
+   predicted to hit the lab. The minimum is sought within a trust region
+   around ``x`` (each parameter within ``radius`` of it on its range mapped to
+   [0, 1], :data:`RADIUS` at first, doubled after a refine trial that improved
+   on every earlier one, halved after one that did not), because the ratio is
+   only known at ``x`` and the cheap surrogate is poorly informed far from the
+   search's trials. The trial runs on the large box, which gives the next
+   ratio; this repeats until ``trials`` refine trials are done.
 
 The calibrated trial of the moisture is then the refine trial with the
 lowest large-box error (:func:`calib.results.best_trial`). Refine trials are
@@ -60,6 +67,8 @@ MIN_TRIALS = 3
 CANDIDATES = 4096
 #: how many of the best candidates are polished by Nelder-Mead
 POLISHED = 4
+#: the first step's trust region: at most this far from refine trial 0 in each parameter, on [0, 1] per range
+RADIUS = 0.25
 
 
 def _to_unit(space: ParameterSpace, values: dict[str, float]) -> np.ndarray:
@@ -143,6 +152,26 @@ class Proposal:
     params: dict[str, float]
     ratio: list[float] | None  # r_i used (None: the search's best, no correction yet)
     predicted_error_pct: float | None  # the corrected surrogate's objective at params
+    radius: float | None  # the trust region's half-width in the unit cube
+
+
+def trust_region(refine: Sequence[TrialRecord], loads: int) -> tuple[TrialRecord | None, float]:
+    """(centre, half-width) of the next step: the lowest-error COMPLETE refine trial, and a radius that starts at
+    :data:`RADIUS` and, replayed over the refine trials in order, doubles (up to 1) after a trial that improved on
+    every earlier one and halves after one that did not."""
+    centre, radius = None, RADIUS
+    for t in refine:
+        if _taus(t, loads) is None or t.objective is None:
+            if centre is not None:
+                radius /= 2
+            continue
+        if centre is None:
+            centre = t
+        elif t.objective < centre.objective:
+            centre, radius = t, min(1.0, 2 * radius)
+        else:
+            radius /= 2
+    return centre, radius
 
 
 def ratio(surrogate: CheapSurrogate, trial: TrialRecord, loads: int) -> np.ndarray | None:
@@ -167,17 +196,19 @@ def propose(study: Study, case: MoistureCase, search: Sequence[TrialRecord], ref
     best = search_best(search)
     if best is None:
         raise ValueError(f"moisture {case.moisture_pct:g} %: no COMPLETE search trial to refine")
-    start = Proposal(k, dict(best.params), None, None)
+    start = Proposal(k, dict(best.params), None, None, None)
     loads = len(case.points)
-    newest = next((t for t in reversed(refine) if _taus(t, loads) is not None), None)
-    if k == 0 or newest is None:
+    centre, radius = trust_region(refine, loads)
+    if k == 0 or centre is None:
         return start
     seed = _seed(study, case, k)
     try:
         surrogate = CheapSurrogate(study.parameters, search, loads, seed)
     except ValueError:
         return start
-    r = ratio(surrogate, newest, loads)
+    r = ratio(surrogate, centre, loads)
+    lo = np.clip(_to_unit(study.parameters, centre.params) - radius, 0.0, 1.0)
+    hi = np.clip(_to_unit(study.parameters, centre.params) + radius, 0.0, 1.0)
     lab = np.array([p.tau_kpa for p in case.points], dtype=float)
     kind = study.objective
 
@@ -188,20 +219,21 @@ def propose(study: Study, case: MoistureCase, search: Sequence[TrialRecord], ref
     rng = np.random.default_rng(seed)
     n = len(study.parameters.dimensions)
     known = np.array([_to_unit(study.parameters, t.params) for t in [*search, *refine]])
-    cand = np.vstack([rng.uniform(0.0, 1.0, (CANDIDATES, n)), known])
+    known = known[np.all((known >= lo) & (known <= hi), axis=1)]
+    cand = np.vstack([lo + (hi - lo) * rng.uniform(0.0, 1.0, (CANDIDATES, n)), known])
     s = scores(cand)
     order = np.argsort(s, kind="stable")[:POLISHED]
     from scipy.optimize import minimize
 
     best_u, best_s = cand[order[0]], float(s[order[0]])
     for i in order:
-        res = minimize(lambda u: float(scores(np.clip(u, 0.0, 1.0)[None, :])[0]), cand[i], method="Nelder-Mead",
+        res = minimize(lambda u: float(scores(np.clip(u, lo, hi)[None, :])[0]), cand[i], method="Nelder-Mead",
                        options={"xatol": 1e-4, "fatol": 1e-4, "maxiter": 400})
-        u = np.clip(res.x, 0.0, 1.0)
+        u = np.clip(res.x, lo, hi)
         v = float(scores(u[None, :])[0])
         if v < best_s - 1e-12:
             best_u, best_s = u, v
-    return Proposal(k, _from_unit(study.parameters, best_u), [float(x) for x in r], best_s)
+    return Proposal(k, _from_unit(study.parameters, best_u), [float(x) for x in r], best_s, radius)
 
 
 def details(study: Study, proposal: Proposal) -> dict[str, object]:
@@ -210,6 +242,7 @@ def details(study: Study, proposal: Proposal) -> dict[str, object]:
     if proposal.ratio is not None:
         out["refine_ratio"] = list(proposal.ratio)
         out["refine_predicted_error_pct"] = proposal.predicted_error_pct
+        out["refine_radius"] = proposal.radius
     return out
 
 
