@@ -231,3 +231,22 @@ def test_the_schema_takes_the_refine_section():
     for bad in ({"fidelity": "quick", "trials": 0}, {"fidelity": "quick"}, {"trials": 2}, {"fidelity": "huge", "trials": 1}):
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate(bad, refine)
+
+
+def test_the_trust_region_replays_the_refine_trials():
+    from datetime import datetime, timezone
+
+    from calib.refine import RADIUS, trust_region
+    from calib.store import TrialRecord
+
+    def trial(number, objective, state=TrialState.COMPLETE):
+        details = {"tau_sim_kpa": [1.0, 2.0, 3.0], "refine": number} if state is TrialState.COMPLETE else {"refine": number}
+        return TrialRecord(number, 1, 18.7, number, {"cohesion_pa": 1e4, "eta": 0.05}, state, objective, None, details,
+                           datetime.now(timezone.utc), None, None)
+
+    assert trust_region([], 3) == (None, RADIUS)
+    t0, t1, t2, t3 = trial(0, 30.0), trial(1, 20.0), trial(2, 25.0), trial(3, None, TrialState.FAILED)
+    assert trust_region([t0], 3) == (t0, RADIUS)
+    assert trust_region([t0, t1], 3) == (t1, 2 * RADIUS)  # improved: centred there, doubled
+    assert trust_region([t0, t1, t2], 3) == (t1, RADIUS)  # worse: back to the best, halved
+    assert trust_region([t0, t1, t2, t3], 3) == (t1, RADIUS / 2)  # a failed step halves too
