@@ -120,16 +120,41 @@ class Effects:
     rolling_stiffness_basis: str = "ks"  # "ks" (Eq. 15) or "kn" (ref. [12])
     twist_limit_basis: str = "normal"  # "normal" (Eq. 20) or "shear" (ref. [12])
     wall_friction_deg: float | None = None  # None: the steel's friction angle
-    consolidation_cohesion: float = 0.0  # bond strength gain per Pa of normal stress at bonding [-]
+    # consolidation cohesion c [-]: once the normal load is on (end of loading, before shearing)
+    # each intact bond's normal and shear adhesions [N] grow by c x max(Fn, 0), Fn [N] the
+    # contact's normal force at that moment; per bond area r^2: strengths + c x contact pressure
+    consolidation_cohesion: float = 0.0
     # Yade always_use_moment_law=True: rolling/twisting resistance on unbonded contacts too
     # (grain shape resists rolling whether or not a liquid bridge holds); the paper's model
     # and Yade's default keep the moments on bonded contacts only
     rolling_resistance_unbonded: bool = False
+    # packing density: the interparticle friction angle [deg] used while depositing only (steps 1-2;
+    # the sphere-wall angle is the smaller of it and the wall's); None: the particle's own. A lower
+    # angle gives a denser sample; shearing uses the particle's friction_deg
+    deposit_friction_deg: float | None = None
+
+    #: fields added after stores began keying runs and studies by asdict(effects): left out of
+    #: those keys while at their default, so that older runs and studies keep their keys
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("deposit_friction_deg",)
 
     def active(self) -> list[str]:
         """Names of the effects that differ from the paper's model."""
         default = Effects()
         return [f.name for f in dataclasses.fields(self) if getattr(self, f.name) != getattr(default, f.name)]
+
+    def key_dict(self) -> dict[str, Any]:
+        """asdict(self) less the LATER_FIELDS at their default (plus a mark of the consolidation rule
+        when it is on): what the keys of runs and studies hash."""
+        d = dataclasses.asdict(self)
+        default = Effects()
+        for name in self.LATER_FIELDS:
+            if getattr(self, name) == getattr(default, name):
+                d.pop(name)
+        if self.consolidation_cohesion != 0.0:
+            # consolidation cohesion acted at bonding (under gravity) before it acted at the end of
+            # loading: runs and studies with it on under the old rule are not reused
+            d["consolidation_at"] = "end_of_loading"
+        return d
 
 
 # --------------------------------------------------------------------------- packing
@@ -237,6 +262,7 @@ class ShearTest:
         """
         d = self.to_dict()
         d.pop("threads")
+        d["effects"] = self.effects.key_dict()
         d["packing"] = None if self.packing is None else self.packing.digest()
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), default=float)
         return hashlib.sha256(blob.encode()).hexdigest()[:32]

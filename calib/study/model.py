@@ -194,7 +194,7 @@ class Study:
                 **({"replicates": self.backend.replicates} if self.backend.replicates != 1 else {}),
             },
             **({"peak": dataclasses.asdict(self.peak)} if not self.peak.is_default() else {}),
-            "effects": dataclasses.asdict(self.effects),
+            "effects": self.effects.key_dict(),  # effects added later only when set: older studies keep their hash
             "model": CONTACT_MODEL,
             "young_modulus_moisture": None
             if self.young_modulus_moisture is None

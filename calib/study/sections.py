@@ -136,8 +136,12 @@ EFFECTS_FIELDS = (
     Field("rolling_stiffness_basis", "choice", "ks (Eq. 15) or kn (ref. [12])", choices=("ks", "kn")),
     Field("twist_limit_basis", "choice", "normal (Eq. 20) or shear (ref. [12])", choices=("normal", "shear")),
     Field("wall_friction_deg", "angle", "particle-wall friction angle replacing the wall's [deg]"),
-    Field("consolidation_cohesion", "number", "bond strength gain per Pa of normal stress at bonding [-]", nonnegative=True),
+    Field("consolidation_cohesion", "number", "c [-]: at the end of loading each intact bond's normal and shear strengths [N] "
+          "grow by c x its normal force [N] then (per bond area: c x the contact pressure under the applied load)",
+          nonnegative=True),
     Field("rolling_resistance_unbonded", "boolean", "rolling/twisting resistance on unbonded contacts too (Yade always_use_moment_law)"),
+    Field("deposit_friction_deg", "angle", "interparticle friction angle while depositing only [deg] (packing density: "
+          "lower gives a denser sample); default the particle's"),
 )  # fmt: skip
 EFFECTS_OWN = ("young_modulus_moisture",)
 YOUNG_FIELDS = (

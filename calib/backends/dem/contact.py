@@ -60,7 +60,7 @@ P_TWIST_SHEAR = 9  # 1: twisting limit eta_tw R |Fs| (effect twist_limit_basis="
 P_REFORM = 10  # 1: bond new contacts as they form (setCohesionOnNewContacts)
 P_SCOH = 11  # sigma_coh [Pa]
 P_TCOH = 12  # tau_coh [Pa]
-P_CONSOL = 13  # consolidation cohesion coefficient c [-]
+P_CONSOL = 13  # consolidation cohesion c [-]: bond strength gain per N of normal force at the end of loading
 P_EW = 14  # wall Young's modulus [Pa]
 P_NUW = 15  # wall ks/kn ratio
 P_TANPHIW = 16  # tan of the sphere-wall friction angle (min of both, as Yade)
@@ -102,22 +102,34 @@ def pair_stiffness(Ri, Rj, P):
 
 
 @njit(cache=CACHE)
-def adhesions(Ri, Rj, Fn, scoh, tcoh, consol):
+def adhesions(Ri, Rj, scoh, tcoh):
     """Adhesions of a new bond (Eqs. 10-11): (exists, normal, shear).
 
-    normal = sigma_coh r^2 + c max(Fn, 0), shear = tau_coh r^2 + c max(Fn, 0)
-    (consolidation cohesion: the bond's strengths grow by c times the contact
-    pressure Fn / r^2 at bonding). Yade 2023.02a's CohFrictPhys has no
-    rolling or twisting adhesion: a bond's moments are limited by eta R |Fn|
-    like any contact's. A bond without any strength is not made.
+    normal = sigma_coh r^2, shear = tau_coh r^2 with r = min(Ri, Rj). Yade
+    2023.02a's CohFrictPhys has no rolling or twisting adhesion: a bond's
+    moments are limited by eta R |Fn| like any contact's. A bond without any
+    strength is not made. (Consolidation cohesion strengthens bonds later,
+    once the normal load is on: see ``consolidated``.)
     """
     r = min(Ri, Rj)
-    gain = consol * max(Fn, 0.0)
-    an = scoh * r * r + gain  # Eq. 10
-    as_ = tcoh * r * r + gain  # Eq. 11
+    an = scoh * r * r  # Eq. 10
+    as_ = tcoh * r * r  # Eq. 11
     if an <= 0.0 and as_ <= 0.0:
         return False, 0.0, 0.0
     return True, an, as_
+
+
+@njit(cache=CACHE)
+def consolidated(an, as_, Fn, consol):
+    """Effect consolidation_cohesion: a bond's adhesions after consolidation.
+
+    normal' = normal + c max(Fn, 0), shear' = shear + c max(Fn, 0) [N], with
+    Fn the contact's normal force [N] once the normal load is on and c [-]
+    the effect's coefficient: per unit bond area r^2, the strengths grow by
+    c times the contact pressure Fn / r^2 the bond was consolidated under.
+    """
+    gain = consol * max(Fn, 0.0)
+    return an + gain, as_ + gain
 
 
 @njit(cache=CACHE)
@@ -167,7 +179,6 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
     twist_shear = P[P_TWIST_SHEAR] > 0.0
     scoh = P[P_SCOH]
     tcoh = P[P_TCOH]
-    consol = P[P_CONSOL]
     moment_always = P[P_MOMENT_ALWAYS] > 0.0
     for p in prange(npairs):
         i = pi[p]
@@ -200,7 +211,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                 nprev[p, 1] = ny
                 nprev[p, 2] = nz
                 if reform:  # setCohesionOnNewContacts
-                    made, an, as_ = adhesions(Ri, Rj, kn * un, scoh, tcoh, consol)
+                    made, an, as_ = adhesions(Ri, Rj, scoh, tcoh)
                     if made:
                         bonded[p] = 1
                         nform[p] += 1
@@ -346,7 +357,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
 
 @njit(cache=CACHE)
 def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
-    """setCohesionNow: bond every touching particle pair (Fn = kn un at bonding)."""
+    """setCohesionNow: bond every touching particle pair (Eqs. 10-11)."""
     made = 0
     for p in range(npairs):
         i = pi[p]
@@ -356,8 +367,7 @@ def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
         dz = pos[j, 2] - pos[i, 2]
         un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
         if active[p] == 1 and un > 0.0:
-            kn, ks, kr, ktw = pair_stiffness(rad[i], rad[j], P)
-            ok, an, as_ = adhesions(rad[i], rad[j], kn * un, P[P_SCOH], P[P_TCOH], P[P_CONSOL])
+            ok, an, as_ = adhesions(rad[i], rad[j], P[P_SCOH], P[P_TCOH])
             if ok:
                 if bonded[p] == 0:
                     nform[p] += 1
@@ -366,6 +376,33 @@ def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
                 adh[p, 1] = as_
                 made += 1
     return made
+
+
+@njit(cache=CACHE)
+def consolidate(npairs, pi, pj, pos, rad, P, active, bonded, adh):
+    """Effect consolidation_cohesion: strengthen every intact bond by c times its
+    present normal force (``consolidated``); called once, at the end of loading.
+
+    Bonds are not made by it: a contact without a bond stays unbonded. Returns
+    the number of bonds strengthened.
+    """
+    consol = P[P_CONSOL]
+    done = 0
+    for p in range(npairs):
+        if active[p] != 1 or bonded[p] != 1:
+            continue
+        i = pi[p]
+        j = pj[p]
+        dx = pos[j, 0] - pos[i, 0]
+        dy = pos[j, 1] - pos[i, 1]
+        dz = pos[j, 2] - pos[i, 2]
+        un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
+        kn, ks, kr, ktw = pair_stiffness(rad[i], rad[j], P)
+        an, as_ = consolidated(adh[p, 0], adh[p, 1], kn * un, consol)
+        adh[p, 0] = an
+        adh[p, 1] = as_
+        done += 1
+    return done
 
 
 def new_params() -> np.ndarray:

@@ -15,7 +15,9 @@ direction, z up. Walls (steel, see ``walls``):
 * load plate: an infinite horizontal plane, massless, servo-controlled.
 
 Steps: 3. bond touching pairs (setCohesionNow); 4. servo the plate down to
-sigma_load until the force holds and the sample is at rest; 5. move the lower
+sigma_load until the force holds and the sample is at rest (then, under the
+effect consolidation_cohesion, every intact bond gains c times its normal
+force); 5. move the lower
 box at the shear speed, sampling the mean force on the upper box over each
 ``sample_interval_mm``.
 """
@@ -54,14 +56,21 @@ def timestep(test: ShearTest, rad_m: np.ndarray, mass_scale: float | None = None
 
 
 def make_params(test: ShearTest, dt: float, *, eta_r: float | None = None, eta_tw: float | None = None,
-                cohesion: bool = True, effects: bool = True, damping: float | None = None) -> np.ndarray:
-    """The kernel parameter vector for ``test``."""
+                cohesion: bool = True, effects: bool = True, damping: float | None = None,
+                friction_deg: float | None = None) -> np.ndarray:
+    """The kernel parameter vector for ``test``.
+
+    ``friction_deg`` replaces the particle friction angle (deposition under the
+    effect ``deposit_friction_deg``); the sphere-wall angle is then the smaller
+    of it and the wall's, as Yade takes it.
+    """
     p = test.particle
     e = test.effects
     P = C.new_params()
     P[C.P_E] = p.young_pa
     P[C.P_NU] = p.stiffness_ratio
-    P[C.P_TANPHI] = math.tan(math.radians(p.friction_deg))
+    phi = p.friction_deg if friction_deg is None else friction_deg
+    P[C.P_TANPHI] = math.tan(math.radians(phi))
     P[C.P_ETAR] = p.eta_roll if eta_r is None else eta_r
     P[C.P_ETATW] = p.eta_twist if eta_tw is None else eta_tw
     P[C.P_AKR] = p.alpha_kr
@@ -80,7 +89,7 @@ def make_params(test: ShearTest, dt: float, *, eta_r: float | None = None, eta_t
         P[C.P_MOMENT_ALWAYS] = 1.0 if e.rolling_resistance_unbonded else 0.0
         if e.wall_friction_deg is not None:
             wall_phi = e.wall_friction_deg
-    P[C.P_TANPHIW] = math.tan(math.radians(min(wall_phi, p.friction_deg)))  # Yade: min of both angles
+    P[C.P_TANPHIW] = math.tan(math.radians(min(wall_phi, phi)))  # Yade: min of both angles
     P[C.P_DAMP] = test.damping if damping is None else damping
     P[C.P_GZ] = -test.gravity_m_s2
     return P
@@ -156,8 +165,7 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     # Step 3: bonds between touching particles (setCohesionNow)
     t0 = time.perf_counter()
     sim.activate_touching()
-    bonds_made = sim.bond_touching() if (test.particle.cohesion_normal_pa > 0 or test.particle.cohesion_shear_pa > 0
-                                          or test.effects.consolidation_cohesion > 0) else 0
+    bonds_made = sim.bond_touching() if (test.particle.cohesion_normal_pa > 0 or test.particle.cohesion_shear_pa > 0) else 0
     wall_s["bond"] = time.perf_counter() - t0
     steps["bond"] = 0
 
@@ -189,6 +197,10 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
     wall_s["load"] = time.perf_counter() - t0
     unb_load = sim.unbalanced()
     z_plate0 = float(sim.goff[G_PLATE, 2])
+    # effect consolidation_cohesion: the load is on, each intact bond gains c x its normal force now
+    consolidated = -1
+    if P[C.P_CONSOL] > 0.0:
+        consolidated = int(C.consolidate(sim.pi.shape[0], sim.pi, sim.pj, sim.pos, sim.rad, sim.P, sim.active, sim.bonded, sim.adh))
 
     # Step 5: shear the lower box
     t0 = time.perf_counter()
@@ -240,6 +252,8 @@ def run_shear(test: ShearTest, packing: Packing) -> ShearResult:
         "run_s": time.perf_counter() - t_start,
         "threads": float(engine.get_threads()),
     }
+    if consolidated >= 0:
+        diag["bonds_consolidated"] = float(consolidated)
     return ShearResult(
         displacement_mm=d_mm,
         shear_force_n=f_n,
