@@ -43,7 +43,7 @@ class DemBackend(Backend):
     name: ClassVar[str] = "dem"
     supported_effects: ClassVar[frozenset[str]] = frozenset(
         {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis", "wall_friction_deg", "consolidation_cohesion",
-         "rolling_resistance_unbonded"}
+         "rolling_resistance_unbonded", "deposit_friction_deg"}
     )
     accepts_packing: ClassVar[bool] = True
     option_names: ClassVar[frozenset[str]] = Backend.option_names | {"cache_dir"}
@@ -66,6 +66,8 @@ class DemBackend(Backend):
             raise BackendError(f"effects.twist_limit_basis must be 'normal' or 'shear', got {e.twist_limit_basis!r}")
         if e.consolidation_cohesion < 0:
             raise BackendError(f"effects.consolidation_cohesion must be >= 0, got {e.consolidation_cohesion}")
+        if e.deposit_friction_deg is not None and not 0.0 <= e.deposit_friction_deg < 90.0:
+            raise BackendError(f"effects.deposit_friction_deg must be an angle in [0, 90) degrees, got {e.deposit_friction_deg}")
         p = test.particle
         checks = [
             ("particle.young_pa", p.young_pa > 0), ("particle.density_kg_m3", p.density_kg_m3 > 0),

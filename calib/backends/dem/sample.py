@@ -3,9 +3,15 @@
 Deposition is paid once per sample, not per run: the packing it returns
 depends only on what shapes it (diameters, E, nu, density, friction, the
 steel walls, box, gravity, seed, fidelity), never on cohesion, eta or the
-effect switches. It is deposited under the paper's model with bonds off —
-so no contact carries a moment (moments act on bonded contacts only) and
-the spheres roll freely — and the steel's wall friction.
+effect switches of the shear. It is deposited under the paper's model with
+bonds off — so no contact carries a moment (moments act on bonded contacts
+only) and the spheres roll freely — and the steel's wall friction.
+
+The one effect of the deposition, ``deposit_friction_deg`` (packing density):
+the spheres settle with that interparticle friction angle instead of the
+particle's (sphere-wall: the smaller of it and the steel's), so that a lower
+angle gives a denser sample. It enters the deposition key as the friction
+the spheres settle with; shearing uses the particle's own angle.
 
 Settling in bounded time (Yade's plain Cundall damping stalls at an
 unbalanced force of 0.1-0.3 because the slow creep of the column keeps the
@@ -58,6 +64,12 @@ def _remember(key: str, packing: Packing) -> None:
         _MEMORY.pop(next(iter(_MEMORY)))
 
 
+def deposit_friction_deg(test: ShearTest) -> float:
+    """The interparticle friction angle the spheres settle with (effect deposit_friction_deg)."""
+    e = test.effects.deposit_friction_deg
+    return test.particle.friction_deg if e is None else float(e)
+
+
 def deposit_key(test: ShearTest) -> str:
     """Content key of the deposition: everything that shapes the packing."""
     p = test.particle
@@ -65,7 +77,8 @@ def deposit_key(test: ShearTest) -> str:
     d = {
         "engine": ENGINE_VERSION,
         "sources": SOURCE_DIGEST[:16],  # a packing cached by older code is not reused
-        "particle": [p.diameter_mm, p.diameter_std_mm, p.young_pa, p.stiffness_ratio, p.density_kg_m3, p.friction_deg],
+        # the friction the spheres settle with: the particle's, or the effect deposit_friction_deg
+        "particle": [p.diameter_mm, p.diameter_std_mm, p.young_pa, p.stiffness_ratio, p.density_kg_m3, deposit_friction_deg(test)],
         "wall": [test.wall.young_pa, test.wall.stiffness_ratio, test.wall.friction_deg, test.wall.density_kg_m3],
         "box": [test.box.length_mm, test.box.width_mm, test.box.lower_height_mm, test.box.upper_height_mm],
         "fidelity": [f.box_scale, f.timestep_factor, f.deposit_unbalanced, f.deposit_max_steps],
@@ -213,7 +226,9 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     walls = build_walls(L, W, hl, hu, rim=proc.deposit_rim_m(float(rad.mean())), frame_top=proc.frame_top_m(top, float(rad.max())),
                         extra=proc.top_extra_m(float(rad.mean())))
     dt = timestep(test, rad, mass_scale=1.0)  # real inertia: the fall is the physical one
-    P = make_params(test, dt, eta_r=0.0, eta_tw=0.0, cohesion=False, effects=False, damping=DEPOSIT_DAMPING)
+    phi_deposit = deposit_friction_deg(test)
+    P = make_params(test, dt, eta_r=0.0, eta_tw=0.0, cohesion=False, effects=False, damping=DEPOSIT_DAMPING,
+                    friction_deg=phi_deposit)
     P[P_DAMP] = FALL_DAMPING
     sim = Simulation(pos, rad, P, walls, test.particle.density_kg_m3, 1.0)
     sim.walls.on[sim.walls.names.index("plate")] = 0
@@ -262,6 +277,8 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
         "dt_s": float(dt),
         "box_mm": [L * 1e3, W * 1e3, hl * 1e3, hu * 1e3],
     }
+    if test.effects.deposit_friction_deg is not None:
+        meta["deposit_friction_deg"] = phi_deposit
     packing = _packing_from_sim(sim, meta)
     _remember(key, packing)
     if path is not None:

@@ -79,12 +79,19 @@ class YadeBackend(Backend):
     Capabilities: bond re-formation (``setCohesionOnNewContacts``) and the
     wall friction angle are native to Yade; the rolling-stiffness and
     twist-limit bases are fixed by Yade's CohFrictMat law (Eqs. 15 and 20)
-    and consolidation cohesion does not exist there, so tests that switch
-    those on are refused by :meth:`Backend.validate`.
+    and consolidation cohesion (bonds strengthened by their normal force at
+    the end of loading) has no Yade counterpart, so tests that switch those on
+    are refused by :meth:`Backend.validate`. The packing-density effect
+    ``deposit_friction_deg`` acts on the deposition only: the in-house engine
+    applies it when it deposits (the default ``deposit_with: dem``), the
+    script sets the spheres' friction angle to it while Yade deposits
+    (``deposit_with: yade``); a test that brings its packing is sheared as is.
     """
 
     name: ClassVar[str] = "yade"
-    supported_effects: ClassVar[frozenset[str]] = frozenset({"bond_reformation", "wall_friction_deg", "rolling_resistance_unbonded"})
+    supported_effects: ClassVar[frozenset[str]] = frozenset(
+        {"bond_reformation", "wall_friction_deg", "rolling_resistance_unbonded", "deposit_friction_deg"}
+    )
     accepts_packing: ClassVar[bool] = True
     option_names: ClassVar[frozenset[str]] = Backend.option_names | {"yade_executable", "timeout_s", "deposit_with"}
 

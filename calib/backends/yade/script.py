@@ -181,12 +181,16 @@ class ShearBox:
     # ------------------------------------------------------------ scene
     def materials(self):
         p, w, eff = self.test["particle"], self.test["wall"], self.test["effects"]
+        # effect deposit_friction_deg (packing density): the spheres settle with that friction angle
+        phi = p["friction_deg"]
+        if self.phase == "deposit" and eff.get("deposit_friction_deg") is not None:
+            phi = float(eff["deposit_friction_deg"])
         self.sphere_mat = O.materials.append(
             CohFrictMat(
                 young=p["young_pa"],  # Eq. 3
                 poisson=p["stiffness_ratio"],  # ks / kn (Eq. 4)
                 density=p["density_kg_m3"] * self.mass_scale,  # inertia only: gravity is divided back
-                frictionAngle=math.radians(p["friction_deg"]),  # Eq. 7
+                frictionAngle=math.radians(phi),  # Eq. 7
                 normalCohesion=p["cohesion_normal_pa"],  # Eq. 10
                 shearCohesion=p["cohesion_shear_pa"],  # Eq. 11
                 isCohesive=True,
@@ -203,7 +207,7 @@ class ShearBox:
         # CohFrictMat utils.wall with setCohesionNow segfaults Yade 2023.02a).
         # Yade takes the smaller friction angle of sphere and wall.
         phi_w = w["friction_deg"] if eff.get("wall_friction_deg") is None else eff["wall_friction_deg"]
-        self.diagnostics["wall_friction_deg"] = min(phi_w, p["friction_deg"])
+        self.diagnostics["wall_friction_deg"] = min(phi_w, phi)
         self.wall_mat = O.materials.append(
             FrictMat(
                 young=w["young_pa"],
@@ -273,8 +277,10 @@ class ShearBox:
         t0 = time.perf_counter()
         centres, radii, top = generate(self.test)
         r_mean = float(numpy.mean(radii))
+        self.phase = "deposit"  # materials() takes the effect deposit_friction_deg
         self.scene(centres, radii, rim=proc.deposit_rim_m(r_mean), frame_top=proc.frame_top_m(top, float(numpy.max(radii))),
                    damping=self.test["damping"])  # fmt: skip
+        self.phase = "idle"
         limit = int(self.fid["deposit_max_steps"])
         self.unbalanced = float("inf")
         self.depo_check.dead = False
@@ -315,6 +321,8 @@ class ShearBox:
             "box_mm": [self.L / MM, self.W / MM, self.hl / MM, self.hu / MM],
             "wall_s": time.perf_counter() - t0,
         }
+        if self.test["effects"].get("deposit_friction_deg") is not None:
+            meta["deposit_friction_deg"] = float(self.test["effects"]["deposit_friction_deg"])
         self.steps["deposit"] = int(steps)
         self.wall_s["deposit"] = time.perf_counter() - t0
         self.diagnostics["deposit_unbalanced"] = float(self.unbalanced)
