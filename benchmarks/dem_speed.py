@@ -1,20 +1,32 @@
 """Speed and memory of the in-house DEM engine in the dense shearing phase.
 
-Samples: the medium preset's deposited packing (~2 000 spheres, 30 x 30 x 15 mm)
-and that packing tiled 3 x 3 in the horizontal plane (~18 000-20 000 spheres,
-90 x 90 x 15 mm; the copies never overlap because the walls kept every sphere
-at least its radius from the box sides). Each case runs in a fresh process:
-a short warm-up run first (compile time and the first neighbour build are
-excluded), then the timed run: load the plate to 19.61 kPa, shear. Reported:
-particle-steps per second of the shear phase (wall clock and CPU time of the
-process), and the process's peak resident memory.
+Samples: the medium preset's deposited packing (seed 1: ~2 300 spheres,
+30 x 30 x 15 mm) and that packing tiled 3 x 3 in the horizontal plane
+(~20 000 spheres, 90 x 90 x 15 mm; the copies never overlap because the walls
+kept every sphere at least its radius from the box sides). The packing is
+deposited once and kept under a fixed name in the cache folder, so that every
+code change is timed on the same spheres (a deposition of the medium box takes
+minutes). Each case runs in a fresh process: a short warm-up run first
+(compile time and the first neighbour build are excluded), then the timed run:
+load the plate to 19.61 kPa, shear. Reported: particle-steps per second of the
+shear phase (wall clock, and per CPU-second of the process), the process's CPU
+share over the timed run (CPU time / wall time: 1.0 is one whole core, 2.0 two),
+and its peak resident memory.
 
-"serial" is the default build (kernels in one thread); "parallel" is the
-CALIB_DEM_PARALLEL=1 build with NUMBA_NUM_THREADS=2 (Numba's parallel loops,
-same results: forces are gathered per particle in a fixed order).
+Cases: "serial" (one thread) with the spatial sort off and on (the engine's
+``SORT_MIN_SPHERES`` forced to never / always; by default it sorts from 4 096
+spheres), and "2 threads" (the kernels' parallel twins on two threads, sort
+on). The machine's load average is printed at the start and the end.
 
-Run:  python benchmarks/dem_speed.py [--steps-small 3000 --steps-large 800]
-Writes benchmarks/dem_speed.txt.
+``--full``: the ``full`` preset's shear phase (60 x 60 x 30 mm box, quick
+physics) on the medium packing tiled 2 x 2 x 2 (~18 000 spheres; the upper
+layer stands on the lower one's highest sphere; spheres whose centres lie above
+the box top are struck off), a few thousand shear steps, extrapolated to one run's shear
+steps from ``calib/shear/procedure.py`` (loading: the steps this sample took,
+capped).
+
+Run:  python benchmarks/dem_speed.py [--steps-small 3000 --steps-large 800] [--full]
+Writes benchmarks/dem_speed.txt (the results table; notes are added by hand).
 """
 
 from __future__ import annotations
@@ -32,89 +44,228 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 CACHE = Path(os.environ.get("CALIB_DEM_BENCH_CACHE", "/tmp/calib-dem-bench-cache"))
+PACKING = CACHE / "medium-seed1.json"  # fixed name: the same spheres whatever the engine's sources
 
 
-def packings(tiles: int):
-    import numpy as np
-
-    from calib.shear import BoxGeometry, Packing, ParticleMaterial, ShearTest
-    from calib.backends.dem import DemBackend
+def medium_packing():
+    from calib.shear import Packing, ParticleMaterial, ShearTest
     from calib.fidelity import PRESETS
 
     base = ShearTest(ParticleMaterial(), 19.61, fidelity=PRESETS["medium"], seed=1)
+    if PACKING.exists():
+        return base, Packing.from_dict(json.loads(PACKING.read_text()))
+    from calib.backends.dem import DemBackend
+
     pk = DemBackend(cache_dir=CACHE).deposit(base)
+    PACKING.parent.mkdir(parents=True, exist_ok=True)
+    PACKING.write_text(json.dumps(pk.to_dict()))
+    return base, pk
+
+
+def tiled(tiles: int, layers: int = 1):
+    import numpy as np
+
+    from calib.shear import BoxGeometry, Packing
+
+    base, pk = medium_packing()
     box = base.box.scaled(base.fidelity.box_scale)
-    pos = [pk.positions_mm + np.array([ix * box.length_mm, iy * box.width_mm, 0.0]) for ix in range(tiles) for iy in range(tiles)]
-    packing = Packing(np.vstack(pos), np.tile(pk.radii_mm, tiles * tiles), {})
-    big = BoxGeometry(box.length_mm * tiles, box.width_mm * tiles, box.lower_height_mm, box.upper_height_mm)
-    return base, packing, big
+    top = float((pk.positions_mm[:, 2] + pk.radii_mm).max())
+    shifts = [np.array([ix * box.length_mm, iy * box.width_mm, iz * top]) for ix in range(tiles) for iy in range(tiles)
+              for iz in range(layers)]
+    pos = np.vstack([pk.positions_mm + s for s in shifts])
+    rad = np.tile(pk.radii_mm, len(shifts))
+    big = BoxGeometry(box.length_mm * tiles, box.width_mm * tiles, box.lower_height_mm * layers, box.upper_height_mm * layers)
+    keep = pos[:, 2] <= big.height_mm  # struck off at the box top, as a deposition is
+    return base, Packing(pos[keep], rad[keep], {}), big
 
 
-def child(tiles: int, steps: int, threads: int) -> dict:
+def _sort(on: bool) -> None:
+    from calib.backends.dem import engine
+
+    engine.SORT_MIN_SPHERES = 0 if on else 10**12
+
+
+SAMPLES = 8  # shear samples of a timed run: each is one Simulation.step call, timed on its own
+
+
+def _timed_steps() -> list[tuple[int, float, float]]:
+    """Record (steps, CPU s, wall s) of every Simulation.step call from now on."""
+    from calib.backends.dem import engine
+
+    calls: list[tuple[int, float, float]] = []
+    step = engine.Simulation.step
+
+    def timed(self, nsteps, quench=False):
+        c, w = time.process_time(), time.perf_counter()
+        step(self, nsteps, quench)
+        calls.append((int(nsteps), time.process_time() - c, time.perf_counter() - w))
+
+    engine.Simulation.step = timed
+    return calls
+
+
+def _shear_figures(n: int, calls: list[tuple[int, float, float]]) -> dict:
+    """Throughput of the last SAMPLES calls (run_shear's shear samples): overall, per CPU-second, best sample."""
+    shear = calls[-SAMPLES:]
+    steps = sum(c[0] for c in shear)
+    cpu = sum(c[1] for c in shear)
+    wall = sum(c[2] for c in shear)
+    return {"pstep_per_cpu_s": n * steps / max(cpu, 1e-9), "cpu_share": cpu / max(wall, 1e-9),
+            "best_sample_per_cpu_s": max(n * c[0] / max(c[1], 1e-9) for c in shear)}
+
+
+def child(tiles: int, steps: int, threads: int, sort: int, load_cap: int) -> dict:
     import dataclasses
 
     from calib.backends.dem import DemBackend
     from calib.backends.dem.shearbox import timestep
 
-    base, packing, big = packings(tiles)
+    _sort(bool(sort))
+    base, packing, big = tiled(tiles)
     fid0 = dataclasses.replace(base.fidelity, box_scale=1.0)
     dt = timestep(base.replace(fidelity=fid0), packing.radii_mm * 1e-3)
 
     def test_for(n_steps: int):
         dist = n_steps * fid0.shear_speed_mm_s * dt
-        fid = dataclasses.replace(fid0, shear_distance_mm=dist, sample_interval_mm=dist / 4)
+        # loading capped at max(20 chunks, load_cap) steps (calib/shear/procedure.py: deposit_max_steps / 2)
+        fid = dataclasses.replace(fid0, shear_distance_mm=dist, sample_interval_mm=dist / SAMPLES, deposit_max_steps=2 * load_cap)
         return base.replace(box=big, fidelity=fid, packing=packing, threads=threads)
 
     backend = DemBackend()
-    backend.run(test_for(50))  # warm-up: compilation, caches
-    c0 = time.process_time()
+    _, small, small_box = tiled(1)  # warm-up on the small sample, loading capped: compilation, caches
+    warm = dataclasses.replace(test_for(50).fidelity, deposit_max_steps=1)
+    backend.run(base.replace(box=small_box, fidelity=warm, packing=small, threads=threads))
+    calls = _timed_steps()
     r = backend.run(test_for(steps))
-    cpu = time.process_time() - c0
     n = r.counts["spheres"]
     shear_steps = r.steps["shear"]
     wall = r.wall_s["shear"]
-    cpu_share = cpu * wall / max(r.wall_s["total"], 1e-9)  # CPU of the shear phase, prorated
     return {
-        "spheres": n, "threads": threads, "shear_steps": shear_steps, "shear_wall_s": wall,
-        "pstep_per_s_wall": n * shear_steps / wall, "pstep_per_s_cpu": n * shear_steps / max(cpu_share, 1e-9),
+        "spheres": n, "threads": threads, "sort": bool(sort), "shear_steps": shear_steps, "shear_wall_s": wall,
+        "pstep_per_s_wall": n * shear_steps / wall, **_shear_figures(n, calls),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "contacts": r.counts["contacts"], "load_steps": r.steps["load"],
     }
 
 
-def run_child(tiles: int, steps: int, parallel: bool) -> dict:
+def child_full(shear_steps: int, load_cap: int, threads: int) -> dict:
+    import dataclasses
+
+    from calib.backends.dem import DemBackend
+    from calib.backends.dem.shearbox import timestep
+    from calib.fidelity import PRESETS
+    from calib.shear import BoxGeometry
+    from calib.shear import procedure as proc
+
+    full = PRESETS["full"]
+    base, packing, _ = tiled(2, layers=2)
+    box = BoxGeometry()  # the paper's 60 x 60 x 30 mm box, the full preset's (box_scale 1)
+    probe = base.replace(box=box, fidelity=full, packing=packing, threads=threads)
+    dt = timestep(probe, packing.radii_mm * 1e-3)
+    v = full.shear_speed_mm_s * 1e-3
+    per_sample = proc.steps_per_sample(full.sample_interval_mm, v, dt)
+    run_shear_steps = proc.sample_count(full.shear_distance_mm, full.sample_interval_mm) * per_sample
+    samples = max(1, round(shear_steps / per_sample))
+    # loading is capped at max(20 chunks, deposit_max_steps / 2) steps (calib/shear/procedure.py)
+    fid = dataclasses.replace(full, shear_distance_mm=samples * full.sample_interval_mm, deposit_max_steps=2 * load_cap)
+    backend = DemBackend()
+    _, small, small_box = tiled(1)  # warm-up on the small sample, loading capped: compilation, caches
+    warm = dataclasses.replace(fid, shear_distance_mm=full.sample_interval_mm / per_sample * 20,
+                               sample_interval_mm=full.sample_interval_mm / per_sample * 10, deposit_max_steps=1)
+    backend.run(probe.replace(box=small_box, fidelity=dataclasses.replace(warm, box_scale=1.0), packing=small))
+    calls = _timed_steps()
+    r = backend.run(probe.replace(fidelity=fid))
+    n = r.counts["spheres"]
+    cpu = sum(c[1] for c in calls[-samples:])
+    s_shear = r.wall_s["shear"] / max(r.steps["shear"], 1)
+    s_load = r.wall_s["load"] / max(r.steps["load"], 1)
+    return {
+        "spheres": n, "threads": threads, "dt_s": dt, "shear_steps": r.steps["shear"], "shear_wall_s": r.wall_s["shear"],
+        "load_steps": r.steps["load"], "load_wall_s": r.wall_s["load"], "load_converged": r.diagnostics["load_converged"],
+        "pstep_per_s_wall": n * r.steps["shear"] / r.wall_s["shear"], "cpu_share": cpu / max(r.wall_s["shear"], 1e-9),
+        "run_shear_steps": run_shear_steps, "per_sample": per_sample,
+        "shear_s_per_run": s_shear * run_shear_steps, "load_s_per_run": s_load * r.steps["load"],
+        "shear_cpu_s_per_run": cpu / max(r.steps["shear"], 1) * run_shear_steps, "contacts": r.counts["contacts"],
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def run_child(args: list[str], threads: int) -> dict:
     env = dict(os.environ)
-    env["CALIB_DEM_PARALLEL"] = "1" if parallel else "0"
-    env["NUMBA_NUM_THREADS"] = "2" if parallel else "1"
-    out = subprocess.run([sys.executable, __file__, "--child", str(tiles), str(steps), "2" if parallel else "1"],
-                         env=env, capture_output=True, text=True, cwd=str(ROOT), check=True)
+    env["NUMBA_NUM_THREADS"] = str(max(2, threads))
+    env.setdefault("PYTHONPATH", str(ROOT))
+    out = subprocess.run([sys.executable, __file__, *args], env=env, capture_output=True, text=True, cwd=str(ROOT))
+    if out.returncode != 0:
+        raise SystemExit(f"benchmark child {args} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def load_avg() -> str:
+    return " / ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps-small", type=int, default=3000)
     ap.add_argument("--steps-large", type=int, default=800)
-    ap.add_argument("--child", nargs=3, type=int, metavar=("TILES", "STEPS", "THREADS"))
-    ap.add_argument("--no-parallel", action="store_true")
+    ap.add_argument("--no-parallel", action="store_true", help="skip the 2-thread cases")
+    ap.add_argument("--full", action="store_true", help="also time the full preset's shear phase and extrapolate one run")
+    ap.add_argument("--full-steps", type=int, default=3000, help="shear steps of the --full timing")
+    ap.add_argument("--full-load-cap", type=int, default=5000, help="loading steps at most in the --full timing")
+    ap.add_argument("--load-cap", type=int, default=4000, help="loading steps at most before the timed shear")
+    ap.add_argument("--full-threads", action="store_true", help="also time the full preset on 2 threads")
+    ap.add_argument("--child", nargs=5, type=int, metavar=("TILES", "STEPS", "THREADS", "SORT", "LOAD_CAP"))
+    ap.add_argument("--child-full", nargs=3, type=int, metavar=("STEPS", "LOAD_CAP", "THREADS"))
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(*a.child)))
         return
+    if a.child_full:
+        print(json.dumps(child_full(*a.child_full)))
+        return
+    medium_packing()  # deposit once (in this process) if it is not cached yet
+    load_start = load_avg()
+    t_start = time.perf_counter()
+    print(f"load average at start (1/5/15 min): {load_start}", flush=True)
     rows = []
     for tiles, steps in ((1, a.steps_small), (3, a.steps_large)):
-        for parallel in ((False,) if a.no_parallel else (False, True)):
-            rows.append(dict(run_child(tiles, steps, parallel), build="parallel" if parallel else "serial"))
+        cases = [(1, 0), (1, 1)] + ([] if a.no_parallel else [(2, 1)])
+        for threads, sort in cases:
+            rows.append(run_child(["--child", str(tiles), str(steps), str(threads), str(sort), str(a.load_cap)], threads))
             print(rows[-1], flush=True)
+    full = []
+    if a.full:
+        for threads in (1, 2) if a.full_threads and not a.no_parallel else (1,):
+            full.append(run_child(["--child-full", str(a.full_steps), str(a.full_load_cap), str(threads)], threads))
+            print(full[-1], flush=True)
+    load_end = load_avg()
     lines = [
         "# benchmarks/dem_speed.py: dense shearing phase (medium preset's sample, tiled 3 x 3 for the large case), 19.61 kPa",
-        f"# machine: {os.cpu_count()} cores shared with other users; load average {os.getloadavg()[0]:.1f} at the end",
-        "# target: >= 5e6 particle-steps/s per core, < 2 GB at 21 000 spheres",
-        f"{'spheres':>7s} {'build':>8s} {'threads':>7s} {'steps':>6s} {'wall s':>7s} {'Mpstep/s wall':>13s} {'Mpstep/s CPU':>12s} {'peak MB':>8s}",
+        f"# machine: {os.cpu_count()} cores shared with other users; load average (1/5/15 min) {load_start} at the start, "
+        f"{load_end} at the end; {time.perf_counter() - t_start:.0f} s in all",
+        "# target: >= 6e6 particle-steps/s on one core at ~19 000 spheres, < 2 GB at 21 000 spheres",
+        f"# shear phase after at most {a.load_cap} loading steps, in {SAMPLES} samples; Mpstep/s CPU: per CPU-second of the "
+        "process (all its threads); best sample: the least disturbed of them; CPU share: CPU time / wall time of the shear "
+        "phase (1.0 = one whole core)",
+        f"{'spheres':>7s} {'threads':>7s} {'sort':>5s} {'steps':>6s} {'wall s':>7s} {'Mpstep/s wall':>13s} {'Mpstep/s CPU':>12s} "
+        f"{'best sample':>11s} {'CPU share':>9s} {'contacts':>8s} {'peak MB':>8s}",
     ]
     for r in rows:
-        lines.append(f"{r['spheres']:7d} {r['build']:>8s} {r['threads']:7d} {r['shear_steps']:6d} {r['shear_wall_s']:7.2f} "
-                     f"{r['pstep_per_s_wall'] / 1e6:13.2f} {r['pstep_per_s_cpu'] / 1e6:12.2f} {r['peak_rss_mb']:8.0f}")
+        lines.append(f"{r['spheres']:7d} {r['threads']:7d} {'on' if r['sort'] else 'off':>5s} {r['shear_steps']:6d} "
+                     f"{r['shear_wall_s']:7.2f} {r['pstep_per_s_wall'] / 1e6:13.2f} {r['pstep_per_cpu_s'] / 1e6:12.2f} "
+                     f"{r['best_sample_per_cpu_s'] / 1e6:11.2f} {r['cpu_share']:9.2f} {r['contacts']:8d} {r['peak_rss_mb']:8.0f}")
+    for f in full:
+        lines += [
+            f"# full preset, {f['spheres']} spheres (medium sample tiled 2 x 2 x 2), {f['threads']} thread(s), dt {f['dt_s']:.3g} s: "
+            f"{f['shear_steps']} shear steps in {f['shear_wall_s']:.1f} s ({f['pstep_per_s_wall'] / 1e6:.2f} M particle-steps/s, "
+            f"CPU share {f['cpu_share']:.2f}); loading {f['load_steps']} steps in {f['load_wall_s']:.1f} s "
+            f"({'converged' if f['load_converged'] else 'not converged: capped'})",
+            f"#   extrapolated (not measured) to one run: {f['run_shear_steps']} shear steps "
+            f"({f['per_sample']} per 0.1 mm sample) -> {f['shear_s_per_run'] / 60:.1f} min shearing + "
+            f"{f['load_s_per_run'] / 60:.1f} min loading = {(f['shear_s_per_run'] + f['load_s_per_run']) / 60:.1f} min per run "
+            f"at this run's CPU share; the shearing at its CPU rate (free cores): "
+            f"{f['shear_cpu_s_per_run'] / 60 / f['threads']:.1f} min",
+        ]
     text = "\n".join(lines) + "\n"
     print(text)
     (HERE / "dem_speed.txt").write_text(text)
