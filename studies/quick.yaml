@@ -1,9 +1,10 @@
 # The README's main job: the paper's data, all six moisture contents, at the
-# "quick" fidelity (box scaled by 0.33, about 800 spheres, 5 mm/s, 3 mm of
-# shear, inertia mass-scaled by 100) and a small budget. It shows the whole
-# service working end to end; its parameters are not the paper's accuracy.
+# "quick" fidelity (box scaled by 0.35, about 750 spheres, 2.5 mm/s, 2.5 mm of
+# shear, inertia mass-scaled by 100), two replicate samples per moisture, one
+# surrogate shared by the moistures, and a small budget; then `calib validate`
+# runs the calibrated parameters on three fresh samples per moisture.
 name: quick
-description: Hulled millet, six moisture contents, quick fidelity, 10 trials per moisture content.
+description: Hulled millet, six moisture contents, quick fidelity, 2 replicate samples, 8 trials per moisture content.
 
 material:
   diameter_mm: 1.8
@@ -30,22 +31,36 @@ lab:
   materials: data/hulled_millet_materials.csv
   shear_strength: data/hulled_millet_shear_strength.csv
 
+# The searched range, reasoned from the lab loads rather than taken wide:
+# - a bond holds F = sigma_coh * pi * r^2 (Eq. 10, r = 0.9 mm: 2.5e-6 m^2);
+#   a contact in the shear zone carries about sigma_n * d^2 = 0.04-0.1 N at
+#   the lab's 12-29 kPa. Below ~2 kPa a bond holds under a tenth of that and
+#   cannot change tau_max measurably; above ~200 kPa it holds ten times the
+#   largest contact force, bonds stop breaking and tau_max runs far above the
+#   lab (the lab envelopes' intercepts are only 3-6 kPa).
+# - eta is the rolling lever arm over the radius: near zero for a sphere, of
+#   the order of the asphericity for a round grain; hulled millet is nearly
+#   round (the paper finds 0.05 at every moisture), so 0-0.15.
 parameters:
-  cohesion_pa: {low: 1.0e3, high: 1.0e6, scale: log}
-  eta: {low: 0.0, high: 0.3, scale: linear}
+  cohesion_pa: {low: 2.0e3, high: 2.0e5, scale: log}
+  eta: {low: 0.0, high: 0.15, scale: linear}
 
 objective: mean
 
 optimizer:
-  initial_points: 5
-  budget: 10
+  initial_points: 4
+  budget: 8
   acquisition: gp_hedge
   seed: 0
-  batch_size: 2             # two candidates at a time for the two workers
+  batch_size: 2             # two candidates at a time per moisture
+  share_moistures: true     # after the 4 initial points, one GP over moisture x parameters
 
 backend:
   name: dem
-  fidelity: quick
+  # deposition to an unbalanced force of 1e-2 instead of the paper's 1e-3 (0.69x the
+  # steps); benchmarks/noise.txt compares the two on the same seeds
+  fidelity: {preset: quick, deposit_unbalanced: 1.0e-2}
+  replicates: 2             # two samples per moisture; a trial is scored on the mean over both
   timestep: fidelity        # mass scaling allows a larger step than Table 1's
   timeout_s: 600
   seed: 0
@@ -54,3 +69,6 @@ backend:
 executor:
   kind: local
   workers: 2
+
+validation:
+  samples: 3                # `calib validate`: three fresh samples per moisture (seeds from 1 000 000 on)
