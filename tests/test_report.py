@@ -166,6 +166,8 @@ def assert_table_matches_export(rows: list[list[dict]], doc: dict) -> None:
             shown = cell["text"].strip()
             if value is None:
                 assert shown == "–"
+            elif isinstance(value, str):  # a name (the fidelity of the row's trial)
+                assert shown == value, (column, shown, value)
             else:  # the text is the value rounded for reading (4 significant digits), not another number
                 assert float(shown.replace(",", "")) == pytest.approx(value, rel=5e-4, abs=1e-12), (column, shown, value)
 
