@@ -587,3 +587,21 @@ def test_defaults_of_replicates_and_peak_leave_the_spec_hash_of_older_studies(wo
     assert load_study(write(workdir, data)).spec_hash() == plain.spec_hash()
     data["backend"]["replicates"] = 2
     assert load_study(write(workdir, data)).spec_hash() != plain.spec_hash()
+
+
+def test_effect_fields_added_later_leave_the_spec_hash_of_older_studies(workdir: Path, base: dict) -> None:
+    base.pop("effects", None)
+    plain = load_study(write(workdir, base))
+    # the effects an older store hashed: the six fields that existed before deposit_friction_deg
+    older = {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis", "wall_friction_deg",
+             "consolidation_cohesion", "rolling_resistance_unbonded"}
+    assert set(plain.spec()["effects"]) == older
+    data = copy.deepcopy(base)
+    data["effects"] = {"deposit_friction_deg": 20}
+    denser = load_study(write(workdir, data, "b.yaml"))
+    assert denser.effects.deposit_friction_deg == 20.0
+    assert denser.spec()["effects"]["deposit_friction_deg"] == 20.0
+    assert denser.spec_hash() != plain.spec_hash()
+    # consolidation cohesion changed its rule (end of loading, not bonding): a study with it on gets a new hash
+    data["effects"] = {"consolidation_cohesion": 0.2}
+    assert load_study(write(workdir, data, "c.yaml")).spec()["effects"]["consolidation_at"] == "end_of_loading"

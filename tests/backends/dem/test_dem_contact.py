@@ -311,14 +311,14 @@ def test_bond_reformation_bonds_new_contacts_only_when_switched_on():
         assert sim.bonded[0] == expected
 
 
-def test_consolidation_cohesion_grows_with_the_normal_force_at_bonding():
+def test_consolidation_cohesion_does_not_act_at_bonding():
+    # it strengthens bonds at the end of loading (test_dem_effects.py), not under gravity at bonding
     sigma, tau, c = 1e3, 2e3, 0.5
     overlap = 4e-6
     P = make_params(scoh=sigma, tcoh=tau, consol=c)
     sim = bonded_pair(P, overlap)
-    fn = kn_of(R, R) * overlap
-    assert sim.adh[0, 0] == pytest.approx(sigma * R * R + c * fn)
-    assert sim.adh[0, 1] == pytest.approx(tau * R * R + c * fn)
+    assert sim.adh[0, 0] == pytest.approx(sigma * R * R)
+    assert sim.adh[0, 1] == pytest.approx(tau * R * R)
 
 
 def test_pair_stiffness_closed_form():

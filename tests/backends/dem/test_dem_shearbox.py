@@ -106,7 +106,8 @@ def test_effect_switches_reach_the_kernel_parameters():
     # without the override the wall friction is min(steel 40.1, particle 41.6), as in Yade
     assert make_params(smoke_test(), 1e-6)[C.P_TANPHIW] == pytest.approx(math.tan(math.radians(40.1)))
     assert set(DemBackend.supported_effects) == {"bond_reformation", "rolling_stiffness_basis", "twist_limit_basis",
-                                                 "wall_friction_deg", "consolidation_cohesion", "rolling_resistance_unbonded"}
+                                                 "wall_friction_deg", "consolidation_cohesion", "rolling_resistance_unbonded",
+                                                 "deposit_friction_deg"}
 
 
 @pytest.mark.parametrize("bad", [Effects(rolling_stiffness_basis="kr"), Effects(twist_limit_basis="x"), Effects(consolidation_cohesion=-1.0)])
