@@ -88,8 +88,9 @@ def inline_lab() -> dict[str, Any]:
 # --------------------------------------------------------------------------- shipped studies
 
 
-@pytest.mark.parametrize("fname, preset", [("hulled_millet.yaml", "paper"), ("quick.yaml", "quick")])
-def test_shipped_studies_hold_the_papers_tables(fname: str, preset: str) -> None:
+@pytest.mark.parametrize("fname, preset, cohesion_range", [("hulled_millet.yaml", "paper", (1e3, 1e6)),
+                                                            ("quick.yaml", "quick+custom", (2e3, 2e5))])
+def test_shipped_studies_hold_the_papers_tables(fname: str, preset: str, cohesion_range) -> None:
     study = load_study(STUDIES / fname)
     assert [c.moisture_pct for c in study.moistures] == sorted(TABLE1)
     for case in study.moistures:
@@ -102,7 +103,7 @@ def test_shipped_studies_hold_the_papers_tables(fname: str, preset: str) -> None
     assert study.backend.fidelity.name == preset
     assert study.parameters.names == ["cohesion_pa", "eta"]
     coh = study.parameters.dimension("cohesion_pa")
-    assert (coh.low, coh.high, coh.scale) == (1e3, 1e6, "log")
+    assert (coh.low, coh.high, coh.scale) == (*cohesion_range, "log")
     assert study.particle.diameter_mm == 1.8 and study.particle.young_pa == 20e6
     assert study.wall.friction_deg == 40.1 and study.wall.young_pa == 200e9
     assert study.box.area_mm2 == 3600.0
@@ -113,9 +114,10 @@ def test_shipped_studies_hold_the_papers_tables(fname: str, preset: str) -> None
 
 def test_quick_study_budget_and_fidelity() -> None:
     study = load_study(STUDIES / "quick.yaml")
-    assert (study.optimizer.initial_points, study.optimizer.budget) == (5, 10)
-    # no apparatus speed/distance: the fidelity's own apply
-    assert study.fidelity == PRESETS["quick"]
+    assert (study.optimizer.initial_points, study.optimizer.budget) == (4, 8)
+    assert study.optimizer.share_moistures and study.backend.replicates == 2 and study.validation.samples == 3
+    # no apparatus speed/distance: the fidelity's own apply, deposited to 1e-2 (benchmarks/noise.txt)
+    assert study.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2)
 
 
 def test_paper_study_apparatus_matches_the_paper() -> None:
@@ -236,7 +238,7 @@ def test_fidelity_timestep_leaves_dt_to_the_engine() -> None:
     study = load_study(STUDIES / "quick.yaml")
     test = study.shear_test(study.moistures[0], 11.96, {"cohesion_pa": 1e4, "eta": 0.1})
     assert test.timestep_s is None
-    assert test.fidelity == PRESETS["quick"]
+    assert test.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2)
 
 
 def test_untied_parameters(workdir: Path, base: dict) -> None:
@@ -470,7 +472,7 @@ def test_not_a_study_file(tmp_path: Path, text: str, fragment: str) -> None:
 
 
 def test_duplicate_key_is_refused(workdir: Path) -> None:
-    text = (STUDIES / "quick.yaml").read_text().replace("  budget: 10\n", "  budget: 10\n  budget: 20\n")
+    text = (STUDIES / "quick.yaml").read_text().replace("  budget: 8\n", "  budget: 8\n  budget: 20\n")
     path = write(workdir, text)
     with pytest.raises(StudyError) as err:
         load_study(path)
@@ -482,8 +484,8 @@ def test_duplicate_key_is_refused(workdir: Path) -> None:
 def test_yaml_numbers_without_a_dot_and_fidelity_overrides(workdir: Path) -> None:
     # PyYAML reads 1e6 (no dot) as a string; the loader takes it as the number it means
     text = (STUDIES / "quick.yaml").read_text()
-    text = text.replace("{low: 1.0e3, high: 1.0e6, scale: log}", "{low: 1e3, high: 1e6, scale: log}")
-    text = text.replace("fidelity: quick", "fidelity: {preset: quick, box_scale: 0.4}")
+    text = text.replace("{low: 2.0e3, high: 2.0e5, scale: log}", "{low: 1e3, high: 1e6, scale: log}")
+    text = text.replace("fidelity: {preset: quick, deposit_unbalanced: 1.0e-2}", "fidelity: {preset: quick, box_scale: 0.4}")
     study = load_study(write(workdir, text))
     dim = study.parameters.dimension("cohesion_pa")
     assert (dim.low, dim.high) == (1e3, 1e6)
@@ -578,6 +580,7 @@ def test_study_is_frozen() -> None:
 
 
 def test_defaults_of_replicates_and_peak_leave_the_spec_hash_of_older_studies(workdir: Path, base: dict) -> None:
+    base["backend"].pop("replicates")
     plain = load_study(write(workdir, base))
     assert "replicates" not in plain.spec()["backend"] and "peak" not in plain.spec()
     data = copy.deepcopy(base)
