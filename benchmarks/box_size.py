@@ -213,7 +213,7 @@ def report(a, state: dict) -> str:
         f"(mass_scale {fid.mass_scale:g}, {fid.shear_speed_mm_s:g} mm/s, {fid.shear_distance_mm:g} mm of shear, "
         f"timestep factor {fid.timestep_factor:g}); only box_scale changes")
     out(f"# studies/quick.yaml at {a.moisture:g} % moisture, sigma_coh = tau_coh = {a.cohesion_pa:g} Pa, eta_r = eta_tw = {a.eta:g}; "
-        f"the paper's contact model; one sample per scale and seed, sheared at each load; seeds 1..{a.seeds}")
+        "the paper's contact model; one sample per scale and seed (seeds 1..n, n in the table), sheared at each load")
     for s in s0:
         out(f"# session {s['start_utc']}..{s.get('end_utc', '?')} UTC: load average (1, 5, 15 min) at start "
             f"{'/'.join(f'{x:.1f}' for x in s['load_start'])}, at end {'/'.join(f'{x:.1f}' for x in s.get('load_end', [float('nan')] * 3))}; "
@@ -312,6 +312,8 @@ def report(a, state: dict) -> str:
         out("# not run (deadline): " + "; ".join(
             f"scale {s['box_scale']:g} seed {s['seed']} (deposition {s['how']}: {s['estimate_s'] / 60:.0f} min, "
             f"{max(s['left_s'], 0) / 60:.0f} min left)" for s in state["skipped"]))
+    for note in state.get("notes", []):
+        out(f"# note: {note}")
     missing = [sc for sc in a.scales if sc not in scales]
     if missing:
         out("# scales with no sample: " + ", ".join(f"{sc:g}" for sc in missing))
@@ -393,12 +395,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eta", type=float, default=0.05)
     ap.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="packings, by content (default: a folder in the system's temp)")
     ap.add_argument("--deadline", default=None, help="HH:MM UTC: start no sample whose deposition would end after it")
+    ap.add_argument("--note", action="append", default=[], help="a line kept in box_size.json and printed in the report")
     ap.add_argument("--report-only", action="store_true", help="rewrite box_size.txt/.png from box_size.json, run nothing")
     a = ap.parse_args(argv)
     a.scales = [float(x) for x in a.scales.split(",")]
     a.loads = [load_key(float(x)) for x in a.loads.split(",")]
     a.json = JSON
     state = load_state(JSON)
+    state.setdefault("notes", []).extend(a.note)
     if not a.report_only:
         say = Tee()
         session = {"start_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()), "load_start": list(os.getloadavg()),
