@@ -19,3 +19,14 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "2")
 @pytest.fixture
 def seed() -> int:
     return 12345
+
+
+@pytest.fixture
+def analytic_backend():
+    """The closed-form backend double registered for one test (tests/fakes.py), its call log cleared."""
+    from tests import fakes
+
+    undo = fakes.register_analytic()
+    fakes.CALLS.clear()
+    yield
+    undo()

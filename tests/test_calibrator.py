@@ -22,12 +22,7 @@ from calib.study import study_from_dict
 from tests import fakes
 
 
-@pytest.fixture(autouse=True)
-def analytic_backend():
-    undo = fakes.register_analytic()
-    fakes.CALLS.clear()
-    yield
-    undo()
+pytestmark = pytest.mark.usefixtures("analytic_backend")  # tests/conftest.py
 
 
 def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict | None = None, moistures=(11.2, 18.7),

@@ -30,12 +30,7 @@ BUDGET = 12
 REFINE = 3
 
 
-@pytest.fixture(autouse=True)
-def analytic_backend():
-    undo = fakes.register_analytic()
-    fakes.CALLS.clear()
-    yield
-    undo()
+pytestmark = pytest.mark.usefixtures("analytic_backend")  # tests/conftest.py
 
 
 def refine_study(tmp_path: Path, *, trials: int = REFINE, fidelity: str = "medium", budget: int = BUDGET):

@@ -16,12 +16,7 @@ from tests.cli_driver import calib
 from tests.test_calibrator import make_study
 
 
-@pytest.fixture(autouse=True)
-def analytic_backend():
-    undo = fakes.register_analytic()
-    fakes.CALLS.clear()
-    yield
-    undo()
+pytestmark = pytest.mark.usefixtures("analytic_backend")  # tests/conftest.py
 
 
 def calibrated(tmp_path, **kw):
