@@ -307,6 +307,28 @@ def report(a, state: dict) -> str:
                 ratio = "1 (largest)" if sc == big else f"{m / mL:.3f} +- {m / mL * math.hypot(se / m, seL / mL):.3f}"
             out(f"{sc:5.2f} {n:2d} {m:7.4f} +- {se:6.4f} {100 * se * math.sqrt(n) / m if n > 1 else float('nan'):5.1f} {ratio:>14s}")
         out("pooled: " + plateau(pooled, ""))
+    if len(state["sessions"]) > 1 and len(loads) >= 2:
+        # the working tree is shared and the engine may change between sessions: the pooled statistic per session
+        starts = [x["start_utc"][-5:] for x in state["sessions"]]
+        out("")
+        out("# pooled tau/sigma per session (each session runs the engine as it stood when it started): mean +- se (n)")
+        for sc in scales:
+            cells = []
+            for i in range(len(starts)):
+                per = []
+                for smp in state["samples"]:
+                    k = max(j for j in range(len(starts)) if starts[j] <= smp["finished_utc"][:5]) if any(
+                        st <= smp["finished_utc"][:5] for st in starts) else 0
+                    if smp["box_scale"] != sc or k != i:
+                        continue
+                    t = [find(state["runs"], box_scale=sc, seed=smp["seed"], load_kpa=x) for x in loads]
+                    if all(t):
+                        per.append(float(np.mean([r["tau_max_kpa"] / x for r, x in zip(t, loads)])))
+                if per:
+                    m, sd = summary(per)
+                    cells.append(f"session {i + 1} ({starts[i]}): {m:.3f} +- {sd / math.sqrt(len(per)) if len(per) > 1 else float('nan'):.3f} "
+                                 f"({len(per)}, seeds {min(x['seed'] for x in state['samples'] if x['box_scale'] == sc and x['finished_utc'][:5] >= starts[i] and (i + 1 == len(starts) or x['finished_utc'][:5] < starts[i + 1]))}..)")
+            out(f"{sc:5.2f}: " + "; ".join(cells))
     if state.get("skipped"):
         out("")
         out("# not run (deadline): " + "; ".join(
@@ -420,6 +442,8 @@ def main(argv: list[str] | None = None) -> int:
                             "wall_s": wall, "cpu_s": cpu, "cpu_share": cpu / wall if wall > 0 else float("nan")})
             save_state(JSON, state)
             TXT.write_text(report(a, state))
+    if a.report_only and a.note:
+        save_state(JSON, state)
     text = report(a, state)
     TXT.write_text(text)
     print(text)
