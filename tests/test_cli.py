@@ -132,10 +132,16 @@ def _finished_trials(db: Path) -> list[tuple]:
 
 def _run_until_some_trials(path: Path, db: Path, at_least: int, sig: int) -> tuple[int, str]:
     # a signal the test process ignores (an earlier test may leave SIGINT ignored) stays ignored in
-    # its children: give the coordinator the default disposition, as a terminal's calib has
-    proc = subprocess.Popen([sys.executable, "-m", "calib", "run", str(path), "-q"], cwd=path.parent, env=env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # its children: give the coordinator the default disposition, as a terminal's calib has. It is set
+    # in this process around the start, not with preexec_fn: a preexec_fn makes subprocess fork and
+    # run Python in the child, which can hang when the test process holds other threads (numba's
+    # parallel pool after the engine's thread tests: seen as a pytest stuck in sched_yield here)
+    previous = signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "calib", "run", str(path), "-q"], cwd=path.parent, env=env(),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.1)
