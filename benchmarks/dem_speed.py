@@ -13,10 +13,13 @@ shear phase (wall clock, and per CPU-second of the process), the process's CPU
 share over the timed run (CPU time / wall time: 1.0 is one whole core, 2.0 two),
 and its peak resident memory.
 
-Cases: "serial" (one thread) with the spatial sort off and on (the engine's
+Cases: one thread with the spatial sort off and on (the engine's
 ``SORT_MIN_SPHERES`` forced to never / always; by default it sorts from 4 096
-spheres), and "2 threads" (the kernels' parallel twins on two threads, sort
-on). The machine's load average is printed at the start and the end.
+spheres), each through ``DemBackend.run`` in its own process; then, since the
+machine's load changes by the minute, the same comparison interleaved in one
+process (``Simulation`` copies stepping in turn), with a third copy on two
+threads (the kernels' parallel twins). The machine's load average is printed
+at the start and the end.
 
 ``--full``: the ``full`` preset's shear phase (60 x 60 x 30 mm box, quick
 physics) on the medium packing tiled 2 x 2 x 2 (~18 000 spheres; the upper
@@ -25,7 +28,7 @@ the box top are struck off), a few thousand shear steps, extrapolated to one run
 steps from ``calib/shear/procedure.py`` (loading: the steps this sample took,
 capped).
 
-Run:  python benchmarks/dem_speed.py [--steps-small 3000 --steps-large 800] [--full]
+Run:  python benchmarks/dem_speed.py [--steps-small 3000 --steps-large 1200] [--full [--full-threads]]
 Writes benchmarks/dem_speed.txt (the results table; notes are added by hand).
 """
 
@@ -85,7 +88,10 @@ def _sort(on: bool) -> None:
     engine.SORT_MIN_SPHERES = 0 if on else 10**12
 
 
-SAMPLES = 8  # shear samples of a timed run: each is one Simulation.step call, timed on its own
+#: shear samples of a timed run, each one Simulation.step call timed on its own; run_shear reads the
+#: positions after each, which puts a sorted simulation back into the caller's order (~36 ms at 20 000
+#: spheres, ~11 steps): long samples, as in real runs (1 278 steps at the full preset), keep that small
+SAMPLES = 3
 
 
 def _timed_steps() -> list[tuple[int, float, float]]:
@@ -190,6 +196,70 @@ def child_full(shear_steps: int, load_cap: int, threads: int) -> dict:
     }
 
 
+def child_ab(tiles: int, load_steps: int, chunk: int, rounds: int) -> dict:
+    """Interleaved: three copies of the loaded sample (sort off, sort on, sort on + 2 threads) step in turn.
+
+    One process, the copies taking turns chunk by chunk, so that the three see
+    the same machine (its load changes by the minute); the medians per chunk of
+    particle-steps per CPU-second and per wall-second are reported.
+    """
+    import dataclasses
+    import statistics
+
+    from calib.backends.dem import engine
+    from calib.backends.dem import shearbox as SB
+    from calib.shear import procedure as proc
+
+    base, packing, big = tiled(tiles)
+    fid = dataclasses.replace(base.fidelity, box_scale=1.0)
+    test = base.replace(box=big, fidelity=fid, packing=packing)
+    L, W, hl, hu = SB.geometry_m(test)
+    pos, rad = packing.positions_mm * 1e-3, packing.radii_mm * 1e-3
+    dt = SB.timestep(test, rad)
+    v = fid.shear_speed_mm_s * 1e-3
+
+    def loaded(sort: bool):
+        walls = SB.build_walls(L, W, hl, hu, rim=proc.shear_rim_m(fid.shear_distance_mm, float(rad.max()), float(rad.mean())),
+                               frame_top=None, extra=proc.top_extra_m(float(rad.mean())))
+        sim = engine.Simulation(pos, rad, SB.make_params(test, dt), walls, test.particle.density_kg_m3, fid.mass_scale)
+        sim.spatial_sort = sort
+        sim.activate_touching()
+        sim.goff[engine.G_PLATE, 2] = float((sim.pos[:, 2] + sim.rad).max())
+        sim.servo[engine.S_ON] = 1.0
+        sim.servo[engine.S_TARGET] = test.normal_stress_kpa * 1e3 * L * W
+        sim.servo[engine.S_ALPHA] = proc.SERVO_ALPHA
+        sim.servo[engine.S_VMAX] = proc.load_speed_cap(v)
+        sim.servo[engine.S_KREF] = proc.wall_kn(float(rad.mean()), test.particle.young_pa, test.wall.young_pa)
+        sim.rebuild()
+        sim.step(load_steps)  # load the plate
+        sim.servo[engine.S_VMAX] = proc.shear_speed_cap(v)
+        sim.gvel[engine.G_LOWER, 0] = v  # and shear
+        return sim
+
+    cases = [("off", 1), ("on", 1), ("on", 2)]
+    sims = []
+    for sort, threads in cases:
+        engine.set_threads(threads)
+        sims.append(loaded(sort == "on"))
+    cpu: list[list[float]] = [[] for _ in cases]
+    wall: list[list[float]] = [[] for _ in cases]
+    for _ in range(rounds):
+        for k, (sort, threads) in enumerate(cases):
+            engine.set_threads(threads)
+            c, w = time.process_time(), time.perf_counter()
+            sims[k].step(chunk)
+            cpu[k].append(time.process_time() - c)
+            wall[k].append(time.perf_counter() - w)
+    engine.set_threads(1)
+    n = sims[0].n
+    return {"spheres": n, "chunk": chunk, "rounds": rounds, "load_steps": load_steps,
+            "contacts": [s.contacts_pp() + int(s.wsum[1]) for s in sims],
+            "cases": [{"sort": sort, "threads": threads,
+                       "cpu_m": n * chunk / statistics.median(cpu[k]) / 1e6, "wall_m": n * chunk / statistics.median(wall[k]) / 1e6,
+                       "share": sum(cpu[k]) / sum(wall[k])}
+                      for k, (sort, threads) in enumerate(cases)]}
+
+
 def run_child(args: list[str], threads: int) -> dict:
     env = dict(os.environ)
     env["NUMBA_NUM_THREADS"] = str(max(2, threads))
@@ -207,8 +277,11 @@ def load_avg() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps-small", type=int, default=3000)
-    ap.add_argument("--steps-large", type=int, default=800)
+    ap.add_argument("--steps-large", type=int, default=1200)
     ap.add_argument("--no-parallel", action="store_true", help="skip the 2-thread cases")
+    ap.add_argument("--processes", action="store_true",
+                    help="also run 2 threads as a case of its own process (the interleaved comparison always has it)")
+    ap.add_argument("--ab-rounds", type=int, default=6, help="chunks per copy in the interleaved comparison")
     ap.add_argument("--full", action="store_true", help="also time the full preset's shear phase and extrapolate one run")
     ap.add_argument("--full-steps", type=int, default=3000, help="shear steps of the --full timing")
     ap.add_argument("--full-load-cap", type=int, default=5000, help="loading steps at most in the --full timing")
@@ -216,6 +289,7 @@ def main() -> None:
     ap.add_argument("--full-threads", action="store_true", help="also time the full preset on 2 threads")
     ap.add_argument("--child", nargs=5, type=int, metavar=("TILES", "STEPS", "THREADS", "SORT", "LOAD_CAP"))
     ap.add_argument("--child-full", nargs=3, type=int, metavar=("STEPS", "LOAD_CAP", "THREADS"))
+    ap.add_argument("--child-ab", nargs=4, type=int, metavar=("TILES", "LOAD_STEPS", "CHUNK", "ROUNDS"))
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(*a.child)))
@@ -223,16 +297,23 @@ def main() -> None:
     if a.child_full:
         print(json.dumps(child_full(*a.child_full)))
         return
+    if a.child_ab:
+        print(json.dumps(child_ab(*a.child_ab)))
+        return
     medium_packing()  # deposit once (in this process) if it is not cached yet
     load_start = load_avg()
     t_start = time.perf_counter()
     print(f"load average at start (1/5/15 min): {load_start}", flush=True)
     rows = []
     for tiles, steps in ((1, a.steps_small), (3, a.steps_large)):
-        cases = [(1, 0), (1, 1)] + ([] if a.no_parallel else [(2, 1)])
+        cases = [(1, 0), (1, 1)] + ([(2, 1)] if a.processes and not a.no_parallel else [])
         for threads, sort in cases:
             rows.append(run_child(["--child", str(tiles), str(steps), str(threads), str(sort), str(a.load_cap)], threads))
             print(rows[-1], flush=True)
+    ab = []
+    for tiles, chunk in ((1, 1000), (3, 200)):
+        ab.append(run_child(["--child-ab", str(tiles), str(a.load_cap), str(chunk), str(a.ab_rounds)], 2))
+        print(ab[-1], flush=True)
     full = []
     if a.full:
         for threads in (1, 2) if a.full_threads and not a.no_parallel else (1,):
@@ -254,6 +335,16 @@ def main() -> None:
         lines.append(f"{r['spheres']:7d} {r['threads']:7d} {'on' if r['sort'] else 'off':>5s} {r['shear_steps']:6d} "
                      f"{r['shear_wall_s']:7.2f} {r['pstep_per_s_wall'] / 1e6:13.2f} {r['pstep_per_cpu_s'] / 1e6:12.2f} "
                      f"{r['best_sample_per_cpu_s'] / 1e6:11.2f} {r['cpu_share']:9.2f} {r['contacts']:8d} {r['peak_rss_mb']:8.0f}")
+    lines += [
+        f"# interleaved (one process, three copies of the sample loaded {a.load_cap} steps, then sheared, stepping in turn "
+        f"{a.ab_rounds} chunks each, so that all see the same machine): median Mpstep/s per CPU-second / per wall-second",
+        f"{'spheres':>7s} {'chunk':>6s} " + " ".join(f"{'sort ' + c['sort'] + ', ' + str(c['threads']) + ' thr':>22s}"
+                                                   for c in ab[0]["cases"]) + f" {'contacts':>8s}",
+    ]
+    for r in ab:
+        lines.append(f"{r['spheres']:7d} {r['chunk']:6d} " + " ".join(
+            f"{c['cpu_m']:6.2f} / {c['wall_m']:5.2f} ({c['share']:.2f})".rjust(22) for c in r["cases"]) + f" {r['contacts'][1]:8d}")
+    lines.append("#   (CPU share in brackets: CPU time / wall time; 2.0 would be two whole cores)")
     for f in full:
         lines += [
             f"# full preset, {f['spheres']} spheres (medium sample tiled 2 x 2 x 2), {f['threads']} thread(s), dt {f['dt_s']:.3g} s: "
@@ -263,8 +354,8 @@ def main() -> None:
             f"#   extrapolated (not measured) to one run: {f['run_shear_steps']} shear steps "
             f"({f['per_sample']} per 0.1 mm sample) -> {f['shear_s_per_run'] / 60:.1f} min shearing + "
             f"{f['load_s_per_run'] / 60:.1f} min loading = {(f['shear_s_per_run'] + f['load_s_per_run']) / 60:.1f} min per run "
-            f"at this run's CPU share; the shearing at its CPU rate (free cores): "
-            f"{f['shear_cpu_s_per_run'] / 60 / f['threads']:.1f} min",
+            f"at this run's CPU share" + (f"; the shearing at its CPU rate (a free core): {f['shear_cpu_s_per_run'] / 60:.1f} min"
+                                          if f["threads"] == 1 else ""),
         ]
     text = "\n".join(lines) + "\n"
     print(text)
