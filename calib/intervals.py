@@ -48,7 +48,7 @@ def parameter_intervals(space: ParameterSpace, trials: Sequence[TrialRecord], se
     from skopt.space import Space
     from skopt.utils import normalize_dimensions
 
-    from calib.optimizer import _dimensions, _gp
+    from calib.optimizer import _dimensions, _gp, known_noise
 
     done = [t for t in trials if t.state is TrialState.COMPLETE and t.objective is not None
             and math.isfinite(t.objective)]
@@ -60,10 +60,9 @@ def parameter_intervals(space: ParameterSpace, trials: Sequence[TrialRecord], se
     x = np.array(sp.transform([[float(t.params[n]) for n in names] for t in done]), dtype=float)
     y = np.array([t.objective for t in done], dtype=float)
     gp = _gp(dims, seed)
-    ses = [t.objective_se for t in done]
-    sd_y = float(np.std(y))
-    if sd_y > 0 and any(se is not None for se in ses):
-        gp.set_params(alpha=np.array([1e-10 if se is None else max((se / sd_y) ** 2, 1e-10) for se in ses]))
+    alpha = known_noise([t.objective_se for t in done], y)
+    if alpha is not None:
+        gp.set_params(alpha=alpha)
     best = min(range(len(done)), key=lambda i: (done[i].objective, done[i].number))
     with threadpool_limits(limits=1, user_api="blas"), warnings.catch_warnings():
         warnings.simplefilter("ignore")

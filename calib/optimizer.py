@@ -216,6 +216,22 @@ class _FastStdMixin:
         return mean.copy(), std.copy()
 
 
+def known_noise(ses: Sequence[float | None], ys: Sequence[float]) -> np.ndarray | None:
+    """The GP's ``alpha``: each observation's known noise variance in skopt's normalised units.
+
+    An observation with a standard error ``se`` adds ``(se / sd(y))^2`` to its
+    diagonal (skopt normalises the objective to unit variance); one without
+    adds the usual 1e-10. None when no observation knows its error, or the
+    objectives do not vary.
+    """
+    if all(se is None for se in ses):
+        return None
+    sd = float(np.std(np.asarray(ys, dtype=float)))
+    if not sd > 0:
+        return None
+    return np.array([1e-10 if se is None or not math.isfinite(se) else max((se / sd) ** 2, 1e-10) for se in ses])
+
+
 def _dimensions(space: ParameterSpace):
     from skopt.space import Real
 
@@ -341,13 +357,7 @@ class CandidateOptimizer:
         """
         settled = self.settled(len(history))
         ses = [h.objective_se if i < settled and h.objective is not None else None for i, h in enumerate(history)]
-        ses += list(extra)
-        if all(se is None for se in ses):
-            return None
-        sd = float(np.std(np.asarray(ys, dtype=float)))
-        if not sd > 0:
-            return None
-        return np.array([1e-10 if se is None or not math.isfinite(se) else max((se / sd) ** 2, 1e-10) for se in ses])
+        return known_noise(ses + list(extra), ys)
 
     def _moisture_feature(self, moisture_pct: float) -> float:
         lo, hi = self.moisture_range

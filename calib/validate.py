@@ -70,8 +70,9 @@ def summarize(study: Study, store: TrialStore, study_id: int, samples: int | Non
         failed = sum(r.status != "COMPLETE" for r in runs)
         loads = [load_key(p.normal_stress_kpa) for p in case.points]
         by_seed: dict[int, dict[float, float]] = {}
+        wanted = None if samples is None else set(_seeds(study, samples))
         for r in runs:
-            if r.status == "COMPLETE" and (samples is None or r.seed in _seeds(study, samples)):
+            if r.status == "COMPLETE" and (wanted is None or r.seed in wanted):
                 by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
         full = [s for s in sorted(by_seed) if all(load in by_seed[s] for load in loads)]
         if not full:
@@ -114,8 +115,7 @@ class Validator:
         """Runs still to do (finished ones are never redone)."""
         todo = 0
         for case, best, seed in self.plan():
-            have = {load_key(r.normal_stress_kpa) for r in self.store.validation_runs(best.id)
-                    if r.seed == seed and r.status == "COMPLETE"}
+            have = self._finished_loads(best, seed)
             todo += sum(load_key(p.normal_stress_kpa) not in have for p in case.points)
         return todo
 
@@ -146,6 +146,11 @@ class Validator:
         """The study at the fidelity ``best`` ran at: the refine fidelity for a refine trial (optimizer.refine)."""
         return self.study.refine_study() if trial_fidelity(best) is not None else self.study
 
+    def _finished_loads(self, best, seed: int) -> set[float]:
+        """Load keys of ``best``'s COMPLETE validation runs on the sample of ``seed``."""
+        return {load_key(r.normal_stress_kpa) for r in self.store.validation_runs(best.id)
+                if r.seed == seed and r.status == "COMPLETE"}
+
     def _start(self, case, best, seed: int, b) -> None:
         """Submit the deposition of the sample of ``seed`` (or, if stored, its missing runs)."""
         key = deposit_test(self._at(best), case, seed=seed).key()
@@ -159,8 +164,7 @@ class Validator:
         self._submit_runs(case, best, seed, sample, b)
 
     def _submit_runs(self, case, best, seed: int, sample: Packing, b) -> None:
-        have = {load_key(r.normal_stress_kpa) for r in self.store.validation_runs(best.id)
-                if r.seed == seed and r.status == "COMPLETE"}
+        have = self._finished_loads(best, seed)
         for p in case.points:
             if load_key(p.normal_stress_kpa) in have:
                 continue

@@ -288,6 +288,20 @@ def _run_record(r: RunRow) -> RunRecord:
     )
 
 
+def _result_columns(result: ShearResult | None, wall_s: float | None):
+    """(result_json, tau_max, displacement at peak, wall_s) of a run row; the packing is kept apart.
+
+    ``wall_s`` defaults to ``result.wall_s['total']``.
+    """
+    if result is None:
+        return None, None, None, wall_s
+    d = result.to_dict()
+    d.pop("packing", None)
+    if wall_s is None:
+        wall_s = result.wall_s.get("total")
+    return to_json(d, "result"), float(result.tau_max_kpa), float(result.displacement_at_peak_mm), wall_s
+
+
 def _study_record(r: StudyRow) -> StudyRecord:
     return StudyRecord(r.id, r.name, dict(r.spec_json), r.spec_hash, _aware(r.created_at), r.calib_version)
 
@@ -703,14 +717,7 @@ class TrialStore:
         if status == "COMPLETE" and result is None:
             raise StoreError(f"add_run: a COMPLETE run of trial {trial_id} at {normal_stress_kpa} kPa needs its result")
         load = load_key(normal_stress_kpa)
-        result_json = tau = disp = None
-        if result is not None:
-            d = result.to_dict()
-            d.pop("packing", None)
-            result_json = to_json(d, "result")
-            tau, disp = float(result.tau_max_kpa), float(result.displacement_at_peak_mm)
-            if wall_s is None:
-                wall_s = result.wall_s.get("total")
+        result_json, tau, disp, wall_s = _result_columns(result, wall_s)
         values = dict(
             backend=backend,
             test_key=test_key,
@@ -772,13 +779,7 @@ class TrialStore:
         if status == "COMPLETE" and result is None:
             raise StoreError(f"add_validation_run: a COMPLETE run of trial {trial_id} needs its result")
         load = load_key(normal_stress_kpa)
-        result_json = tau = None
-        if result is not None:
-            d = result.to_dict()
-            d.pop("packing", None)
-            result_json, tau = to_json(d, "result"), float(result.tau_max_kpa)
-            if wall_s is None:
-                wall_s = result.wall_s.get("total")
+        result_json, tau, _, wall_s = _result_columns(result, wall_s)
         values = dict(backend=backend, test_key=test_key, status=status, tau_max_kpa=tau, result_json=result_json,
                       wall_s=None if wall_s is None else float(wall_s), error=error, created_at=_now())
         with self._session(write=True) as s:

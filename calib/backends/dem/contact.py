@@ -356,16 +356,22 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
 
 
 @njit(cache=CACHE)
+def overlap(pos, rad, i, j):
+    """Overlap of spheres i and j (> 0 when they touch) [m]."""
+    dx = pos[j, 0] - pos[i, 0]
+    dy = pos[j, 1] - pos[i, 1]
+    dz = pos[j, 2] - pos[i, 2]
+    return rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=CACHE)
 def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
     """setCohesionNow: bond every touching particle pair (Eqs. 10-11)."""
     made = 0
     for p in range(npairs):
         i = pi[p]
         j = pj[p]
-        dx = pos[j, 0] - pos[i, 0]
-        dy = pos[j, 1] - pos[i, 1]
-        dz = pos[j, 2] - pos[i, 2]
-        un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
+        un = overlap(pos, rad, i, j)
         if active[p] == 1 and un > 0.0:
             ok, an, as_ = adhesions(rad[i], rad[j], P[P_SCOH], P[P_TCOH])
             if ok:
@@ -393,10 +399,7 @@ def consolidate(npairs, pi, pj, pos, rad, P, active, bonded, adh):
             continue
         i = pi[p]
         j = pj[p]
-        dx = pos[j, 0] - pos[i, 0]
-        dy = pos[j, 1] - pos[i, 1]
-        dz = pos[j, 2] - pos[i, 2]
-        un = rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
+        un = overlap(pos, rad, i, j)
         kn, ks, kr, ktw = pair_stiffness(rad[i], rad[j], P)
         an, as_ = consolidated(adh[p, 0], adh[p, 1], kn * un, consol)
         adh[p, 0] = an
