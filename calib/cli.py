@@ -1,4 +1,4 @@
-"""Command line: calib run | resume | status | export | report | simulate | db.
+"""Command line: calib run | resume | status | validate | diagnose | export | report | simulate | db.
 
 Every command catches CalibError, prints one line and exits non-zero; the
 traceback only with --debug.
@@ -204,6 +204,33 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def cmd_diagnose(args) -> int:
+    from calib.diagnosis import Options, check_options, diagnose_study
+    from calib.diagnosis.output import table
+    from calib.results import open_results
+
+    study = _load(args)
+    effects = None
+    if args.effects is not None:
+        effects = tuple(e.strip() for e in args.effects.split(",") if e.strip())
+    opts = Options(effects=effects, replicates=args.replicates, fresh=args.fresh, budget=args.refit_budget,
+                   lab_cv_pct=args.lab_cv)
+    check_options(study, opts)  # bad options are refused before the store is opened
+    probe, _ = open_results(study)  # read-only: no store, a changed spec or no study is refused before any work
+    probe.close()
+    try:
+        result = diagnose_study(study, opts, Path(args.output) if args.output else None,
+                                say=lambda m: print(m, flush=True))
+    except KeyboardInterrupt:
+        print(f"calib: interrupted; finished runs are kept. Continue with `calib diagnose {study.path or 'STUDY.yaml'}`",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    for line in table(result):
+        print(line)
+    print("wrote " + ", ".join(result["files"]))
+    return 0
+
+
 def cmd_export(args) -> int:
     from calib.export import export, fits_path
 
@@ -355,6 +382,18 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--samples", type=int, help="fresh samples per moisture (default: the study's validation.samples, 3)")
     sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_validate)
+
+    sp = study_cmd("diagnose", "where the calibrated model still misses the lab, which unmodelled effect explains it, "
+                               "and how far the gap shrinks with it (writes diagnosis.json and plots)")
+    sp.add_argument("--effects", help="comma-separated effects to screen (default: every library effect the backend models)")
+    sp.add_argument("--replicates", type=int, default=4, help="diagnosis samples per moisture (default 4, at least 2)")
+    sp.add_argument("--fresh", type=int, default=2, help="further fresh samples for the refits' held-out check (default 2)")
+    sp.add_argument("--budget", type=int, default=1, dest="refit_budget",
+                    help="refit steps per refitted model (default 1; 0: screening only)")
+    sp.add_argument("--lab-cv", type=float, default=0.0, metavar="PCT",
+                    help="the lab's relative standard error of tau_max [%%] (default 0: the lab values taken as exact)")
+    sp.add_argument("-o", "--output", help="directory (default: <study>-diagnosis beside the study file)")
+    sp.set_defaults(func=cmd_diagnose)
 
     sp = study_cmd("export", "the calibrated parameter table with fits against moisture")
     sp.add_argument("--format", choices=FORMATS, default="csv",

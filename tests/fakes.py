@@ -46,9 +46,18 @@ def box_factor(box_bias: float, box_scale: float) -> float:
     return 1.0 + box_bias * (1.0 / box_scale - 1.0) / 3.0
 
 
+def wall_friction_shift_kpa(normal_stress_kpa: float, delta_deg: float) -> float:
+    """The double's wall-friction effect: a curvature of the envelope, 0.02 kPa per degree x ((sigma - 20) / 3.16)^2."""
+    return 0.02 * delta_deg * (normal_stress_kpa - 20.0) ** 2 / 10.0
+
+
 class AnalyticBackend(Backend):
+    """Also models two effects in closed form: ``wall_friction_deg`` bends the envelope
+    (:func:`wall_friction_shift_kpa`, a shape that re-tuning cohesion and eta cannot give), and
+    ``bond_reformation`` adds 1 kPa at every load (a shift that re-tuning absorbs)."""
+
     name = "analytic"
-    supported_effects = frozenset()
+    supported_effects = frozenset({"wall_friction_deg", "bond_reformation"})
     option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit", "seed_noise_kpa",
                                                 "box_bias"}
 
@@ -60,6 +69,10 @@ class AnalyticBackend(Backend):
             raise BackendError(f"bond strength {p.cohesion_normal_pa:.3g} Pa blew the packing apart (test double)")
         nan_above = self.options.get("nan_above_pa")
         tau = analytic_tau_kpa(test.normal_stress_kpa, p.cohesion_normal_pa, p.eta_roll)
+        if test.effects.wall_friction_deg is not None:
+            tau += wall_friction_shift_kpa(test.normal_stress_kpa, test.effects.wall_friction_deg - test.wall.friction_deg)
+        if test.effects.bond_reformation:
+            tau += 1.0
         if self.options.get("seed_noise_kpa"):  # a sample's own offset: the same for every candidate on it
             tau += float(self.options["seed_noise_kpa"]) * sample_offset(test.seed, test.normal_stress_kpa)
         if self.options.get("box_bias"):  # a small box overstates tau, like the real engine's 11-38 %

@@ -11,6 +11,7 @@ from calib.store.migrate import current_revision, head_revision, upgrade
 from calib.store.models import TrialState
 from calib.store.store import (
     ALL_SCOPES,
+    DiagnosisRunRecord,
     LockRecord,
     RunRecord,
     StudyRecord,
@@ -22,6 +23,7 @@ from calib.store.store import (
 
 __all__ = [
     "ALL_SCOPES",
+    "DiagnosisRunRecord",
     "LockRecord",
     "RunRecord",
     "StudyRecord",

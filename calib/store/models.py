@@ -151,6 +151,33 @@ class ValidationRunRow(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
 
 
+class DiagnosisRunRow(Base):
+    """A run of `calib diagnose` (calibrated, perturbed, effect or refit parameters on a diagnosis sample).
+
+    Keyed by the exact test (``test_key``, :meth:`calib.shear.ShearTest.key`) within its study: the
+    same test is never run twice. ``label`` says which set of runs it belongs to.
+    """
+
+    __tablename__ = "diagnosis_runs"
+    __table_args__ = (UniqueConstraint("study_id", "test_key", name="uq_diagnosis_runs_study_key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", name="fk_diagnosis_runs_study"), nullable=False,
+                                          index=True)
+    test_key: Mapped[str] = mapped_column(String(64), nullable=False)
+    label: Mapped[str] = mapped_column(String(128), nullable=False)
+    moisture_pct: Mapped[float] = mapped_column(Float, nullable=False)
+    seed: Mapped[int] = mapped_column(Integer, nullable=False)
+    normal_stress_kpa: Mapped[float] = mapped_column(Float, nullable=False)
+    backend: Mapped[str] = mapped_column(String(64), nullable=False)
+    status: Mapped[str] = mapped_column(String(16), nullable=False)
+    tau_max_kpa: Mapped[float | None] = mapped_column(Float, nullable=True)
+    result_json: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    wall_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+
+
 class SampleRow(Base):
     """A deposited sample (Packing), shared by every candidate of one moisture."""
 

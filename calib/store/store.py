@@ -48,6 +48,7 @@ from calib.store.models import (
     RUN_STATES,
     TRIAL_STATES,
     DepositFailureRow,
+    DiagnosisRunRow,
     LockRow,
     RunRow,
     SampleRow,
@@ -131,6 +132,25 @@ class ValidationRunRecord:
     normal_stress_kpa: float
     backend: str
     test_key: str
+    status: str
+    tau_max_kpa: float | None
+    wall_s: float | None
+    error: str | None
+    result_data: dict[str, Any] | None = field(default=None, repr=False, compare=False)
+
+
+@dataclass(frozen=True)
+class DiagnosisRunRecord:
+    """One run of `calib diagnose`: the set it belongs to (``label``), its sample and load."""
+
+    id: int
+    study_id: int
+    test_key: str
+    label: str
+    moisture_pct: float
+    seed: int
+    normal_stress_kpa: float
+    backend: str
     status: str
     tau_max_kpa: float | None
     wall_s: float | None
@@ -804,6 +824,58 @@ class TrialStore:
             return [ValidationRunRecord(r.id, r.trial_id, r.seed, r.normal_stress_kpa, r.backend, r.test_key, r.status,
                                         r.tau_max_kpa, r.wall_s, r.error, r.result_json) for r in rows]
 
+    # ------------------------------------------------------------------ diagnosis
+    def add_diagnosis_run(self, study_id: int, test_key: str, label: str, moisture_pct: float, seed: int,
+                          normal_stress_kpa: float, backend: str, status: str, result: ShearResult | None = None,
+                          error: str | None = None, wall_s: float | None = None) -> None:
+        """Record one run of `calib diagnose`; a FAILED one of that test is replaced, a COMPLETE one never.
+
+        Raises:
+            StoreError: unknown status, COMPLETE without a result, or a COMPLETE run of that test already stored.
+        """
+        if status not in RUN_STATES:
+            raise StoreError(f"add_diagnosis_run: status must be COMPLETE or FAILED, got {status!r}")
+        if status == "COMPLETE" and result is None:
+            raise StoreError(f"add_diagnosis_run: a COMPLETE run of test {test_key} needs its result")
+        result_json, tau, _, wall_s = _result_columns(result, wall_s)
+        values = dict(label=label, moisture_pct=moisture_key(moisture_pct), seed=int(seed),
+                      normal_stress_kpa=load_key(normal_stress_kpa), backend=backend, status=status, tau_max_kpa=tau,
+                      result_json=result_json, wall_s=None if wall_s is None else float(wall_s), error=error,
+                      created_at=_now())
+        with self._session(write=True) as s:
+            row = s.scalar(select(DiagnosisRunRow).where(DiagnosisRunRow.study_id == study_id,
+                                                         DiagnosisRunRow.test_key == test_key))
+            if row is not None:
+                if row.status == "COMPLETE":
+                    raise StoreError(f"study {study_id} already has a COMPLETE diagnosis run of test {test_key}")
+                for k, v in values.items():
+                    setattr(row, k, v)
+            else:
+                s.add(DiagnosisRunRow(study_id=study_id, test_key=test_key, **values))
+
+    def diagnosis_runs(self, study_id: int) -> list[DiagnosisRunRecord]:
+        """Every diagnosis run of a study, in the order they were recorded."""
+        q = select(DiagnosisRunRow).where(DiagnosisRunRow.study_id == study_id).order_by(DiagnosisRunRow.id)
+        with self._session() as s:
+            return [DiagnosisRunRecord(r.id, r.study_id, r.test_key, r.label, r.moisture_pct, r.seed,
+                                       r.normal_stress_kpa, r.backend, r.status, r.tau_max_kpa, r.wall_s, r.error,
+                                       r.result_json) for r in s.scalars(q).all()]
+
+    def completed_results(self, test_keys: list[str]) -> dict[str, dict[str, Any]]:
+        """The stored result (result_json) of every COMPLETE run of these tests, in any table: search,
+        validation or diagnosis runs, so that no test is computed twice."""
+        out: dict[str, dict[str, Any]] = {}
+        keys = list(dict.fromkeys(test_keys))
+        with self._session() as s:
+            for start in range(0, len(keys), 500):
+                chunk = keys[start:start + 500]
+                for row_type in (DiagnosisRunRow, ValidationRunRow, RunRow):
+                    q = select(row_type.test_key, row_type.result_json).where(
+                        row_type.test_key.in_(chunk), row_type.status == "COMPLETE", row_type.result_json.is_not(None))
+                    for key, data in s.execute(q):
+                        out.setdefault(key, data)
+        return out
+
     # ------------------------------------------------------------------ samples
     def save_sample(self, key: str, study_id: int, moisture_pct: float, packing: Packing) -> None:
         """Keep a deposited sample under ``key`` (compressed npz bytes + meta).
@@ -874,6 +946,7 @@ class TrialStore:
 
 __all__ = [
     "ALL_SCOPES",
+    "DiagnosisRunRecord",
     "LockRecord",
     "RunRecord",
     "StudyRecord",

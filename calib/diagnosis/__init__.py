@@ -1,0 +1,94 @@
+"""`calib diagnose`: where the sim-to-real gap lies, which unmodelled effect causes it, how far it shrinks.
+
+    from calib.diagnosis import Options, diagnose_study
+    result = diagnose_study(study, Options(replicates=4), out_dir)
+
+See :mod:`calib.diagnosis.runner` (the stages and their runs),
+:mod:`calib.diagnosis.stats` (the statistics and their assumptions) and
+:mod:`calib.diagnosis.library` (the candidate effects).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+from calib.diagnosis.runner import Diagnoser, Options, check_options
+
+
+def default_out_dir(study) -> Path:
+    """``<study file's folder>/<study file's stem>-diagnosis``."""
+    if study.path is not None:
+        return Path(study.path).parent / f"{Path(study.path).stem}-diagnosis"
+    return Path.cwd() / f"{study.name}-diagnosis"
+
+
+def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
+                   say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run what the diagnosis still needs, analyse it, write diagnosis.json and the plots; return the result."""
+    from calib.diagnosis import analysis, output
+    from calib.errors import StudyError
+    from calib.store import TrialStore
+
+    out = Path(out_dir) if out_dir is not None else default_out_dir(study)
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"-o {out}: is a file; name a folder")
+    if not out.exists() and not out.parent.is_dir():
+        raise StudyError(f"-o {out}: its parent folder {out.parent} does not exist; create it or name another")
+    store = TrialStore(study.storage_url, create=False)
+    own = False
+    try:
+        d = Diagnoser(study, store, None, opts, on_progress=say)
+        plan = d.screening_jobs()
+        todo, deposits = d.missing(plan)
+        k, h = opts.replicates, opts.fresh
+        loads = sum(len(c.points) for c in d.cases)
+        refit_runs = (1 + min(opts.top, len(d.candidates))) * opts.budget * (k + h) * loads
+        say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
+            f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
+        say(f"  screening: {len(plan)} runs ({len(plan) - len(todo)} stored) and {deposits} depositions; "
+            f"then up to {refit_runs} refit runs and their fresh samples' depositions")
+        if d.skipped:
+            say(f"  left out (calibration not finished): {', '.join(f'{m:g} %' for m in d.skipped)}")
+        if executor is None:
+            from calib.executors import make_executor
+
+            spec = study.executor
+            executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
+            own = True
+        d.executor = executor
+        d.execute(plan, "screening")
+        scr = analysis.screen(d, plan)
+        planned = list(plan)
+        models = ["base"]
+        ranks = scr.rankings
+        if ranks and opts.budget > 0:
+            models.append(ranks[0].name)
+            if opts.top > 1 and len(ranks) > 1 and ranks[1].profile.p_value < scr.threshold_p:
+                models.append(ranks[1].name)
+        refits = []
+        if opts.budget > 0:
+            for name in models:
+                rank = next((r for r in ranks if r.name == name), None)
+                strength = 0.0 if rank is None else analysis.refit_strength(rank)
+                params = analysis.refit_point(d, scr, name, strength)
+                for step in range(1, opts.budget + 1):
+                    jobs = d.refit_jobs(name, step, params, strength)
+                    planned += jobs
+                    d.execute(jobs, f"refit {name} step {step}")
+                    if step < opts.budget:
+                        params = analysis.next_point(d, scr, name, step, params, strength, planned)
+                refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned))
+        result = analysis.summarise(d, scr, refits, planned)
+        result["failed_runs"] = len(d.failures())
+        out.mkdir(exist_ok=True)
+        output.write_json(result, out / "diagnosis.json")
+        result["files"] = [str(out / "diagnosis.json")] + [str(p) for p in output.plots(result, out)]
+        return result
+    finally:
+        if own and executor is not None:
+            executor.close()
+        store.close()
+
+
+__all__ = ["Diagnoser", "Options", "check_options", "default_out_dir", "diagnose_study"]

@@ -1,0 +1,372 @@
+"""From stored diagnosis runs to the answer: the gap, where it lies, which effect explains it, how far it shrinks.
+
+:func:`screen` reads the screening runs and ranks the candidates;
+:func:`refit_point` turns a ranking into the next refit's parameters;
+:func:`summarise` assembles the whole diagnosis (the content of diagnosis.json).
+Statistics are in :mod:`calib.diagnosis.stats`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import stats as sps
+
+from calib.diagnosis import stats as st
+from calib.diagnosis.library import Candidate, candidate
+from calib.envelope import fit_envelope
+from calib.lab_curves import curve_shape
+from calib.scoring import run_tau_kpa
+from calib.shear import load_key
+
+SHAPES = st.FEATURES[1:]
+
+
+def _shape_of(h, tau, v) -> dict[str, float]:
+    try:
+        s = curve_shape(h, tau, v)
+    except ValueError:
+        return {}
+    out = {"displacement_at_peak_mm": s.displacement_at_peak_mm, "post_peak_drop": s.post_peak_drop,
+           "initial_stiffness_kpa_per_mm": s.initial_stiffness_kpa_per_mm}
+    if s.dilation_mm is not None:
+        out["dilation_mm"] = s.dilation_mm
+    return out
+
+
+def sim_features(study, data: dict[str, Any]) -> dict[str, float]:
+    """Every observable of one stored run (tau under the study's peak statistic, the curve's shape)."""
+    out = {st.TAU: run_tau_kpa(data, data.get("tau_max_kpa"), study.peak.statistic, study.peak.window_mm)}
+    h = np.asarray(data.get("displacement_mm", []), float)
+    tau = np.asarray(data.get("shear_stress_kpa", []), float)
+    z = np.asarray(data.get("plate_z_mm", []), float)
+    if h.size >= 3:
+        out.update(_shape_of(h, tau, z if z.shape == h.shape else None))
+    return out
+
+
+def lab_features(curve, shear_distance_mm: float) -> dict[str, float]:
+    """The shape features of a lab curve over the simulated shear distance."""
+    keep = curve.displacement_mm <= shear_distance_mm + 1e-9
+    if keep.sum() < 3:
+        return {}
+    v = None if curve.vertical_mm is None else curve.vertical_mm[keep]
+    return _shape_of(curve.displacement_mm[keep], curve.shear_stress_kpa[keep], v)
+
+
+@dataclass
+class Data:
+    """The observables of the diagnosis: layout and, per set label, the values on each sample."""
+
+    lay: st.Layout
+    seeds: list[int]  # diagnosis samples
+    fresh: list[int]
+    values: dict[str, np.ndarray]  # label -> (points, len(seeds))
+    fresh_values: dict[str, np.ndarray]  # label -> (points, len(fresh))
+    cases: list
+
+
+def layout(d, shear_distance_mm: float) -> st.Layout:
+    rows = []
+    lab_cv = d.opts.lab_cv_pct / 100.0
+    for b, case in enumerate(d.cases):
+        for p in case.points:
+            rows.append((b, case.moisture_pct, p.normal_stress_kpa, st.TAU, p.tau_kpa, (lab_cv * p.tau_kpa) ** 2))
+            if p.curve is not None:
+                for f, v in lab_features(p.curve, shear_distance_mm).items():
+                    rows.append((b, case.moisture_pct, p.normal_stress_kpa, f, v, 0.0))
+    cols = list(zip(*rows))
+    return st.Layout(np.array(cols[0]), np.array(cols[1], float), np.array(cols[2], float), tuple(cols[3]),
+                     np.array(cols[4], float), np.array(cols[5], float))
+
+
+def collect(d, planned, lay: st.Layout) -> Data:
+    """The values of every planned job that has a COMPLETE run."""
+    seeds, fresh = d.seeds()
+    results = d.results(planned)
+    index = {(b, load_key(l), f): i for i, (b, l, f) in enumerate(zip(lay.block, lay.load_kpa, lay.feature))}
+    bidx = {c.moisture_pct: b for b, c in enumerate(d.cases)}
+    values: dict[str, np.ndarray] = {}
+    fvalues: dict[str, np.ndarray] = {}
+    for i, j in enumerate(planned):
+        data = results.get(i)
+        if data is None:
+            continue
+        if j.seed in seeds:
+            arr, col = values.setdefault(j.label, np.full((lay.size, len(seeds)), np.nan)), seeds.index(j.seed)
+        else:
+            arr, col = fvalues.setdefault(j.label, np.full((lay.size, len(fresh)), np.nan)), fresh.index(j.seed)
+        b = bidx[j.case.moisture_pct]
+        for f, v in sim_features(d.study, data).items():
+            i = index.get((b, load_key(j.load_kpa), f))
+            if i is not None and math.isfinite(v):
+                arr[i, col] = v
+    return Data(lay, seeds, fresh, values, fvalues, list(d.cases))
+
+
+@dataclass
+class Screening:
+    data: Data
+    J: np.ndarray
+    steps: dict[float, list[tuple[str, dict[str, float], float]]]
+    base: st.Residuals
+    chi2: float
+    dof: int
+    rankings: list[st.Ranking]
+    threshold_p: float
+
+
+def screen(d, planned) -> Screening:
+    study = d.study
+    lay = layout(d, study.fidelity.shear_distance_mm)
+    data = collect(d, planned, lay)
+    Y0 = data.values.get("base", np.full((lay.size, len(data.seeds)), np.nan))
+    steps = {c.moisture_pct: d.steps(c) for c in d.cases}
+    names = [d_.name for d_ in study.parameters.dimensions]
+    # J: per point, the derivative of its own moisture's stepped parameter
+    J = np.zeros((lay.size, len(names)))
+    for k, n in enumerate(names):
+        Yd = data.values.get(f"d:{n}", np.full_like(Y0, np.nan))
+        h = np.array([dict((s[0], s[2]) for s in steps[d.cases[b].moisture_pct])[n] for b in lay.block])
+        both = np.isfinite(Y0) & np.isfinite(Yd)
+        J[:, k] = st._nanmean(np.where(both, Yd - Y0, np.nan)) / h
+    J = np.where(np.isfinite(J), J, 0.0)
+    base = st.residuals(Y0, lay)
+    x2, dof = st.chi2(Y0, J, lay)
+    rankings = []
+    for c in d.candidates:
+        Ye = data.values.get(f"probe:{c.name}", np.full_like(Y0, np.nan))
+        prof = st.profile(Y0, Ye, c.probe, J, lay, c.low, c.high)
+        both = np.isfinite(Y0) & np.isfinite(Ye)
+        diff = np.where(both, Ye - Y0, np.nan) / c.probe
+        n = np.sum(np.isfinite(diff), axis=1)
+        sig = st._nanmean(diff)
+        se = np.where(n >= 2, np.nanstd(np.where(n[:, None] >= 2, diff, 0.0), axis=1, ddof=1) / np.sqrt(np.maximum(n, 1)),
+                      np.nan)
+        notes = []
+        if np.sum(np.isfinite(sig)) < lay.size:
+            notes.append(f"{lay.size - int(np.sum(np.isfinite(sig)))} of {lay.size} points without probe runs")
+        rankings.append(st.Ranking(c.name, c.kind, c.unit, prof, sig, se, notes))
+    rankings.sort(key=lambda r: -r.profile.delta)
+    return Screening(data, J, steps, base, x2, dof, rankings, 0.05 / max(len(d.candidates), 1))
+
+
+def refit_strength(rank: st.Ranking) -> float:
+    """The strength a refit runs a candidate at: on for a switch, the profile's best for a strength."""
+    return 1.0 if rank.kind == "switch" else rank.profile.best
+
+
+def refit_point(d, scr: Screening, name: str, strength: float) -> dict[float, dict[str, float]]:
+    """Every moisture's parameters after one Gauss-Newton step of the linear model at ``strength``."""
+    lay, data = scr.data.lay, scr.data
+    Y0 = data.values.get("base")
+    if name != "base":
+        c = candidate(name)
+        Y = st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
+    else:
+        Y = Y0
+    res = st.residuals(Y, lay)
+    lo, hi = _room(d)
+    return _moved(d, st.linear_step(res.residual, res.se, scr.J, lay, lo, hi))
+
+
+def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = None) -> dict[float, dict[str, float]]:
+    out = {}
+    for b, case in enumerate(d.cases):
+        p = dict(origin[case.moisture_pct]) if origin else d.params(case)
+        for k, dim in enumerate(d.study.parameters.dimensions):
+            u = math.log(p[dim.name]) if dim.scale == "log" else p[dim.name]
+            u += float(step[b, k])
+            v = math.exp(u) if dim.scale == "log" else u
+            p[dim.name] = float(min(max(v, dim.low), dim.high))
+        out[case.moisture_pct] = p
+    return out
+
+
+def next_point(d, scr: Screening, name: str, step_no: int, params, strength: float, planned) -> dict[float, dict[str, float]]:
+    """Parameters of refit step ``step_no`` + 1 from the runs of step ``step_no`` (the same J: a chord step)."""
+    lay = scr.data.lay
+    data = collect(d, planned, lay)
+    Y = data.values.get(f"refit:{name}:{step_no}")
+    if Y is None:
+        return params
+    res = st.residuals(Y, lay)
+    lo, hi = _room(d, params)
+    return _moved(d, st.linear_step(res.residual, res.se, scr.J, lay, lo, hi), origin=params)
+
+
+def _room(d, origin: dict[float, dict[str, float]] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """How far each moisture's parameters may step (in the search scale) before leaving the searched range."""
+    dims = d.study.parameters.dimensions
+    lo = np.zeros((len(d.cases), len(dims)))
+    hi = np.zeros_like(lo)
+    for b, case in enumerate(d.cases):
+        p = origin[case.moisture_pct] if origin else d.params(case)
+        for k, dim in enumerate(dims):
+            u = (lambda v: math.log(v)) if dim.scale == "log" else (lambda v: v)
+            lo[b, k], hi[b, k] = u(dim.low) - u(p[dim.name]), u(dim.high) - u(p[dim.name])
+    return lo, hi
+
+
+def _errors(mean: np.ndarray, lay: st.Layout) -> np.ndarray:
+    tau = lay.rows(st.TAU)
+    return np.where(tau, 100.0 * np.abs(mean - lay.lab) / lay.lab, np.nan)
+
+
+def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
+    if Y is None or not np.isfinite(Y).any():
+        return None
+    res = st.residuals(Y, lay)
+    ok = np.isfinite(res.residual) & (res.se > 0)
+    err = _errors(res.mean, lay)
+    tau = lay.rows(st.TAU) & np.isfinite(err)
+    # the standard error of the mean tau error over points, by the delta method on independent points
+    se_err = np.where(tau, 100.0 * res.se / lay.lab, np.nan)
+    return {
+        "chi2": float(np.sum((res.residual[ok] / res.se[ok]) ** 2)),
+        "points": int(ok.sum()),
+        "mean_error_pct": float(np.nanmean(err[tau])) if tau.any() else None,
+        "mean_error_se_pct": float(np.sqrt(np.nansum(se_err[tau] ** 2)) / max(tau.sum(), 1)) if tau.any() else None,
+        "error_pct": [None if not np.isfinite(e) else float(e) for e in err],
+        "tau_kpa": [None if not np.isfinite(m) else float(m) for m in res.mean],
+        "se": [None if not np.isfinite(s) else float(s) for s in res.se],
+    }
+
+
+def envelope_table(Y: np.ndarray, lay: st.Layout, cases) -> list[dict[str, Any]]:
+    """Per moisture: the simulated and lab envelopes (friction angle, cohesion) with the simulation's standard error."""
+    out = []
+    for b, case in enumerate(cases):
+        rows = np.flatnonzero((lay.block == b) & lay.rows(st.TAU))
+        loads = lay.load_kpa[rows]
+        lab = fit_envelope(loads, lay.lab[rows])
+        mean = st._nanmean(Y[rows])
+        if not np.isfinite(mean).all():
+            out.append({"moisture_pct": case.moisture_pct, "phi_lab_deg": lab.friction_angle_deg, "c_lab_kpa": lab.cohesion_kpa})
+            continue
+        sim = fit_envelope(loads, mean)
+        phis, cs = st.envelope_per_sample(Y[rows], loads)
+        k = int(np.sum(np.isfinite(phis)))
+        phi_se = float(np.nanstd(phis, ddof=1) / math.sqrt(k)) if k >= 2 else float("nan")
+        c_se = float(np.nanstd(cs, ddof=1) / math.sqrt(k)) if k >= 2 else float("nan")
+        out.append({
+            "moisture_pct": case.moisture_pct,
+            "phi_sim_deg": sim.friction_angle_deg, "phi_se_deg": phi_se, "phi_lab_deg": lab.friction_angle_deg,
+            "dphi_deg": sim.friction_angle_deg - lab.friction_angle_deg,
+            "c_sim_kpa": sim.cohesion_kpa, "c_se_kpa": c_se, "c_lab_kpa": lab.cohesion_kpa,
+            "dc_kpa": sim.cohesion_kpa - lab.cohesion_kpa,
+        })
+    return out
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[str, Any]:
+    """The whole diagnosis as plain data (diagnosis.json)."""
+    lay, data = scr.data.lay, scr.data
+    Y0 = data.values.get("base")
+    base = scr.base
+    z = base.residual / base.se
+    crit = float(sps.norm.ppf(0.975))
+    points = [{
+        "moisture_pct": float(m), "normal_stress_kpa": float(l), "feature": f, "lab": float(v),
+        "sim": _num(base.mean[i]), "se": _num(base.se[i]), "residual": _num(base.residual[i]), "z": _num(z[i]),
+        "verdict": "gap" if np.isfinite(z[i]) and abs(z[i]) > crit else "noise",
+    } for i, (m, l, f, v) in enumerate(zip(lay.moisture_pct, lay.load_kpa, lay.feature, lay.lab))]
+    env = envelope_table(Y0, lay, data.cases)
+    x = np.array([e["moisture_pct"] for e in env])
+    trends = {}
+    for key, se_key in (("dphi_deg", "phi_se_deg"), ("dc_kpa", "c_se_kpa")):
+        y = np.array([e.get(key, np.nan) for e in env], float)
+        s = np.array([e.get(se_key, np.nan) for e in env], float)
+        slope, sse, p = st.weighted_trend(x, y, s)
+        trends[f"{key}_per_pct_moisture"] = {"slope": _num(slope), "se": _num(sse), "p": _num(p)}
+    tau = lay.rows(st.TAU) & np.isfinite(z)
+    slope, sse, p = st.weighted_trend(lay.load_kpa[tau], (base.residual / lay.lab)[tau] * 100, (base.se / lay.lab)[tau] * 100)
+    trends["tau_error_pct_per_kpa"] = {"slope": _num(slope), "se": _num(sse), "p": _num(p)}
+    p_gap = float(sps.chi2.sf(scr.chi2, scr.dof)) if scr.dof > 0 else None
+
+    ranking = []
+    for r in scr.rankings:
+        lo, hi, lo_edge, hi_edge = r.profile.interval()
+        ranking.append({
+            "effect": r.name, "kind": r.kind, "unit": r.unit,
+            "delta_chi2": r.profile.delta, "p": r.profile.p_value, "significant": r.profile.p_value < scr.threshold_p,
+            "strength": r.profile.best, "interval": [lo, hi], "interval_at_range_edge": [lo_edge, hi_edge],
+            "chi2_after": r.profile.chi2_min, "explained_share": (r.profile.delta / scr.chi2) if scr.chi2 > 0 else None,
+            "signature": [_num(v) for v in r.signature], "signature_se": [_num(v) for v in r.signature_se],
+            "notes": r.notes,
+        })
+    # the answer
+    base_refit = next((f for f in refits if f["model"] == "base"), None)
+    effect, why = None, ""
+    top = ranking[0] if ranking else None
+    crit1 = float(sps.chi2.ppf(0.95, 1))
+    if top is not None and top["significant"]:
+        fit = next((f for f in refits if f["model"] == top["effect"]), None)
+        if fit is None or base_refit is None or fit["in_sample"] is None or base_refit["in_sample"] is None:
+            why = f"screening names {top['effect']} but its refit has not run"
+        else:
+            gain = base_refit["in_sample"]["chi2"] - fit["in_sample"]["chi2"]
+            fit["confirmed_delta_chi2"] = gain
+            if gain > crit1:
+                effect = top["effect"]
+                why = (f"{effect} lowers X2 by {top['delta_chi2']:.1f} in screening (p = {top['p']:.2g}, "
+                       f"threshold {scr.threshold_p:.2g}) and by {gain:.1f} in its refit against the re-tuned base model")
+            else:
+                why = (f"screening names {top['effect']} (p = {top['p']:.2g}) but its refit lowers X2 by only {gain:.1f} "
+                       f"against the re-tuned base model (needs > {crit1:.2f})")
+    elif top is not None:
+        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers X2 by "
+               f"{top['delta_chi2']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
+    gap = p_gap is not None and p_gap < 0.05
+    return {
+        "study": d.study.name,
+        "backend": d.study.backend.name,
+        "fidelity": d.study.fidelity.name,
+        "options": {"replicates": d.opts.replicates, "fresh": d.opts.fresh, "budget": d.opts.budget,
+                    "lab_cv_pct": d.opts.lab_cv_pct, "alpha": d.opts.alpha,
+                    "effects": [c.name for c in d.candidates]},
+        "seeds": data.seeds, "fresh_seeds": data.fresh,
+        "moistures": [c.moisture_pct for c in data.cases],
+        "skipped_moistures": list(d.skipped),
+        "calibrated": {str(c.moisture_pct): d.params(c) for c in data.cases},
+        "gap": {"chi2": scr.chi2, "dof": scr.dof, "p": p_gap, "beyond_noise": gap, "points": points,
+                "envelope": env, "trends": trends,
+                "base_fit": _fit_stats(Y0, lay)},
+        "ranking": ranking,
+        "refits": refits,
+        "answer": {"gap_beyond_noise": gap, "effect": effect, "why": why},
+    }
+
+
+def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no: int, planned) -> dict[str, Any]:
+    lay = scr.data.lay
+    data = collect(d, planned, lay)
+    label = f"refit:{name}:{step_no}"
+    Y, F = data.values.get(label), data.fresh_values.get(label)
+    if name == "base":
+        lolo = st.leave_one_load_out(data.values["base"], None, 1.0, scr.J, lay, 0, 0)
+    else:
+        c: Candidate = candidate(name)
+        Ye = data.values.get(f"probe:{name}")
+        lolo = st.leave_one_load_out(data.values["base"], Ye, c.probe, scr.J, lay, c.low, c.high,
+                                     fixed=1.0 if c.kind == "switch" else None)
+    tau = lay.rows(st.TAU) & np.isfinite(lolo)
+    return {
+        "model": name, "strength": strength, "step": step_no,
+        "params": {str(k): v for k, v in params.items()},
+        "in_sample": _fit_stats(Y, lay),
+        "fresh": _fit_stats(F, lay),
+        "leave_one_load_out": {"error_pct": [_num(v) for v in lolo],
+                               "mean_abs_error_pct": float(np.mean(np.abs(lolo[tau]))) if tau.any() else None},
+    }
+
+
+__all__ = ["Screening", "collect", "layout", "next_point", "refit_point", "refit_strength", "refit_summary", "screen",
+           "sim_features", "summarise"]

@@ -1,0 +1,158 @@
+"""What `calib diagnose` prints and writes: the ranked table, diagnosis.json and the plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _f(x: float | None, fmt: str = ".2f") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
+
+
+def table(result: dict[str, Any]) -> list[str]:
+    """The printed answer: the gap, the ranking, the refits."""
+    g = result["gap"]
+    lines = [f"gap at the calibrated parameters: X2 = {g['chi2']:.1f} on {g['dof']} degrees of freedom "
+             f"(p = {_f(g['p'], '.2g')}): {'beyond noise' if g['beyond_noise'] else 'within the noise'}"]
+    taus = [p for p in g["points"] if p["feature"] == "tau_kpa"]
+    gaps = [p for p in g["points"] if p["verdict"] == "gap"]
+    lines.append(f"  points beyond 1.96 standard errors: {len(gaps)} of {len(g['points'])}"
+                 + (": " + ", ".join(f"{p['moisture_pct']:g} % / {p['normal_stress_kpa']:g} kPa {p['feature']} "
+                                     f"({p['z']:+.1f} se)" for p in gaps[:8]) if gaps else ""))
+    bf = g.get("base_fit") or {}
+    if bf.get("mean_error_pct") is not None:
+        lines.append(f"  tau error at the calibrated parameters on the diagnosis samples: {bf['mean_error_pct']:.2f} % "
+                     f"+- {_f(bf['mean_error_se_pct'])} (mean over {len(taus)} points)")
+    for e in g["envelope"]:
+        if "phi_sim_deg" in e:
+            lines.append(f"  x = {e['moisture_pct']:5.1f} %: phi {e['phi_sim_deg']:.1f} +- {_f(e['phi_se_deg'], '.1f')} deg "
+                         f"(lab {e['phi_lab_deg']:.1f}), c {e['c_sim_kpa']:.2f} +- {_f(e['c_se_kpa'])} kPa (lab {e['c_lab_kpa']:.2f})")
+    for k, t in g["trends"].items():
+        if t["slope"] is not None:
+            lines.append(f"  trend {k}: {t['slope']:+.3g} +- {t['se']:.2g} (p = {t['p']:.2g})")
+    lines.append("ranking (Delta X2 beyond re-tuning sigma_coh and eta; significant: p below the Bonferroni threshold):")
+    lines.append(f"  {'effect':28s} {'dX2':>7s} {'p':>9s} {'strength':>9s} {'95 % interval':>20s}")
+    for r in result["ranking"]:
+        lo, hi = r["interval"]
+        mark = " *" if r["significant"] else ""
+        lines.append(f"  {r['effect']:28s} {r['delta_chi2']:7.2f} {r['p']:9.2g} {r['strength']:9.3g} "
+                     f"{'[' + format(lo, '.3g') + ', ' + format(hi, '.3g') + ']':>20s} {r['unit']}{mark}")
+    for f in result["refits"]:
+        ins, fr, lo = f["in_sample"] or {}, f["fresh"] or {}, f["leave_one_load_out"]
+        lines.append(f"refit {f['model']} (strength {f['strength']:.3g}): in sample {_f(ins.get('mean_error_pct'))} % "
+                     f"(X2 {_f(ins.get('chi2'), '.1f')}), fresh samples {_f(fr.get('mean_error_pct'))} % "
+                     f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %")
+    a = result["answer"]
+    lines.append(f"answer: {'effect ' + a['effect'] if a['effect'] else 'no effect named'}. {a['why']}")
+    return lines
+
+
+def write_json(result: dict[str, Any], path: Path) -> None:
+    def clean(o):
+        if isinstance(o, float):
+            return o if math.isfinite(o) else None
+        if isinstance(o, dict):
+            return {str(k): clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, (np.floating, np.integer)):
+            return clean(o.item())
+        if isinstance(o, np.bool_):
+            return bool(o)
+        return o
+
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(clean(result), indent=1, ensure_ascii=False), encoding="utf-8")
+    tmp.replace(path)
+
+
+def plots(result: dict[str, Any], out: Path) -> list[Path]:
+    """residuals.png, envelopes.png and signatures.png in ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    pts = [p for p in result["gap"]["points"] if p["feature"] == "tau_kpa"]
+    ms = sorted({p["moisture_pct"] for p in pts})
+    n = len(ms)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    refit = {f["model"]: f for f in result["refits"]}
+    top = result["answer"]["effect"] or (result["ranking"][0]["effect"] if result["ranking"] else None)
+    index = {(p["moisture_pct"], p["normal_stress_kpa"], p["feature"]): i for i, p in enumerate(result["gap"]["points"])}
+
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    for ax, m in zip(axes.flat, ms):
+        mp = [p for p in pts if p["moisture_pct"] == m]
+        x = [p["normal_stress_kpa"] for p in mp]
+        r = [100 * (p["residual"] or np.nan) / p["lab"] for p in mp]
+        band = [196 * (p["se"] or np.nan) / p["lab"] for p in mp]
+        ax.fill_between(x, [-b for b in band], band, color="0.85", label="1.96 se")
+        ax.plot(x, r, "o-", label="calibrated")
+        for name, style in (("base", "s--"), (top, "^-")):
+            f = refit.get(name)
+            if f and f["in_sample"]:
+                e = [f["in_sample"]["tau_kpa"][index[(m, p["normal_stress_kpa"], "tau_kpa")]] for p in mp]
+                ax.plot(x, [100 * ((v if v is not None else np.nan) - p["lab"]) / p["lab"] for v, p in zip(e, mp)], style,
+                        label=f"refit {name}")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_title(f"x = {m:g} %")
+        ax.set_xlabel("normal stress [kPa]")
+        ax.set_ylabel("tau sim - lab [% of lab]")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    written.append(out / "residuals.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    for ax, m in zip(axes.flat, ms):
+        mp = [p for p in pts if p["moisture_pct"] == m]
+        x = np.array([p["normal_stress_kpa"] for p in mp])
+        ax.plot(x, [p["lab"] for p in mp], "ko", label="lab")
+        ax.errorbar(x, [p["sim"] or np.nan for p in mp], yerr=[1.96 * (p["se"] or 0) for p in mp], fmt="o-", label="calibrated")
+        f = refit.get(top)
+        if f and f["in_sample"]:
+            ax.plot(x, [f["in_sample"]["tau_kpa"][index[(m, p["normal_stress_kpa"], "tau_kpa")]] or np.nan for p in mp],
+                    "^-", label=f"with {top}")
+        ax.set_title(f"x = {m:g} %")
+        ax.set_xlabel("normal stress [kPa]")
+        ax.set_ylabel("tau max [kPa]")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    written.append(out / "envelopes.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(pts)), 3.5))
+    k = np.arange(len(pts))
+    res = [100 * (p["residual"] or np.nan) / p["lab"] for p in pts]
+    ax.bar(k, res, color="0.7", label="gap (calibrated)")
+    for r in result["ranking"][:3]:
+        sig = [r["signature"][index[(p["moisture_pct"], p["normal_stress_kpa"], "tau_kpa")]] for p in pts]
+        ax.plot(k, [-100 * (v if v is not None else np.nan) * r["strength"] / p["lab"] for v, p in zip(sig, pts)], "o-",
+                label=f"- {r['effect']} x {r['strength']:.3g}")
+    ax.set_xticks(k)
+    ax.set_xticklabels([f"{p['moisture_pct']:g}/{p['normal_stress_kpa']:g}" for p in pts], rotation=90, fontsize=6)
+    ax.set_ylabel("% of lab tau")
+    ax.set_title("gap and effect signatures (moisture % / kPa), before re-tuning")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    written.append(out / "signatures.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written
+
+
+__all__ = ["plots", "table", "write_json"]

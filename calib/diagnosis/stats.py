@@ -1,0 +1,327 @@
+"""The statistics of `calib diagnose`: residuals against scatter, effect screening, refit steps.
+
+Pure numpy on arrays; the runner (:mod:`calib.diagnosis.runner`) fills them
+from stored runs. Notation: a *point* p is one observable at one moisture
+content and load (tau, or a shape feature of the curve when the lab gave one);
+``Y`` holds a set's value of every point on every diagnosis sample, shape
+(points, samples), NaN where a run failed.
+
+Assumptions (stated in the README):
+
+- the samples are independent draws of the sample-to-sample scatter, and one
+  point's sample variance is pooled over the loads of its moisture content
+  and feature (tau: a common coefficient of variation; a shape feature: a
+  common variance), because K = 4 samples alone estimate a variance poorly;
+- the lab value has the variance ``lab_var`` (0 by default: taken as exact);
+- near the calibrated parameters every observable is linear in the searched
+  parameters (in the scale they are searched on) and in an effect's strength;
+  the refit checks this with real runs.
+
+The residual vector r = mean_j Y - lab is whitened by its standard error and
+projected, per moisture content, off the columns of the sensitivity matrix
+J = d mean Y / d theta: what is left is the part of the gap that re-tuning
+sigma_coh and eta cannot absorb. Its squared length X2 is chi-square with
+(points - params per moisture x moistures) degrees of freedom when the model
+is right. An effect at strength s moves the per-sample values to
+(1 - t) Y0 + t Ye (t = s / probe, Ye its probe runs on the same samples);
+X2(t) is computed with that combination's own variance (so that the
+correlation that common samples give is accounted for), and
+Delta X2 = X2(0) - min_t X2(t) is chi-square with one degree of freedom
+when the effect is absent (the likelihood-ratio test of one extra parameter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats as sps
+
+TAU = "tau_kpa"
+FEATURES = (TAU, "displacement_at_peak_mm", "post_peak_drop", "initial_stiffness_kpa_per_mm", "dilation_mm")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What each point is."""
+
+    block: np.ndarray  # (P,) index of the moisture content
+    moisture_pct: np.ndarray  # (P,)
+    load_kpa: np.ndarray  # (P,)
+    feature: tuple[str, ...]  # (P,)
+    lab: np.ndarray  # (P,)
+    lab_var: np.ndarray  # (P,) variance of the lab value
+
+    @property
+    def size(self) -> int:
+        return int(self.lab.shape[0])
+
+    @property
+    def blocks(self) -> list[np.ndarray]:
+        return [np.flatnonzero(self.block == b) for b in np.unique(self.block)]
+
+    def rows(self, feature: str) -> np.ndarray:
+        return np.array([f == feature for f in self.feature])
+
+
+def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
+    """Variance of one sample's value at each point, pooled over the loads of a moisture and feature.
+
+    tau: a common coefficient of variation (sd proportional to the mean);
+    shape features: a common variance. A point with fewer than two samples
+    takes its group's pool; a group with none, NaN.
+    """
+    n = np.sum(np.isfinite(Y), axis=1)
+    mean = _nanmean(Y)
+    var = np.full(lay.size, np.nan)
+    ok = n >= 2
+    var[ok] = np.nanvar(Y[ok], axis=1, ddof=1)
+    out = np.full(lay.size, np.nan)
+    for b in np.unique(lay.block):
+        for f in set(lay.feature):
+            g = np.flatnonzero((lay.block == b) & np.array([x == f for x in lay.feature]))
+            use = g[ok[g]]
+            if use.size == 0:
+                continue
+            w = n[use] - 1.0
+            if f == TAU:
+                cv2 = np.sum(w * var[use] / np.maximum(mean[use] ** 2, 1e-300)) / np.sum(w)
+                out[g] = cv2 * mean[g] ** 2
+            else:
+                out[g] = np.sum(w * var[use]) / np.sum(w)
+    return out
+
+
+def _nanmean(Y: np.ndarray) -> np.ndarray:
+    n = np.sum(np.isfinite(Y), axis=1)
+    s = np.nansum(Y, axis=1)
+    return np.where(n > 0, s / np.maximum(n, 1), np.nan)
+
+
+@dataclass(frozen=True)
+class Residuals:
+    """The gap of one set of runs at each point."""
+
+    mean: np.ndarray  # mean over samples
+    residual: np.ndarray  # mean - lab
+    se: np.ndarray  # standard error of the residual (sampling and lab)
+    samples: np.ndarray  # samples with a value, per point
+
+    @property
+    def z(self) -> np.ndarray:
+        return self.residual / self.se
+
+
+def residuals(Y: np.ndarray, lay: Layout) -> Residuals:
+    mean = _nanmean(Y)
+    n = np.sum(np.isfinite(Y), axis=1)
+    var1 = pooled_variance(Y, lay)
+    se = np.sqrt(var1 / np.maximum(n, 1) + lay.lab_var)
+    return Residuals(mean, mean - lay.lab, se, n)
+
+
+def projected(r: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> np.ndarray:
+    """r (whitened) less its least-squares fit by J's columns, per moisture content; NaN rows dropped (0)."""
+    keep = np.isfinite(r) & np.all(np.isfinite(J), axis=1) if keep is None else keep & np.isfinite(r)
+    out = np.zeros_like(r)
+    for rows in lay.blocks:
+        rows = rows[keep[rows]]
+        if rows.size == 0:
+            continue
+        A = J[rows]
+        coef, *_ = np.linalg.lstsq(A, r[rows], rcond=1e-10) if A.size else (np.zeros(0),)
+        out[rows] = r[rows] - (A @ coef if A.size else 0.0)
+    return out
+
+
+def chi2(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> tuple[float, int]:
+    """X2 of the projected whitened residual of ``Y``, and its degrees of freedom."""
+    res = residuals(Y, lay)
+    ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0)
+    if keep is not None:
+        ok &= keep
+    rw = np.where(ok, res.residual / np.where(ok, res.se, 1.0), np.nan)
+    Jw = J / np.where(ok, res.se, 1.0)[:, None]
+    e = projected(rw, Jw, lay, ok)
+    dof = 0
+    for rows in lay.blocks:
+        m = int(np.sum(ok[rows]))
+        if m:
+            dof += m - min(m, int(np.linalg.matrix_rank(Jw[rows][ok[rows]], tol=1e-10)) if J.shape[1] else 0)
+    return float(np.sum(e[ok] ** 2)), dof
+
+
+def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> np.ndarray:
+    """J (points x parameters): finite differences of the mean over common samples, per unit of the scale."""
+    cols = []
+    for Y, h in zip(Yd, steps):
+        both = np.isfinite(Y0) & np.isfinite(Y)
+        d = np.where(both, Y - Y0, np.nan)
+        cols.append(_nanmean(d) / h)
+    return np.column_stack(cols) if cols else np.zeros((Y0.shape[0], 0))
+
+
+@dataclass
+class Profile:
+    """X2 against an effect's strength."""
+
+    strengths: np.ndarray
+    chi2: np.ndarray
+    chi2_base: float
+    dof: int
+
+    @property
+    def best(self) -> float:
+        return float(self.strengths[int(np.nanargmin(self.chi2))])
+
+    @property
+    def chi2_min(self) -> float:
+        return float(np.nanmin(self.chi2))
+
+    @property
+    def delta(self) -> float:
+        return max(self.chi2_base - self.chi2_min, 0.0)
+
+    @property
+    def p_value(self) -> float:
+        return float(sps.chi2.sf(self.delta, 1))
+
+    def interval(self, level: float = 0.95) -> tuple[float, float, bool, bool]:
+        """(low, high) of {s: X2(s) <= min + chi2_1 quantile}, and whether each end hit the searched range."""
+        cut = self.chi2_min + float(sps.chi2.ppf(level, 1))
+        inside = np.flatnonzero(self.chi2 <= cut)
+        lo, hi = int(inside.min()), int(inside.max())
+        return float(self.strengths[lo]), float(self.strengths[hi]), lo == 0, hi == len(self.strengths) - 1
+
+
+def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: Layout, low: float, high: float,
+            keep: np.ndarray | None = None, grid: int = 121) -> Profile:
+    """X2(s) over strengths s in [low, high] (s = t x probe; values (1 - t) Y0 + t Ye on common samples)."""
+    both = np.isfinite(Y0) & np.isfinite(Ye)
+    A, B = np.where(both, Y0, np.nan), np.where(both, Ye, np.nan)
+    s = np.unique(np.concatenate([np.linspace(low, high, grid), [0.0, probe]]))
+    s = s[(s >= low) & (s <= high)]
+    x = np.array([chi2((1 - v / probe) * A + (v / probe) * B, J, lay, keep)[0] for v in s])
+    base, dof = chi2(A, J, lay, keep)
+    return Profile(s, x, base, dof)
+
+
+def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,
+                lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
+    """The Gauss-Newton step of every moisture's parameters that best cancels the residual r (points).
+
+    ``lower``/``upper`` (moistures x parameters): bounds on the step (the searched range), honoured by a
+    bounded linear least-squares fit rather than by clipping the free step.
+    """
+    from scipy.optimize import lsq_linear
+
+    ok = np.isfinite(r) & np.isfinite(se) & (se > 0) & np.all(np.isfinite(J), axis=1)
+    nb, nd = len(lay.blocks), J.shape[1]
+    lower = np.full((nb, nd), -np.inf) if lower is None else lower
+    upper = np.full((nb, nd), np.inf) if upper is None else upper
+    steps = np.zeros((nb, nd))
+    for b, rows in enumerate(lay.blocks):
+        rows = rows[ok[rows]]
+        if rows.size and nd:
+            A = J[rows] / se[rows][:, None]
+            lo, hi = np.minimum(lower[b], 0.0), np.maximum(upper[b], 0.0)
+            hi = np.where(hi <= lo, lo + 1e-12, hi)
+            steps[b] = lsq_linear(A, -r[rows] / se[rows], bounds=(lo, hi)).x
+    return steps
+
+
+def leave_one_load_out(Y0: np.ndarray, Ye: np.ndarray | None, probe: float, J: np.ndarray, lay: Layout,
+                       low: float, high: float, fixed: float | None = None) -> np.ndarray:
+    """Predicted tau error [% of lab] at each tau point when that point is left out of the fit.
+
+    The parameters of its moisture content come from the other points of that
+    moisture (linear in J); with an effect, its strength is profiled on every
+    other point (``fixed``: a switch held at that strength). Non-tau points: NaN.
+    """
+    tau = lay.rows(TAU)
+    out = np.full(lay.size, np.nan)
+    for p in np.flatnonzero(tau):
+        keep = np.ones(lay.size, bool)
+        keep[p] = False
+        if Ye is None:
+            t = 0.0
+        elif fixed is not None:
+            t = fixed / probe
+        else:
+            t = profile(Y0, Ye, probe, J, lay, low, high, keep=keep, grid=61).best / probe
+        Y = Y0 if Ye is None else _mix(Y0, Ye, t)
+        res = residuals(Y, lay)
+        rows = lay.blocks[int(np.searchsorted(np.unique(lay.block), lay.block[p]))]
+        fit = rows[(rows != p) & np.isfinite(res.residual[rows])]
+        if fit.size == 0:
+            continue
+        A = J[fit] / res.se[fit][:, None]
+        coef, *_ = np.linalg.lstsq(A, -res.residual[fit] / res.se[fit], rcond=1e-10)
+        out[p] = 100.0 * (res.residual[p] + J[p] @ coef) / lay.lab[p]
+    return out
+
+
+def _mix(Y0: np.ndarray, Ye: np.ndarray, t: float) -> np.ndarray:
+    both = np.isfinite(Y0) & np.isfinite(Ye)
+    return np.where(both, (1 - t) * Y0 + t * Ye, np.nan)
+
+
+def envelope_per_sample(tau: np.ndarray, loads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Friction angle [deg] and cohesion [kPa] of the line through each sample's (load, tau) (tau: loads x samples)."""
+    phis, cs = [], []
+    for j in range(tau.shape[1]):
+        ok = np.isfinite(tau[:, j])
+        if ok.sum() < 2:
+            phis.append(np.nan)
+            cs.append(np.nan)
+            continue
+        slope, icpt = np.polyfit(loads[ok], tau[ok, j], 1)
+        phis.append(float(np.degrees(np.arctan(slope))))
+        cs.append(float(icpt))
+    return np.array(phis), np.array(cs)
+
+
+def weighted_trend(x: np.ndarray, y: np.ndarray, se: np.ndarray) -> tuple[float, float, float]:
+    """(slope, its standard error, two-sided p) of the weighted line y(x)."""
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(se) & (se > 0)
+    if ok.sum() < 3:
+        return float("nan"), float("nan"), float("nan")
+    w = 1.0 / se[ok] ** 2
+    X = np.column_stack([np.ones(ok.sum()), x[ok] - np.average(x[ok], weights=w)])
+    cov = np.linalg.inv(X.T @ (w[:, None] * X))
+    beta = cov @ X.T @ (w * y[ok])
+    slope, sse = float(beta[1]), float(np.sqrt(cov[1, 1]))
+    return slope, sse, float(2 * sps.norm.sf(abs(slope / sse)))
+
+
+@dataclass
+class Ranking:
+    """One candidate's screening result."""
+
+    name: str
+    kind: str
+    unit: str
+    profile: Profile
+    signature: np.ndarray  # d mean / d strength at each point
+    signature_se: np.ndarray
+    notes: list[str] = field(default_factory=list)
+
+
+__all__ = [
+    "FEATURES",
+    "Layout",
+    "Profile",
+    "Ranking",
+    "Residuals",
+    "TAU",
+    "chi2",
+    "envelope_per_sample",
+    "leave_one_load_out",
+    "linear_step",
+    "pooled_variance",
+    "profile",
+    "projected",
+    "residuals",
+    "sensitivities",
+    "weighted_trend",
+]
