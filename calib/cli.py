@@ -214,7 +214,7 @@ def cmd_diagnose(args) -> int:
     if args.effects is not None:
         effects = tuple(e.strip() for e in args.effects.split(",") if e.strip())
     opts = Options(effects=effects, replicates=args.replicates, fresh=args.fresh, budget=args.refit_budget,
-                   lab_cv_pct=args.lab_cv)
+                   lab_cv_pct=args.lab_cv, lab_samples=args.lab_samples)
     check_options(study, opts)  # bad options are refused before the store is opened
     probe, _ = open_results(study)  # read-only: no store, a changed spec or no study is refused before any work
     probe.close()
@@ -392,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="refit steps per refitted model (default 1; 0: screening only)")
     sp.add_argument("--lab-cv", type=float, default=0.0, metavar="PCT",
                     help="the lab's relative standard error of tau_max [%%] (default 0: the lab values taken as exact)")
+    sp.add_argument("--lab-samples", type=float, default=0.0, metavar="N",
+                    help="the lab values also scatter like the mean of N simulated samples (one lab test per load on "
+                         "a sample like the simulated ones: 1; default 0: only --lab-cv)")
     sp.add_argument("-o", "--output", help="directory (default: <study>-diagnosis beside the study file)")
     sp.set_defaults(func=cmd_diagnose)
 

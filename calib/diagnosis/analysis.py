@@ -80,7 +80,7 @@ def layout(d, shear_distance_mm: float) -> st.Layout:
                     rows.append((b, case.moisture_pct, p.normal_stress_kpa, f, v, 0.0))
     cols = list(zip(*rows))
     return st.Layout(np.array(cols[0]), np.array(cols[1], float), np.array(cols[2], float), tuple(cols[3]),
-                     np.array(cols[4], float), np.array(cols[5], float))
+                     np.array(cols[4], float), np.array(cols[5], float), float(d.opts.lab_samples))
 
 
 def collect(d, planned, lay: st.Layout) -> Data:
@@ -225,8 +225,10 @@ def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
     tau = lay.rows(st.TAU) & np.isfinite(err)
     # the standard error of the mean tau error over points, by the delta method on independent points
     se_err = np.where(tau, 100.0 * res.se / lay.lab, np.nan)
+    x2 = float(np.sum((res.residual[ok] / res.se[ok]) ** 2))
     return {
-        "chi2": float(np.sum((res.residual[ok] / res.se[ok]) ** 2)),
+        "chi2": x2,
+        "deviance": x2 + float(np.sum(np.log(res.se[ok] ** 2))),
         "points": int(ok.sum()),
         "mean_error_pct": float(np.nanmean(err[tau])) if tau.any() else None,
         "mean_error_se_pct": float(np.sqrt(np.nansum(se_err[tau] ** 2)) / max(tau.sum(), 1)) if tau.any() else None,
@@ -296,9 +298,10 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         lo, hi, lo_edge, hi_edge = r.profile.interval()
         ranking.append({
             "effect": r.name, "kind": r.kind, "unit": r.unit,
-            "delta_chi2": r.profile.delta, "p": r.profile.p_value, "significant": r.profile.p_value < scr.threshold_p,
+            "lr_stat": r.profile.delta, "p": r.profile.p_value, "significant": r.profile.p_value < scr.threshold_p,
             "strength": r.profile.best, "interval": [lo, hi], "interval_at_range_edge": [lo_edge, hi_edge],
-            "chi2_after": r.profile.chi2_min, "explained_share": (r.profile.delta / scr.chi2) if scr.chi2 > 0 else None,
+            "chi2_after": r.profile.chi2_min,
+            "explained_share": max(scr.chi2 - r.profile.chi2_min, 0.0) / scr.chi2 if scr.chi2 > 0 else None,
             "signature": [_num(v) for v in r.signature], "signature_se": [_num(v) for v in r.signature_se],
             "notes": r.notes,
         })
@@ -312,25 +315,25 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         if fit is None or base_refit is None or fit["in_sample"] is None or base_refit["in_sample"] is None:
             why = f"screening names {top['effect']} but its refit has not run"
         else:
-            gain = base_refit["in_sample"]["chi2"] - fit["in_sample"]["chi2"]
+            gain = base_refit["in_sample"]["deviance"] - fit["in_sample"]["deviance"]
             fit["confirmed_delta_chi2"] = gain
             if gain > crit1:
                 effect = top["effect"]
-                why = (f"{effect} lowers X2 by {top['delta_chi2']:.1f} in screening (p = {top['p']:.2g}, "
+                why = (f"{effect} lowers the deviance by {top['lr_stat']:.1f} in screening (p = {top['p']:.2g}, "
                        f"threshold {scr.threshold_p:.2g}) and by {gain:.1f} in its refit against the re-tuned base model")
             else:
-                why = (f"screening names {top['effect']} (p = {top['p']:.2g}) but its refit lowers X2 by only {gain:.1f} "
-                       f"against the re-tuned base model (needs > {crit1:.2f})")
+                why = (f"screening names {top['effect']} (p = {top['p']:.2g}) but its refit lowers the deviance by only "
+                       f"{gain:.1f} against the re-tuned base model (needs > {crit1:.2f})")
     elif top is not None:
-        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers X2 by "
-               f"{top['delta_chi2']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
+        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers the deviance "
+               f"by {top['lr_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
     gap = p_gap is not None and p_gap < 0.05
     return {
         "study": d.study.name,
         "backend": d.study.backend.name,
         "fidelity": d.study.fidelity.name,
         "options": {"replicates": d.opts.replicates, "fresh": d.opts.fresh, "budget": d.opts.budget,
-                    "lab_cv_pct": d.opts.lab_cv_pct, "alpha": d.opts.alpha,
+                    "lab_cv_pct": d.opts.lab_cv_pct, "lab_samples": d.opts.lab_samples, "alpha": d.opts.alpha,
                     "effects": [c.name for c in d.candidates]},
         "seeds": data.seeds, "fresh_seeds": data.fresh,
         "moistures": [c.moisture_pct for c in data.cases],

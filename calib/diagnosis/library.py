@@ -93,7 +93,7 @@ LIBRARY: tuple[Candidate, ...] = (
               "rolling and twisting resistance on unbonded contacts too (Yade always_use_moment_law)"),
     Candidate("wall_friction", "strength", "wall_friction_deg", "deg", -15.0, -40.0, 30.0,
               "the sphere-wall friction angle changed by the strength [deg] from the steel's"),
-    Candidate("consolidation_cohesion", "strength", "consolidation_cohesion", "-", 0.5, 0.0, 3.0,
+    Candidate("consolidation_cohesion", "strength", "consolidation_cohesion", "-", 1.0, 0.0, 3.0,
               "bonds strengthened by c x the contact force once the normal load is on"),
     Candidate("young_modulus_moisture", "strength", "young_pa", "per 10 %", 0.5, -1.0, 1.0,
               "Young's modulus x (1 + strength (x - mean x) / 10 %) at moisture x"),

@@ -55,6 +55,7 @@ class Options:
     budget: int = 1  # refit steps per refitted model
     top: int = 2  # refit at most this many candidates (the second only if it is significant too)
     lab_cv_pct: float = 0.0  # the lab's relative standard error of tau [%]; 0: exact
+    lab_samples: float = 0.0  # > 0: the lab also scatters like the mean of this many simulated samples
     alpha: float = 0.05  # family-wise level of the screening (Bonferroni over the candidates)
 
 
@@ -84,6 +85,8 @@ def check_options(study: Study, opts: Options) -> list[Candidate]:
         raise StudyError(f"--budget {opts.budget}: must be >= 0 (0: screening only)")
     if not (0 <= opts.lab_cv_pct < 100 and math.isfinite(opts.lab_cv_pct)):
         raise StudyError(f"--lab-cv {opts.lab_cv_pct:g}: must be a percentage in [0, 100)")
+    if not (opts.lab_samples >= 0 and math.isfinite(opts.lab_samples)):
+        raise StudyError(f"--lab-samples {opts.lab_samples:g}: must be a number >= 0 (0: the lab's scatter is --lab-cv alone)")
     from calib.backends.registry import backend_class
 
     modelled = backend_class(study.backend.name).supported_effects
@@ -131,7 +134,7 @@ class Diagnoser:
             trials = self.store.trials(self.study_id, case.moisture_pct)
             finished = sum(t.state.value in ("COMPLETE", "FAILED") for t in trials)
             b = best_trial(trials)
-            if b is None or finished < min(budget, len(trials) or budget):
+            if b is None or finished < budget:
                 skipped.append(case.moisture_pct)
                 continue
             cases.append(case)

@@ -9,10 +9,15 @@ content and load (tau, or a shape feature of the curve when the lab gave one);
 Assumptions (stated in the README):
 
 - the samples are independent draws of the sample-to-sample scatter, and one
-  point's sample variance is pooled over the loads of its moisture content
-  and feature (tau: a common coefficient of variation; a shape feature: a
-  common variance), because K = 4 samples alone estimate a variance poorly;
-- the lab value has the variance ``lab_var`` (0 by default: taken as exact);
+  point's sample variance is pooled over every point of its feature (tau: a
+  coefficient of variation common to every moisture and load; a shape
+  feature: a common variance), because K = 4 samples alone estimate a
+  variance poorly and a test whitened by a poor estimate raises false alarms
+  (tests/test_diagnose.py checks the level on synthetic data);
+- the lab value has the variance ``lab_var`` (0 by default: taken as exact),
+  plus, with ``lab_samples`` N > 0, the variance of the mean of N simulated
+  samples (a lab that tests one sample per point scatters as one simulated
+  sample does: N = 1);
 - near the calibrated parameters every observable is linear in the searched
   parameters (in the scale they are searched on) and in an effect's strength;
   the refit checks this with real runs.
@@ -24,10 +29,13 @@ sigma_coh and eta cannot absorb. Its squared length X2 is chi-square with
 (points - params per moisture x moistures) degrees of freedom when the model
 is right. An effect at strength s moves the per-sample values to
 (1 - t) Y0 + t Ye (t = s / probe, Ye its probe runs on the same samples);
-X2(t) is computed with that combination's own variance (so that the
-correlation that common samples give is accounted for), and
-Delta X2 = X2(0) - min_t X2(t) is chi-square with one degree of freedom
-when the effect is absent (the likelihood-ratio test of one extra parameter).
+the Gaussian deviance D(t) = X2(t) + sum log se(t)^2 is computed with that
+combination's own variance (so that the correlation that common samples
+give is accounted for, and a strength that only inflates the variance is not
+mistaken for a fit), and Delta D = D(0) - min_t D(t) is chi-square with one
+degree of freedom when the effect is absent (the likelihood-ratio test of one
+extra parameter). The profile stays within two probe strengths of the
+calibrated model, where the linear model is trusted.
 """
 
 from __future__ import annotations
@@ -50,7 +58,8 @@ class Layout:
     load_kpa: np.ndarray  # (P,)
     feature: tuple[str, ...]  # (P,)
     lab: np.ndarray  # (P,)
-    lab_var: np.ndarray  # (P,) variance of the lab value
+    lab_var: np.ndarray  # (P,) variance of the lab value (given)
+    lab_samples: float = 0.0  # > 0: the lab value scatters also like the mean of this many simulated samples
 
     @property
     def size(self) -> int:
@@ -65,11 +74,14 @@ class Layout:
 
 
 def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
-    """Variance of one sample's value at each point, pooled over the loads of a moisture and feature.
+    """Variance of one sample's value at each point, pooled over every point of its feature.
 
     tau: a common coefficient of variation (sd proportional to the mean);
-    shape features: a common variance. A point with fewer than two samples
-    takes its group's pool; a group with none, NaN.
+    shape features: a common variance. Pooling over every moisture and load
+    gives the estimate (points x (samples - 1)) degrees of freedom: with 4
+    samples a point's own variance has 3, and a test whitened by it has tails
+    far heavier than the chi-square it is read against. A feature without
+    two samples anywhere: NaN.
     """
     n = np.sum(np.isfinite(Y), axis=1)
     mean = _nanmean(Y)
@@ -77,19 +89,25 @@ def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
     ok = n >= 2
     var[ok] = np.nanvar(Y[ok], axis=1, ddof=1)
     out = np.full(lay.size, np.nan)
-    for b in np.unique(lay.block):
-        for f in set(lay.feature):
-            g = np.flatnonzero((lay.block == b) & np.array([x == f for x in lay.feature]))
-            use = g[ok[g]]
-            if use.size == 0:
-                continue
-            w = n[use] - 1.0
-            if f == TAU:
-                cv2 = np.sum(w * var[use] / np.maximum(mean[use] ** 2, 1e-300)) / np.sum(w)
-                out[g] = cv2 * mean[g] ** 2
-            else:
-                out[g] = np.sum(w * var[use]) / np.sum(w)
+    feats = np.array(lay.feature)
+    for f in set(lay.feature):
+        g = np.flatnonzero(feats == f)
+        use = g[ok[g]]
+        if use.size == 0:
+            continue
+        w = n[use] - 1.0
+        if f == TAU:
+            cv2 = np.sum(w * var[use] / np.maximum(mean[use] ** 2, 1e-300)) / np.sum(w)
+            out[g] = cv2 * mean[g] ** 2
+        else:
+            out[g] = np.sum(w * var[use]) / np.sum(w)
     return out
+
+
+def pooled_dof(Y: np.ndarray) -> int:
+    """Degrees of freedom of the pooled variance: sum over points of (samples - 1)."""
+    n = np.sum(np.isfinite(Y), axis=1)
+    return int(np.sum(np.maximum(n - 1, 0)))
 
 
 def _nanmean(Y: np.ndarray) -> np.ndarray:
@@ -116,7 +134,8 @@ def residuals(Y: np.ndarray, lay: Layout) -> Residuals:
     mean = _nanmean(Y)
     n = np.sum(np.isfinite(Y), axis=1)
     var1 = pooled_variance(Y, lay)
-    se = np.sqrt(var1 / np.maximum(n, 1) + lay.lab_var)
+    like_sim = var1 / lay.lab_samples if lay.lab_samples > 0 else 0.0
+    se = np.sqrt(var1 / np.maximum(n, 1) + lay.lab_var + like_sim)
     return Residuals(mean, mean - lay.lab, se, n)
 
 
@@ -136,6 +155,22 @@ def projected(r: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None
 
 def chi2(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> tuple[float, int]:
     """X2 of the projected whitened residual of ``Y``, and its degrees of freedom."""
+    x2, dof, _ = _fit(Y, J, lay, keep)
+    return x2, dof
+
+
+def deviance(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> float:
+    """-2 log likelihood (less constants) of the projected residual of ``Y``: X2 + sum of log variances.
+
+    The log-variance term is what keeps a profile over an effect's strength
+    honest: without it a strength that only inflates the variance of the
+    mixed runs (far outside the probe) would lower X2 and look like a fit.
+    """
+    x2, _, logdet = _fit(Y, J, lay, keep)
+    return x2 + logdet
+
+
+def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> tuple[float, int, float]:
     res = residuals(Y, lay)
     ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0)
     if keep is not None:
@@ -148,7 +183,7 @@ def chi2(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = No
         m = int(np.sum(ok[rows]))
         if m:
             dof += m - min(m, int(np.linalg.matrix_rank(Jw[rows][ok[rows]], tol=1e-10)) if J.shape[1] else 0)
-    return float(np.sum(e[ok] ** 2)), dof
+    return float(np.sum(e[ok] ** 2)), dof, float(np.sum(np.log(res.se[ok] ** 2)))
 
 
 def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> np.ndarray:
@@ -163,47 +198,64 @@ def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> n
 
 @dataclass
 class Profile:
-    """X2 against an effect's strength."""
+    """-2 log likelihood (:func:`deviance`) and X2 against an effect's strength."""
 
     strengths: np.ndarray
+    deviance: np.ndarray
     chi2: np.ndarray
+    deviance_base: float
     chi2_base: float
     dof: int
 
     @property
+    def i_best(self) -> int:
+        return int(np.nanargmin(self.deviance))
+
+    @property
     def best(self) -> float:
-        return float(self.strengths[int(np.nanargmin(self.chi2))])
+        return float(self.strengths[self.i_best])
 
     @property
     def chi2_min(self) -> float:
-        return float(np.nanmin(self.chi2))
+        """X2 at the best strength."""
+        return float(self.chi2[self.i_best])
 
     @property
     def delta(self) -> float:
-        return max(self.chi2_base - self.chi2_min, 0.0)
+        """The likelihood-ratio statistic: deviance at strength 0 less its minimum."""
+        return max(self.deviance_base - float(np.nanmin(self.deviance)), 0.0)
 
     @property
     def p_value(self) -> float:
         return float(sps.chi2.sf(self.delta, 1))
 
     def interval(self, level: float = 0.95) -> tuple[float, float, bool, bool]:
-        """(low, high) of {s: X2(s) <= min + chi2_1 quantile}, and whether each end hit the searched range."""
-        cut = self.chi2_min + float(sps.chi2.ppf(level, 1))
-        inside = np.flatnonzero(self.chi2 <= cut)
+        """(low, high) of {s: deviance(s) <= min + chi2_1 quantile}, and whether each end hit the searched range."""
+        cut = float(np.nanmin(self.deviance)) + float(sps.chi2.ppf(level, 1))
+        inside = np.flatnonzero(self.deviance <= cut)
         lo, hi = int(inside.min()), int(inside.max())
         return float(self.strengths[lo]), float(self.strengths[hi]), lo == 0, hi == len(self.strengths) - 1
 
 
+#: the screening's linear model is trusted up to this many probe strengths from the calibrated model
+MAX_PROBES = 2.0
+
+
 def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: Layout, low: float, high: float,
             keep: np.ndarray | None = None, grid: int = 121) -> Profile:
-    """X2(s) over strengths s in [low, high] (s = t x probe; values (1 - t) Y0 + t Ye on common samples)."""
+    """The profile over strengths s in [low, high] within MAX_PROBES probes of 0 (s = t x probe; values
+    (1 - t) Y0 + t Ye on common samples)."""
     both = np.isfinite(Y0) & np.isfinite(Ye)
     A, B = np.where(both, Y0, np.nan), np.where(both, Ye, np.nan)
+    reach = MAX_PROBES * abs(probe)
+    low, high = max(low, -reach), min(high, reach)
     s = np.unique(np.concatenate([np.linspace(low, high, grid), [0.0, probe]]))
     s = s[(s >= low) & (s <= high)]
-    x = np.array([chi2((1 - v / probe) * A + (v / probe) * B, J, lay, keep)[0] for v in s])
-    base, dof = chi2(A, J, lay, keep)
-    return Profile(s, x, base, dof)
+    fits = [_fit((1 - v / probe) * A + (v / probe) * B, J, lay, keep) for v in s]
+    x = np.array([f[0] for f in fits])
+    dev = np.array([f[0] + f[2] for f in fits])
+    i0 = int(np.argmin(np.abs(s)))
+    return Profile(s, dev, x, float(dev[i0]), float(x[i0]), fits[i0][1])
 
 
 def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,

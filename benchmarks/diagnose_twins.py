@@ -1,0 +1,280 @@
+"""Does `calib diagnose` name the effect that made the data? Twins whose effect is withheld.
+
+Each twin is a "lab" data set made by the in-house engine (or by Yade, for
+bond re-formation and wall friction) with one effect on at a known strength,
+or with none (null twins):
+
+* three of the paper's moisture contents (11.2, 18.7, 28.2 %: its densities,
+  friction angles and time steps), base parameters drawn per twin and
+  moisture from the range calibrated on the paper's data (sigma_coh
+  log-uniform in 8-30 kPa, eta uniform in 0.04-0.12);
+* one lab test per load, on a sample whose seed the diagnosis never uses
+  (5 000 000 + twin), given to the study as measured curves (lab.curves, with
+  the lid's rise), so that tau_max comes from the curve by Eq. 2;
+* then, as a user would: `calib run` calibrates the base model (the effect
+  withheld) and `calib diagnose --lab-samples 1` (a lab test scatters like one
+  simulated sample) screens the whole library and refits the top candidates.
+
+It prints one line per twin and the confusion table (true effect x named
+effect), and the figures the issue asks for: top-1 correct, false alarms on
+null twins, the median gap shrink and the fitted strength of the twins named
+correctly. Runs and samples are kept in one store under benchmarks/.cache
+(git-ignored), so a rerun only adds what is missing.
+
+Run:  python benchmarks/diagnose_twins.py [--twins 20] [--fidelity smoke] [--workers 2] [--yade 2]
+Writes benchmarks/diagnose_twins.txt and benchmarks/diagnose_twins.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from calib import jobs  # noqa: E402
+from calib.calibrator import deposit_test, run_study  # noqa: E402
+from calib.diagnosis import Options, diagnose_study  # noqa: E402
+from calib.diagnosis.library import candidate  # noqa: E402
+from calib.executors import make_executor  # noqa: E402
+from calib.shear import Packing, ShearResult  # noqa: E402
+from calib.study import load_study  # noqa: E402
+
+MOISTURES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410, 37.5, 5.0)}
+LOADS = (11.96, 19.61, 29.42)
+LAB_SEED = 5_000_000
+#: effect -> true strength of its twins (switches: on)
+TRUTH = {
+    None: 0.0,
+    "wall_friction": -20.0,
+    "consolidation_cohesion": 1.0,
+    "rolling_resistance_unbonded": 1.0,
+    "packing_density": -25.0,
+    "bond_reformation": 1.0,
+}
+ORDER = [None, "wall_friction", "consolidation_cohesion", "rolling_resistance_unbonded", "packing_density",
+         "bond_reformation"]
+#: twins made by Yade (the diagnosis runs on the in-house engine)
+YADE_EFFECTS = ("bond_reformation", "wall_friction")
+
+
+def study_doc(name: str, fidelity: str, storage: str) -> dict:
+    return {
+        "name": name,
+        "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2,
+                     "alpha_kr": 2.0, "alpha_ktw": 2.0},
+        "wall": {"density_kg_m3": 7750, "young_pa": 200e9, "stiffness_ratio": 0.3, "friction_deg": 40.1},
+        "apparatus": {"length_mm": 60, "width_mm": 60, "lower_height_mm": 15, "upper_height_mm": 15, "damping": 0.5},
+        "lab": {"moistures": [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi,
+                               "timestep_us": dt} for m, (rho, phi, dt) in MOISTURES.items()],
+                "curves": "curves.csv"},
+        "parameters": {"cohesion_pa": {"low": 2e3, "high": 2e5, "scale": "log"}, "eta": {"low": 0.0, "high": 0.15}},
+        "objective": "mean",
+        "optimizer": {"initial_points": 4, "budget": 8, "seed": 0, "batch_size": 2},
+        "backend": {"name": "dem", "fidelity": {"preset": fidelity, "deposit_unbalanced": 1e-2}, "timestep": "fidelity",
+                    "timeout_s": 900, "seed": 0},
+        "executor": {"kind": "local", "workers": 2},
+        "storage": storage,
+    }
+
+
+def twins(n: int, yade: int) -> list[dict]:
+    out = []
+    yade_left = {e: 0 for e in YADE_EFFECTS}
+    for i in range(n):
+        effect = ORDER[i % len(ORDER)]
+        rng = np.random.default_rng([20261215, i])
+        params = {m: {"cohesion_pa": float(math.exp(rng.uniform(math.log(8e3), math.log(3e4)))),
+                      "eta": float(rng.uniform(0.04, 0.12))} for m in MOISTURES}
+        out.append({"index": i, "effect": effect, "strength": TRUTH[effect], "params": params, "engine": "dem"})
+    # the first twins of the Yade effects are made by Yade, up to ``yade`` in all
+    for t in out:
+        if sum(yade_left.values()) >= yade:
+            break
+        if t["effect"] in YADE_EFFECTS and yade_left[t["effect"]] < math.ceil(yade / len(YADE_EFFECTS)):
+            t["engine"] = "yade"
+            yade_left[t["effect"]] += 1
+    return out
+
+
+def lab_curves(twin: dict, base, ex, cache: Path) -> list[dict]:
+    """Run the twin's lab tests; one dict per test with its curve."""
+    cand = None if twin["effect"] is None else candidate(twin["effect"])
+    seed = LAB_SEED + twin["index"]
+    mean_x = float(np.mean(list(MOISTURES)))
+    deps = []
+    for case in base.moistures:
+        dep = deposit_test(base, case, seed=seed)
+        if cand is not None and cand.changes_deposit:
+            dep = dep.replace(effects=cand.effects_at(dep.effects, twin["strength"], wall_friction_deg=0.0,
+                                                      particle_friction_deg=dep.particle.friction_deg))
+        deps.append((case, dep, cache / f"lab-{dep.key()}.json"))
+    pending = [(path, ex.submit(f"lab-deposit:{path.stem}", jobs.deposit, "dem", {}, dep.to_dict(), 1800))
+               for _, dep, path in deps if not path.exists()]
+    for path, f in pending:
+        ex.wait([f])
+        payload = ex.result(f)
+        if not payload.get("ok"):
+            raise RuntimeError(f"lab deposition failed: {payload.get('error')}")
+        path.write_text(json.dumps(payload["packing"]))
+    tests = []
+    for case, dep, path in deps:
+        packing = Packing.from_dict(json.loads(path.read_text()))
+        for load in LOADS:
+            t = base.shear_test(case, load, twin["params"][case.moisture_pct], packing=packing, seed=seed)
+            if cand is not None:
+                t = cand.apply(t, twin["strength"], case.moisture_pct, mean_x)
+            tests.append((case.moisture_pct, load, t))
+    backend = twin["engine"]
+    options = {"deposit_with": "dem"} if backend == "yade" else {}
+    futures = [(m, load, ex.submit(f"lab:{twin['index']}:{m}:{load}", jobs.run_shear, backend, options, t.to_dict(), 1800))
+               for m, load, t in tests]
+    out = []
+    for m, load, f in futures:
+        ex.wait([f])
+        payload = ex.result(f)
+        if not payload.get("ok"):
+            raise RuntimeError(f"twin {twin['index']} lab run at {m} % / {load} kPa failed: {payload.get('error')}")
+        r = ShearResult.from_dict(payload["result"])
+        out.append({"moisture_pct": m, "normal_stress_kpa": load, "h": r.displacement_mm.tolist(),
+                    "tau": r.shear_stress_kpa.tolist(), "z": (r.plate_z_mm - r.plate_z_mm[0]).tolist()})
+    return out
+
+
+def write_curves(path: Path, curves: list[dict]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["moisture_pct", "normal_stress_kpa", "shear_displacement_mm", "shear_stress_kpa",
+                    "vertical_displacement_mm"])
+        for c in curves:
+            last = -1.0
+            for h, tau, z in zip(c["h"], c["tau"], c["z"]):
+                if h <= last:
+                    continue
+                last = h
+                w.writerow([c["moisture_pct"], c["normal_stress_kpa"], f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
+
+
+def run_twin(twin: dict, args, ex, work: Path) -> dict:
+    folder = work / f"twin-{twin['index']:02d}-{twin['engine']}"
+    folder.mkdir(parents=True, exist_ok=True)
+    storage = f"sqlite:///{(work / 'twins.db').resolve()}"
+    doc = study_doc(f"twin-{twin['index']:02d}-{twin['engine']}", args.fidelity, storage)
+    base_doc = dict(doc)
+    base_doc["lab"] = {"moistures": [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi,
+                                      "timestep_us": dt, "points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]}
+                                     for m, (rho, phi, dt) in MOISTURES.items()]}
+    (folder / "base.yaml").write_text(yaml.safe_dump(base_doc))
+    base = load_study(folder / "base.yaml")
+    if not (folder / "curves.csv").exists():
+        write_curves(folder / "curves.csv", lab_curves(twin, base, ex, work))
+    (folder / "twin.yaml").write_text(yaml.safe_dump(doc))
+    study = load_study(folder / "twin.yaml")
+    t0 = time.monotonic()
+    run_study(study, executor=ex)
+    t1 = time.monotonic()
+    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, lab_samples=1), folder / "diagnosis",
+                         executor=ex, say=lambda m: None)
+    t2 = time.monotonic()
+    fits = {f["model"]: f for f in res["refits"]}
+    named = res["answer"]["effect"]
+    row = {"index": twin["index"], "effect": twin["effect"], "true_strength": twin["strength"], "engine": twin["engine"],
+           "named": named, "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
+           "gap_p": res["gap"]["p"], "calibrate_s": t1 - t0, "diagnose_s": t2 - t1,
+           "ranking": [(r["effect"], r["lr_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]]}
+    if named is not None:
+        r = next(r for r in res["ranking"] if r["effect"] == named)
+        row["strength"], row["interval"] = r["strength"], r["interval"]
+        b, e = fits["base"], fits.get(named)
+        for where in ("in_sample", "fresh"):
+            if e and b[where] and e[where] and b[where]["mean_error_pct"]:
+                row[f"{where}_before_pct"] = b[where]["mean_error_pct"]
+                row[f"{where}_after_pct"] = e[where]["mean_error_pct"]
+                row[f"{where}_shrink"] = 1.0 - e[where]["mean_error_pct"] / b[where]["mean_error_pct"]
+    return row
+
+
+def report(rows: list[dict], args, load: tuple[float, float]) -> str:
+    labels = [str(e) for e in ORDER]
+    named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
+    lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
+             f"--replicates {args.replicates} --fresh {args.fresh}",
+             f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
+    lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
+                 f"{'strength (true)':>18s} {'shrink in/fresh':>16s} {'time':>6s}")
+    for r in rows:
+        s = "" if r.get("strength") is None else f"{r['strength']:.3g} ({r['true_strength']:.3g})"
+        sh = "" if r.get("in_sample_shrink") is None else f"{100 * r['in_sample_shrink']:.0f}/{100 * r.get('fresh_shrink', float('nan')):.0f} %"
+        lines.append(f"{r['index']:4d} {r['engine']:6s} {str(r['effect']):28s} {str(r['named']):28s} {r['top']:28s} "
+                     f"{r['top_p']:8.2g} {s:>18s} {sh:>16s} {r['calibrate_s'] + r['diagnose_s']:5.0f}s")
+    lines += ["", "confusion (rows: true effect; columns: named effect; None: no effect named)"]
+    lines.append(" " * 28 + " ".join(f"{c[:12]:>12s}" for c in named_labels))
+    for t in labels:
+        cells = [sum(str(r["effect"]) == t and str(r["named"]) == c for r in rows) for c in named_labels]
+        lines.append(f"{t:28s}" + " ".join(f"{v:12d}" for v in cells))
+    correct = [r for r in rows if r["named"] == r["effect"]]
+    nulls = [r for r in rows if r["effect"] is None]
+    named_ok = [r for r in correct if r["effect"] is not None]
+    shrink = [r["in_sample_shrink"] for r in named_ok if r.get("in_sample_shrink") is not None]
+    fresh = [r["fresh_shrink"] for r in named_ok if r.get("fresh_shrink") is not None]
+    strength_ok = [abs(r["strength"] - r["true_strength"]) <= 0.5 * abs(r["true_strength"]) for r in named_ok
+                   if r.get("strength") is not None]
+    n = len(rows)
+    lines += ["",
+              f"top-1 correct: {len(correct)} of {n} ({100 * len(correct) / max(n, 1):.0f} %; target >= 80 % over >= 20 twins)",
+              f"false alarms on null twins: {sum(r['named'] is not None for r in nulls)} of {len(nulls)} (target <= 10 %)",
+              f"twins named correctly (effect on): {len(named_ok)}; median gap shrink in sample "
+              f"{100 * float(np.median(shrink)) if shrink else float('nan'):.0f} %, on fresh samples "
+              f"{100 * float(np.median(fresh)) if fresh else float('nan'):.0f} % (target >= 60 %)",
+              f"fitted strength within +-50 % of the true one: {sum(strength_ok)} of {len(strength_ok)} "
+              f"(switches: the fraction of the switch's signature, true 1)",
+              f"by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "
+                                        f"{sum(r['engine'] == e for r in rows)} correct" for e in ("dem", "yade"))]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--twins", type=int, default=20)
+    ap.add_argument("--fidelity", default="smoke")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--yade", type=int, default=2, help="twins made by Yade (bond re-formation, wall friction)")
+    ap.add_argument("--replicates", type=int, default=4)
+    ap.add_argument("--fresh", type=int, default=1)
+    ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices")
+    ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
+    args = ap.parse_args()
+    work = HERE / ".cache" / f"twins-{args.fidelity}"
+    work.mkdir(parents=True, exist_ok=True)
+    load0 = os.getloadavg()[0]
+    ex = make_executor("local", workers=args.workers)
+    rows = []
+    try:
+        for twin in twins(args.twins, args.yade):
+            if args.only and twin["index"] not in args.only:
+                continue
+            t0 = time.monotonic()
+            row = run_twin(twin, args, ex, work)
+            rows.append(row)
+            print(f"twin {row['index']:2d} ({row['engine']}): true {row['effect']}, named {row['named']} "
+                  f"(top {row['top']}, p {row['top_p']:.2g}), {time.monotonic() - t0:.0f} s", flush=True)
+            Path(args.out + ".json").write_text(json.dumps(rows, indent=1))
+    finally:
+        ex.close()
+    text = report(rows, args, (load0, os.getloadavg()[0]))
+    print(text)
+    Path(args.out + ".txt").write_text(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,238 @@
+"""`calib diagnose`: its statistics on synthetic data, twins of the closed-form double, refusals, resume.
+
+The statistics are checked where the answer is known in closed form: Gaussian
+samples around a linear model, whose screening statistic must be chi-square
+with one degree of freedom when no effect is present. The whole command is
+checked on twins made by the analytic double (tests/fakes.py), whose
+wall-friction effect bends the envelope by a known amount; the real engine's
+twins are in tests/test_diagnose_twins.py and benchmarks/diagnose_twins.py.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from calib.calibrator import run_study
+from calib.diagnosis import Options, diagnose_study
+from calib.diagnosis import stats as st
+from calib.errors import CalibError, StudyError
+from calib.store import TrialStore
+from calib.study import study_from_dict
+from calib.validate import validate_study
+from tests import fakes
+from tests.cli_driver import calib
+from tests.test_cli import write_study
+
+LOADS = (11.96, 19.61, 29.42)
+CASES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410, 37.5, 5.0)}
+TRUE = {11.2: (2.0e4, 0.10), 18.7: (1.0e4, 0.12), 28.2: (5.0e3, 0.08)}  # the twins' base parameters
+NOISE_KPA = 0.3  # the double's sample-to-sample scatter of tau
+LAB_SAMPLES = 4
+
+
+# --------------------------------------------------------------------------- statistics on synthetic data
+
+
+def synthetic(rng, lab_shift: np.ndarray, k: int = 4, blocks: int = 6, probe: float = 1.0):
+    """Samples around a linear model: tau = a + b sigma per block, noise 1; the effect adds g."""
+    loads = np.tile(LOADS, blocks)
+    block = np.repeat(np.arange(blocks), len(LOADS))
+    truth = 5.0 + 0.7 * loads
+    lay = st.Layout(block, np.repeat(np.arange(blocks, dtype=float), 3), loads, (st.TAU,) * loads.size,
+                    truth + lab_shift, np.zeros(loads.size))
+    J = np.column_stack([np.ones(loads.size), loads])  # d tau / d (a, b): the envelope's intercept and slope
+    noise = rng.standard_normal((loads.size, k))
+    g = ((loads - 20.0) / 10.0) ** 2  # a curvature: not in J's span
+    Y0 = truth[:, None] + noise
+    Ye = Y0 + probe * g[:, None] + 0.3 * rng.standard_normal((loads.size, k))  # common samples, some scatter of its own
+    return lay, Y0, Ye, J, g
+
+
+def test_screening_statistic_is_chi2_with_one_degree_of_freedom_without_an_effect():
+    rng = np.random.default_rng(1)
+    p = []
+    for _ in range(300):
+        lay, Y0, Ye, J, _ = synthetic(rng, np.zeros(18))
+        p.append(st.profile(Y0, Ye, 1.0, J, lay, -3.0, 3.0, grid=61).p_value)
+    alarms = np.mean(np.array(p) < 0.05)
+    assert 0.015 <= alarms <= 0.08, alarms  # the test's level is what it says (binomial sd 1.3 %)
+
+
+def test_screening_finds_the_effect_and_its_strength():
+    rng = np.random.default_rng(2)
+    found = []
+    for _ in range(40):
+        lay, Y0, Ye, J, g = synthetic(rng, np.zeros(18), probe=2.0)
+        # the lab has 3 x the effect (sim - lab = -3 g): about 2 standard errors per moisture once projected
+        lay = st.Layout(lay.block, lay.moisture_pct, lay.load_kpa, lay.feature, lay.lab + 3.0 * g, lay.lab_var)
+        prof = st.profile(Y0, Ye, 2.0, J, lay, -6.0, 6.0, grid=241)
+        lo, hi, *_ = prof.interval()
+        found.append((prof.p_value < 0.01, prof.best, lo <= 3.0 <= hi))
+    assert np.mean([f[0] for f in found]) >= 0.9
+    assert np.median([f[1] for f in found]) == pytest.approx(3.0, abs=0.3)
+    assert np.mean([f[2] for f in found]) >= 0.85  # the 95 % interval covers the truth
+
+
+def test_the_residual_that_retuning_absorbs_is_projected_away():
+    rng = np.random.default_rng(3)
+    lay, Y0, _, J, _ = synthetic(rng, np.zeros(18))
+    shifted = st.Layout(lay.block, lay.moisture_pct, lay.load_kpa, lay.feature, lay.lab + 2.0 + 0.1 * lay.load_kpa,
+                        lay.lab_var)
+    assert st.chi2(Y0, J, shifted)[0] == pytest.approx(st.chi2(Y0, J, lay)[0], rel=1e-9)
+    assert st.chi2(Y0, J, lay)[1] == 6 * (3 - 2)
+
+
+def test_pooled_variance_is_a_common_coefficient_of_variation_for_tau():
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.ones(3), np.zeros(3))
+    Y = np.array([[9.0, 11.0], [18.0, 22.0], [27.0, 33.0]])  # cv 0.1414 at every load
+    assert st.pooled_variance(Y, lay) == pytest.approx((0.1 * np.sqrt(2) * Y.mean(axis=1)) ** 2)
+
+
+def test_bounded_step_stays_inside_the_range():
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.zeros(3), np.zeros(3))
+    J = np.column_stack([np.ones(3), np.array(LOADS)])
+    r = np.array([10.0, 10.0, 10.0])  # cancelled by an intercept step of -10
+    free = st.linear_step(r, np.ones(3), J, lay)
+    assert free[0] == pytest.approx([-10.0, 0.0], abs=1e-9)
+    bounded = st.linear_step(r, np.ones(3), J, lay, lower=np.array([[-4.0, -1.0]]), upper=np.array([[1.0, 1.0]]))
+    assert bounded[0, 0] >= -4.0 - 1e-9 and bounded[0, 1] <= 1.0 + 1e-9
+    assert abs(bounded[0, 0] + 4.0) < 1e-6  # at the bound, the slope does what it can
+    assert bounded[0, 1] < 0
+
+
+# --------------------------------------------------------------------------- twins of the analytic double
+
+
+def lab_tau(moisture: float, load: float, delta_deg: float) -> float:
+    c, eta = TRUE[moisture]
+    taus = [fakes.analytic_tau_kpa(load, c, eta) + fakes.wall_friction_shift_kpa(load, delta_deg)
+            + NOISE_KPA * fakes.sample_offset(7_000_000 + j, load) for j in range(LAB_SAMPLES)]
+    return float(np.mean(taus))
+
+
+def twin_doc(delta_deg: float, budget: int = 8) -> dict:
+    return {
+        "name": "twin",
+        "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2},
+        "lab": {"moistures": [
+            {"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi, "timestep_us": dt,
+             "points": [{"normal_stress_kpa": s, "tau_kpa": round(lab_tau(m, s, delta_deg), 6)} for s in LOADS]}
+            for m, (rho, phi, dt) in CASES.items()]},
+        "parameters": {"cohesion_pa": {"low": 1e3, "high": 1e6, "scale": "log"}, "eta": {"low": 0.0, "high": 0.3}},
+        "optimizer": {"initial_points": 4, "budget": budget, "seed": 3, "batch_size": 1},
+        "backend": {"name": "analytic", "fidelity": "smoke", "options": {"seed_noise_kpa": NOISE_KPA}},
+        "executor": {"kind": "local", "workers": 2},
+        "storage": "sqlite:///twin.db",
+    }
+
+
+def calibrated_twin(tmp_path, delta_deg: float):
+    study = study_from_dict(twin_doc(delta_deg), base_dir=tmp_path, source="twin.yaml")
+    run_study(study, executor=fakes.InlineExecutor(slots=2))
+    return study
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_a_twin_with_wall_friction_is_diagnosed_with_its_strength_and_the_gap_shrinks(tmp_path):
+    study = calibrated_twin(tmp_path, -15.0)
+    res = diagnose_study(study, Options(replicates=4, lab_samples=LAB_SAMPLES), tmp_path / "d",
+                         executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    assert res["answer"]["effect"] == "wall_friction"
+    top = res["ranking"][0]
+    assert top["effect"] == "wall_friction" and top["significant"]
+    assert top["strength"] == pytest.approx(-15.0, rel=0.5)
+    lo, hi = top["interval"]
+    assert lo < top["strength"] < hi
+    # bond re-formation only shifts tau by 1 kPa at every load: re-tuning absorbs it, it explains nothing
+    rest = {r["effect"]: r for r in res["ranking"]}
+    assert not rest["bond_reformation"]["significant"]
+    fits = {f["model"]: f for f in res["refits"]}
+    before, after = fits["base"]["in_sample"]["mean_error_pct"], fits["wall_friction"]["in_sample"]["mean_error_pct"]
+    assert after < 0.4 * before  # the gap shrinks by more than 60 %
+    assert fits["wall_friction"]["fresh"]["mean_error_pct"] < 0.4 * fits["base"]["fresh"]["mean_error_pct"]
+    assert fits["wall_friction"]["leave_one_load_out"]["mean_abs_error_pct"] < fits["base"]["leave_one_load_out"]["mean_abs_error_pct"]
+    saved = json.loads((tmp_path / "d" / "diagnosis.json").read_text())
+    assert saved["answer"]["effect"] == "wall_friction"
+    assert {p.split("/")[-1] for p in res["files"]} == {"diagnosis.json", "residuals.png", "envelopes.png", "signatures.png"}
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_a_null_twin_names_no_effect(tmp_path):
+    study = calibrated_twin(tmp_path, 0.0)
+    res = diagnose_study(study, Options(replicates=4, lab_samples=LAB_SAMPLES), tmp_path / "d",
+                         executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    assert res["answer"]["effect"] is None
+    assert "no effect" in res["answer"]["why"] or "refit" in res["answer"]["why"]
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_diagnosis_resumes_without_recomputing_and_reuses_validation_runs(tmp_path):
+    study = calibrated_twin(tmp_path, -15.0)
+    validate_study(study, samples=3, executor=fakes.InlineExecutor())
+    validated = len(fakes.CALLS)
+
+    class Stop(fakes.InlineExecutor):
+        def submit(self, key, fn, /, *args, **kwargs):
+            if len(self.submitted) == 40:
+                raise KeyboardInterrupt
+            return super().submit(key, fn, *args, **kwargs)
+
+    with pytest.raises(KeyboardInterrupt):
+        diagnose_study(study, Options(replicates=4), tmp_path / "d", executor=Stop(), say=lambda m: None)
+    assert not (tmp_path / "d" / "diagnosis.json").exists()
+    first = diagnose_study(study, Options(replicates=4), tmp_path / "d", executor=fakes.InlineExecutor(), say=lambda m: None)
+    calls = fakes.CALLS[validated:]
+    assert len(calls) == len(set(calls))  # no test ran twice, across the interruption
+    assert set(calls).isdisjoint(fakes.CALLS[:validated])  # the validation runs (the base runs on 3 samples) reused
+    again = diagnose_study(study, Options(replicates=4), tmp_path / "d", executor=fakes.InlineExecutor(), say=lambda m: None)
+    assert len(fakes.CALLS) == validated + len(calls)  # a finished diagnosis runs nothing
+    assert again["ranking"] == first["ranking"]
+
+
+# --------------------------------------------------------------------------- refusals
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_refusals_are_one_line_and_write_nothing(tmp_path):
+    path = write_study(tmp_path, twin_doc(-15.0, budget=4), name="twin.yaml")
+    out = tmp_path / "twin-diagnosis"
+    never = calib("diagnose", str(path), cwd=tmp_path)
+    assert never.returncode == 1 and never.stderr.count("\n") == 1 and "calib run" in never.stderr
+    assert not (tmp_path / "twin.db").exists() and not out.exists()
+    assert calib("run", str(path), "-q", cwd=tmp_path).returncode == 0
+    db = tmp_path / "twin.db"
+    before = db.read_bytes()
+    for args, words in (
+        (("--replicates", "1"), ["--replicates 1", "at least 2"]),
+        (("--effects", "wall_frict"), ["unknown effect 'wall_frict'", "did you mean 'wall_friction'?"]),
+        (("--effects", "consolidation_cohesion"), ["backend 'analytic' cannot model 'consolidation_cohesion'"]),
+        (("--budget", "-1"), ["--budget -1"]),
+        (("--lab-cv", "nan"), ["--lab-cv"]),
+        (("-o", str(tmp_path / "no" / "such")), ["-o", "does not exist"]),
+    ):
+        proc = calib("diagnose", str(path), *args, cwd=tmp_path)
+        assert proc.returncode == 1 and proc.stderr.count("\n") == 1, (args, proc.stderr)
+        assert all(w in proc.stderr for w in words), (args, proc.stderr)
+        assert "Traceback" not in proc.stderr
+        assert not out.exists()
+    assert db.read_bytes() == before
+    ok = calib("diagnose", str(path), "--effects", "wall_friction,bond_reformation", "--replicates", "2", "--fresh", "1",
+               cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    assert "screening: 90 runs" in ok.stdout  # 3 moistures x 2 samples x 3 loads x (base, 2 steps, 2 effects)
+    assert (out / "diagnosis.json").exists()
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_a_study_whose_calibration_has_not_finished_is_refused(tmp_path):
+    study = study_from_dict(twin_doc(-15.0, budget=6), base_dir=tmp_path, source="twin.yaml")
+    run_study(study, executor=fakes.InlineExecutor(), budget=2)
+    with pytest.raises(CalibError, match="no finished calibration"):
+        diagnose_study(study, Options(), tmp_path / "d", executor=fakes.InlineExecutor(), say=lambda m: None)
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(StudyError, match="--replicates"):
+        diagnose_study(study, Options(replicates=1), tmp_path / "d", executor=fakes.InlineExecutor())
