@@ -163,13 +163,51 @@ def calib_version() -> str:
     return calib.__version__
 
 
-def load_diagnosis(store, study_id: int) -> dict[str, Any] | None:
-    """The diagnosis results of the study, or None.
+def load_diagnosis(study) -> dict[str, Any] | None:
+    """The study's diagnosis (``calib diagnose``'s diagnosis.json in its default folder), in the form
+    :func:`calib.report_html.render_diagnosis` takes; None when there is none (or it cannot be read)."""
+    import json
 
-    The store keeps no diagnosis results yet (``calib diagnose`` is to come);
-    when it does, read them here in the form :func:`calib.report_html.render_diagnosis` takes.
-    """
-    return None
+    from calib.diagnosis import default_out_dir
+
+    path = default_out_dir(study) / "diagnosis.json"
+    try:
+        result = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return diagnosis_view(result)
+
+
+def diagnosis_view(result: dict[str, Any]) -> dict[str, Any]:
+    """diagnosis.json -> the report's diagnosis section (verdict, ranked effects, residuals, envelopes)."""
+    answer = result.get("answer", {})
+    gap = result.get("gap", {})
+    verdict = ("a gap beyond noise" if answer.get("gap_beyond_noise") else "no gap beyond noise overall") + "; " + (
+        f"effect {answer['effect']}: " if answer.get("effect") else "no effect named: ") + str(answer.get("why", ""))
+    effects = [{"name": r["effect"], "explained_pct": None if r.get("explained_share") is None else 100 * r["explained_share"],
+                "p_value": r.get("p"), "strength": r.get("strength"), "strength_interval": r.get("interval")}
+               for r in result.get("ranking", [])]
+    residuals = [{"moisture_pct": p["moisture_pct"], "normal_stress_kpa": p["normal_stress_kpa"],
+                  "residual_kpa": p.get("residual"), "scatter_kpa": None if p.get("se") is None else 1.96 * p["se"]}
+                 for p in gap.get("points", []) if p.get("feature") == "tau_kpa"]
+    envelopes = []
+    top = answer.get("effect")
+    fit = next((f for f in result.get("refits", []) if f.get("model") == top), None)
+    if fit and fit.get("in_sample"):
+        taus = fit["in_sample"]["tau_kpa"]
+        pts = gap.get("points", [])
+        from calib.envelope import fit_envelope
+        import numpy as np
+
+        for e in gap.get("envelope", []):
+            rows = [i for i, p in enumerate(pts) if p["feature"] == "tau_kpa" and p["moisture_pct"] == e["moisture_pct"]]
+            if len(rows) >= 2 and all(taus[i] is not None for i in rows):
+                after = fit_envelope(np.array([pts[i]["normal_stress_kpa"] for i in rows]), np.array([taus[i] for i in rows]))
+                envelopes.append({"moisture_pct": e["moisture_pct"], "effect": top,
+                                  "before": {"friction_angle_deg": e.get("phi_sim_deg"), "cohesion_kpa": e.get("c_sim_kpa")},
+                                  "after": {"friction_angle_deg": after.friction_angle_deg,
+                                            "cohesion_kpa": after.cohesion_kpa}})
+    return {"verdict": verdict, "effects": effects, "residuals": residuals, "envelopes": envelopes}
 
 
 # --------------------------------------------------------------------------- figures
@@ -345,7 +383,7 @@ def _write(study: Study, out: Path, every_s: float | None) -> tuple[Path, Progre
             fits_fig = _keep(plt, _fits_figure(plt, cal), out, "fits.png", "Calibrated parameters against moisture "
                              "content with their polynomial fits (paper Fig. 7)", "fits against moisture")
         _overview_pngs(plt, study, cal, rows, trials, out)
-        diagnosis = load_diagnosis(store, study_id)
+        diagnosis = load_diagnosis(study)
     finally:
         store.close()
 

@@ -217,10 +217,10 @@ def _fits(export_doc: dict[str, Any]) -> str:
 
 
 def diagnosis_missing(study_file: str) -> str:
-    """The one line shown while the store holds no diagnosis results."""
-    return (f'<p class="missing">No diagnosis results in the store yet; run '
+    """The one line shown while the study has no diagnosis (no diagnosis.json in its default folder)."""
+    return (f'<p class="missing">No diagnosis yet; run '
             f"<code>calib diagnose {_e(study_file)}</code> to find where the gap to the lab lies and which effect "
-            f"explains it.</p>")
+            f"explains it (it writes diagnosis.json beside the study file, which this page reads).</p>")
 
 
 def render_diagnosis(result: dict[str, Any]) -> str:

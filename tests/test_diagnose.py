@@ -193,6 +193,51 @@ def test_diagnosis_resumes_without_recomputing_and_reuses_validation_runs(tmp_pa
     assert again["ranking"] == first["ranking"]
 
 
+@pytest.mark.usefixtures("analytic_backend")
+def test_failed_runs_are_recorded_the_diagnosis_goes_on_and_a_rerun_retries_them(tmp_path):
+    study = calibrated_twin(tmp_path, -15.0)
+
+    class Flaky(fakes.InlineExecutor):
+        def submit(self, key, fn, /, *args, **kwargs):
+            if "probe:bond_reformation" in key and key.endswith(":11.96"):
+                return super().submit(key, _explode)
+            return super().submit(key, fn, *args, **kwargs)
+
+    first = diagnose_study(study, Options(replicates=3, fresh=1), tmp_path / "d", executor=Flaky(), say=lambda m: None)
+    assert first["failed_runs"] == 3 * 3  # three moistures x three samples at the lowest load
+    with TrialStore(study.storage_url, create=False) as store:
+        failed = [r for r in store.diagnosis_runs(store.find_study("twin").id) if r.status == "FAILED"]
+    assert len(failed) == 9 and all("the packing blew apart" in r.error for r in failed)
+    assert first["answer"]["effect"] == "wall_friction"  # the other points still carry the diagnosis
+    before = len(fakes.CALLS)
+    second = diagnose_study(study, Options(replicates=3, fresh=1), tmp_path / "d", executor=fakes.InlineExecutor(),
+                            say=lambda m: None)
+    assert len(fakes.CALLS) - before == 9 and second["failed_runs"] == 0
+
+
+def _explode(*args, **kwargs):
+    return {"ok": False, "error": "BackendError: the packing blew apart (test double)", "wall_s": 0.0}
+
+
+def test_the_report_shows_the_diagnosis_ranked():
+    from calib.report import diagnosis_view
+    from calib.report_html import render_diagnosis
+
+    result = {
+        "answer": {"gap_beyond_noise": True, "effect": "wall_friction", "why": "it <fits>"},
+        "gap": {"points": [{"moisture_pct": 11.2, "normal_stress_kpa": s, "feature": "tau_kpa", "residual": r, "se": 0.5}
+                           for s, r in zip(LOADS, (-1.5, 0.2, 1.1))],
+                "envelope": [{"moisture_pct": 11.2, "phi_sim_deg": 30.0, "c_sim_kpa": 4.0}]},
+        "ranking": [{"effect": "wall_friction", "explained_share": 0.6, "p": 0.001, "strength": -14.0, "interval": [-20, -9]},
+                    {"effect": "bond_reformation", "explained_share": 0.01, "p": 0.7, "strength": 0.1, "interval": [0, 1]}],
+        "refits": [{"model": "wall_friction", "in_sample": {"tau_kpa": [10.0, 15.0, 21.0]}}],
+    }
+    html_ = render_diagnosis(diagnosis_view(result))
+    assert html_.index("wall_friction") < html_.index("bond_reformation") and "it &lt;fits&gt;" in html_
+    assert "<td>yes</td>" in html_ and "<td>no (noise)</td>" in html_  # |-1.5| > 0.98, |0.2| < 0.98
+    assert ">60<" in html_ or ">60.0<" in html_
+
+
 # --------------------------------------------------------------------------- refusals
 
 
