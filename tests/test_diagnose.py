@@ -268,7 +268,8 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path):
     ok = calib("diagnose", str(path), "--effects", "wall_friction,bond_reformation", "--replicates", "2", "--fresh", "1",
                cwd=tmp_path)
     assert ok.returncode == 0, ok.stderr
-    assert "screening: 90 runs" in ok.stdout  # 3 moistures x 2 samples x 3 loads x (base, 2 steps, 2 effects)
+    # printed before any run: 3 moistures x 2 samples x 3 loads x (base, 2 parameter steps); 2 effects x 18
+    assert "runs: sensitivities 54 (0 stored" in ok.stdout and "screening 36" in ok.stdout
     assert (out / "diagnosis.json").exists()
 
 

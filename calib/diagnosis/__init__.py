@@ -15,6 +15,9 @@ from typing import Any, Callable
 
 from calib.diagnosis.runner import Diagnoser, Options, check_options
 
+#: at most this many Gauss-Newton steps re-tune the base model before the screening
+MAX_CENTER_STEPS = 3
+
 
 def default_out_dir(study) -> Path:
     """``<study file's folder>/<study file's stem>-diagnosis``."""
@@ -39,15 +42,17 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
     own = False
     try:
         d = Diagnoser(study, store, None, opts, on_progress=say)
-        plan = d.screening_jobs()
+        plan = d.sensitivity_jobs()
         todo, deposits = d.missing(plan)
         k, h = opts.replicates, opts.fresh
         loads = sum(len(c.points) for c in d.cases)
+        per_set = k * loads
         refit_runs = (1 + min(opts.top, len(d.candidates))) * opts.budget * (k + h) * loads
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
-        say(f"  screening: {len(plan)} runs ({len(plan) - len(todo)} stored) and {deposits} depositions; "
-            f"then up to {refit_runs} refit runs and their fresh samples' depositions")
+        say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
+            f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs}; "
+            f"{per_set} runs a set (a finished run is never redone)")
         if d.skipped:
             say(f"  left out (calibration not finished): {', '.join(f'{m:g} %' for m in d.skipped)}")
         if executor is None:
@@ -57,9 +62,26 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
             executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
             own = True
         d.executor = executor
-        d.execute(plan, "screening")
-        scr = analysis.screen(d, plan)
+        d.execute(plan, "sensitivities")
         planned = list(plan)
+        data, J = analysis.sensitivities(d, planned)
+        center, center_params = "base", {c.moisture_pct: d.params(c) for c in d.cases}
+        current = analysis.deviance_of(data, center)
+        for i in range(1, MAX_CENTER_STEPS + 1):
+            nxt = analysis.center_step(d, data, J, center, center_params)
+            jobs = d.set_jobs(f"center:{i}", nxt)
+            planned += jobs
+            d.execute(jobs, f"re-tuning step {i}")
+            data, _ = analysis.sensitivities(d, planned)
+            dev = analysis.deviance_of(data, f"center:{i}")
+            say(f"  re-tuning step {i}: deviance {current:.1f} -> {dev:.1f}" + ("" if dev < current else " (not kept)"))
+            if not dev < current:
+                break
+            center, center_params, current = f"center:{i}", nxt, dev
+        probes = d.probe_jobs(center_params)
+        planned += probes
+        d.execute(probes, "screening")
+        scr = analysis.screen(d, planned, center, center_params)
         models = ["base"]
         ranks = scr.rankings
         if ranks and opts.budget > 0:

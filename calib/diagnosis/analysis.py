@@ -111,7 +111,8 @@ def collect(d, planned, lay: st.Layout) -> Data:
 class Screening:
     data: Data
     J: np.ndarray
-    steps: dict[float, list[tuple[str, dict[str, float], float]]]
+    center: str  # the label of the re-tuned base model's runs
+    center_params: dict[float, dict[str, float]]
     base: st.Residuals
     chi2: float
     dof: int
@@ -119,21 +120,43 @@ class Screening:
     threshold_p: float
 
 
-def screen(d, planned) -> Screening:
+def sensitivities(d, planned) -> tuple[Data, np.ndarray]:
+    """The observables so far and J (points x searched parameters) from the "base" and "d:<name>" runs."""
     study = d.study
     lay = layout(d, study.fidelity.shear_distance_mm)
     data = collect(d, planned, lay)
     Y0 = data.values.get("base", np.full((lay.size, len(data.seeds)), np.nan))
     steps = {c.moisture_pct: d.steps(c) for c in d.cases}
     names = [d_.name for d_ in study.parameters.dimensions]
-    # J: per point, the derivative of its own moisture's stepped parameter
-    J = np.zeros((lay.size, len(names)))
+    J = np.zeros((lay.size, len(names)))  # per point, the derivative of its own moisture's stepped parameter
     for k, n in enumerate(names):
         Yd = data.values.get(f"d:{n}", np.full_like(Y0, np.nan))
         h = np.array([dict((s[0], s[2]) for s in steps[d.cases[b].moisture_pct])[n] for b in lay.block])
         both = np.isfinite(Y0) & np.isfinite(Yd)
         J[:, k] = st._nanmean(np.where(both, Yd - Y0, np.nan)) / h
-    J = np.where(np.isfinite(J), J, 0.0)
+    return data, np.where(np.isfinite(J), J, 0.0)
+
+
+def deviance_of(data: Data, label: str) -> float:
+    """-2 log likelihood (less constants) of a set's unprojected residual: X2 + sum of log variances."""
+    Y = data.values.get(label)
+    if Y is None:
+        return float("inf")
+    f = _fit_stats(Y, data.lay)
+    return float("inf") if f is None else f["deviance"]
+
+
+def center_step(d, data: Data, J: np.ndarray, label: str, params) -> dict[float, dict[str, float]]:
+    """The next re-tuning point of the base model from the runs of ``label`` at ``params`` (a chord step)."""
+    res = st.residuals(data.values[label], data.lay)
+    lo, hi = _room(d, params)
+    return _moved(d, st.linear_step(res.residual, res.se, J, data.lay, lo, hi), origin=params)
+
+
+def screen(d, planned, center: str, center_params) -> Screening:
+    data, J = sensitivities(d, planned)
+    lay = data.lay
+    Y0 = data.values.get(center, np.full((lay.size, len(data.seeds)), np.nan))
     base = st.residuals(Y0, lay)
     x2, dof = st.chi2(Y0, J, lay)
     rankings = []
@@ -151,7 +174,7 @@ def screen(d, planned) -> Screening:
             notes.append(f"{lay.size - int(np.sum(np.isfinite(sig)))} of {lay.size} points without probe runs")
         rankings.append(st.Ranking(c.name, c.kind, c.unit, prof, sig, se, notes))
     rankings.sort(key=lambda r: -r.profile.delta)
-    return Screening(data, J, steps, base, x2, dof, rankings, 0.05 / max(len(d.candidates), 1))
+    return Screening(data, J, center, center_params, base, x2, dof, rankings, 0.05 / max(len(d.candidates), 1))
 
 
 def refit_strength(rank: st.Ranking) -> float:
@@ -160,17 +183,17 @@ def refit_strength(rank: st.Ranking) -> float:
 
 
 def refit_point(d, scr: Screening, name: str, strength: float) -> dict[float, dict[str, float]]:
-    """Every moisture's parameters after one Gauss-Newton step of the linear model at ``strength``."""
+    """Every moisture's parameters after one Gauss-Newton step of the linear model at ``strength``, from the
+    re-tuned base model (the base model's own refit is that point)."""
     lay, data = scr.data.lay, scr.data
-    Y0 = data.values.get("base")
-    if name != "base":
-        c = candidate(name)
-        Y = st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
-    else:
-        Y = Y0
+    if name == "base":
+        return scr.center_params
+    c = candidate(name)
+    Y0 = data.values.get(scr.center)
+    Y = st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
     res = st.residuals(Y, lay)
-    lo, hi = _room(d)
-    return _moved(d, st.linear_step(res.residual, res.se, scr.J, lay, lo, hi))
+    lo, hi = _room(d, scr.center_params)
+    return _moved(d, st.linear_step(res.residual, res.se, scr.J, lay, lo, hi), origin=scr.center_params)
 
 
 def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = None) -> dict[float, dict[str, float]]:
@@ -271,7 +294,7 @@ def _num(x: float | None) -> float | None:
 def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[str, Any]:
     """The whole diagnosis as plain data (diagnosis.json)."""
     lay, data = scr.data.lay, scr.data
-    Y0 = data.values.get("base")
+    Y0 = data.values.get(scr.center)
     base = scr.base
     z = base.residual / base.se
     crit = float(sps.norm.ppf(0.975))
@@ -339,6 +362,8 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         "moistures": [c.moisture_pct for c in data.cases],
         "skipped_moistures": list(d.skipped),
         "calibrated": {str(c.moisture_pct): d.params(c) for c in data.cases},
+        "retuned": {"label": scr.center, "params": {str(k): v for k, v in scr.center_params.items()},
+                    "calibrated_fit": _fit_stats(data.values.get("base"), lay)},
         "gap": {"chi2": scr.chi2, "dof": scr.dof, "p": p_gap, "beyond_noise": gap, "points": points,
                 "envelope": env, "trends": trends,
                 "base_fit": _fit_stats(Y0, lay)},
@@ -354,11 +379,11 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     label = f"refit:{name}:{step_no}"
     Y, F = data.values.get(label), data.fresh_values.get(label)
     if name == "base":
-        lolo = st.leave_one_load_out(data.values["base"], None, 1.0, scr.J, lay, 0, 0)
+        lolo = st.leave_one_load_out(data.values[scr.center], None, 1.0, scr.J, lay, 0, 0)
     else:
         c: Candidate = candidate(name)
         Ye = data.values.get(f"probe:{name}")
-        lolo = st.leave_one_load_out(data.values["base"], Ye, c.probe, scr.J, lay, c.low, c.high,
+        lolo = st.leave_one_load_out(data.values[scr.center], Ye, c.probe, scr.J, lay, c.low, c.high,
                                      fixed=1.0 if c.kind == "switch" else None)
     tau = lay.rows(st.TAU) & np.isfinite(lolo)
     return {
@@ -371,5 +396,5 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     }
 
 
-__all__ = ["Screening", "collect", "layout", "next_point", "refit_point", "refit_strength", "refit_summary", "screen",
-           "sim_features", "summarise"]
+__all__ = ["Screening", "center_step", "collect", "deviance_of", "layout", "next_point", "refit_point", "refit_strength",
+           "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]

@@ -3,15 +3,21 @@
 Stages (each resumes from the store; a finished test is never run again,
 whichever command ran it):
 
-1. *screen*, on K diagnosis samples per moisture content (the seeds of
+1. *sensitivities*, on K diagnosis samples per moisture content (the seeds of
    `calib validate`'s fresh samples 0..K-1: never a seed of the search):
-   the calibrated parameters ("base"), each searched parameter stepped
-   ("d:<name>", for the sensitivities), and every candidate effect at its
-   probe strength ("probe:<effect>");
-2. *refit*, for the base model and the top candidates: a Gauss-Newton step of
-   every moisture's parameters (and the candidate's shared strength) from the
-   screening's linear model, run on the K samples and on H further fresh
-   samples ("refit:<effect>:<step>"); ``budget`` steps each.
+   the calibrated parameters ("base") and each searched parameter stepped
+   ("d:<name>");
+2. *re-tuning* of the base model on those samples: Gauss-Newton steps of every
+   moisture's parameters with those sensitivities ("center:<i>"), kept while
+   the deviance falls (at most MAX_CENTER_STEPS): the screening then measures
+   what re-tuning cannot absorb, not what a rough calibration left over;
+3. *screen*: every candidate effect at its probe strength at the re-tuned
+   parameters ("probe:<effect>");
+4. *refit*, for the base model (the re-tuned point, on H further fresh
+   samples too) and the top candidates: a Gauss-Newton step of every
+   moisture's parameters with the candidate's shared strength, on the K
+   samples and the H fresh ones ("refit:<effect>:<step>"); ``budget`` steps
+   each.
 
 The analysis (:func:`calib.diagnosis.analysis.analyse`) needs only the stored
 results, so an interrupted diagnosis continues where it stopped.
@@ -184,24 +190,31 @@ class Diagnoser:
             out.append((d.name, q, h))
         return out
 
-    def screening_jobs(self) -> list[Job]:
+    def sensitivity_jobs(self) -> list[Job]:
+        """The calibrated parameters ("base") and each searched parameter stepped ("d:<name>"), on the K samples."""
         seeds, _ = self.seeds()
         out = []
         for case in self.cases:
-            p = self.params(case)
-            sets = [("base", p, None, 0.0)] + [(f"d:{n}", q, None, 0.0) for n, q, _ in self.steps(case)]
-            sets += [(f"probe:{c.name}", p, c, c.probe) for c in self.candidates]
-            for label, q, c, s in sets:
-                for seed in seeds:
-                    for pt in case.points:
-                        out.append(self.job(label, case, seed, pt.normal_stress_kpa, q, c, s))
+            sets = [("base", self.params(case))] + [(f"d:{n}", q) for n, q, _ in self.steps(case)]
+            out += [self.job(label, case, seed, pt.normal_stress_kpa, q)
+                    for label, q in sets for seed in seeds for pt in case.points]
         return out
 
+    def set_jobs(self, label: str, params: Mapping[float, Mapping[str, float]], cand: Candidate | None = None,
+                 strength: float = 0.0, fresh: bool = False) -> list[Job]:
+        """One parameter set per moisture (``params`` by moisture), on the K samples (and the H fresh ones)."""
+        seeds, more = self.seeds()
+        seeds = seeds + (more if fresh else [])
+        return [self.job(label, case, seed, pt.normal_stress_kpa, params[case.moisture_pct], cand, strength)
+                for case in self.cases for seed in seeds for pt in case.points]
+
+    def probe_jobs(self, params: Mapping[float, Mapping[str, float]]) -> list[Job]:
+        """Every candidate at its probe strength at ``params`` ("probe:<effect>"), on the K samples."""
+        return [j for c in self.candidates for j in self.set_jobs(f"probe:{c.name}", params, c, c.probe)]
+
     def refit_jobs(self, name: str, step: int, params: Mapping[float, Mapping[str, float]], strength: float) -> list[Job]:
-        seeds, fresh = self.seeds()
         cand = None if name == "base" else candidate(name)
-        return [self.job(f"refit:{name}:{step}", case, seed, pt.normal_stress_kpa, params[case.moisture_pct], cand, strength)
-                for case in self.cases for seed in seeds + fresh for pt in case.points]
+        return self.set_jobs(f"refit:{name}:{step}", params, cand, strength, fresh=True)
 
     # ------------------------------------------------------------------ running
     def sample(self, deposit_key: str) -> Packing | None:
