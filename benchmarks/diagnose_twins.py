@@ -28,7 +28,6 @@ Writes benchmarks/diagnose_twins.txt and benchmarks/diagnose_twins.json.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
@@ -42,12 +41,10 @@ import yaml
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from calib import jobs  # noqa: E402
-from calib.calibrator import deposit_test, run_study  # noqa: E402
+from calib.calibrator import run_study  # noqa: E402
 from calib.diagnosis import Options, diagnose_study  # noqa: E402
-from calib.diagnosis.library import candidate  # noqa: E402
+from calib.diagnosis.twins import lab_curves, write_curves  # noqa: E402
 from calib.executors import make_executor  # noqa: E402
-from calib.shear import Packing, ShearResult  # noqa: E402
 from calib.study import load_study  # noqa: E402
 
 MOISTURES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410, 37.5, 5.0)}
@@ -107,64 +104,6 @@ def twins(n: int, yade: int) -> list[dict]:
     return out
 
 
-def lab_curves(twin: dict, base, ex, cache: Path) -> list[dict]:
-    """Run the twin's lab tests; one dict per test with its curve."""
-    cand = None if twin["effect"] is None else candidate(twin["effect"])
-    seed = LAB_SEED + twin["index"]
-    mean_x = float(np.mean(list(MOISTURES)))
-    deps = []
-    for case in base.moistures:
-        dep = deposit_test(base, case, seed=seed)
-        if cand is not None and cand.changes_deposit:
-            dep = dep.replace(effects=cand.effects_at(dep.effects, twin["strength"], wall_friction_deg=0.0,
-                                                      particle_friction_deg=dep.particle.friction_deg))
-        deps.append((case, dep, cache / f"lab-{dep.key()}.json"))
-    pending = [(path, ex.submit(f"lab-deposit:{path.stem}", jobs.deposit, "dem", {}, dep.to_dict(), 1800))
-               for _, dep, path in deps if not path.exists()]
-    for path, f in pending:
-        ex.wait([f])
-        payload = ex.result(f)
-        if not payload.get("ok"):
-            raise RuntimeError(f"lab deposition failed: {payload.get('error')}")
-        path.write_text(json.dumps(payload["packing"]))
-    tests = []
-    for case, dep, path in deps:
-        packing = Packing.from_dict(json.loads(path.read_text()))
-        for load in LOADS:
-            t = base.shear_test(case, load, twin["params"][case.moisture_pct], packing=packing, seed=seed)
-            if cand is not None:
-                t = cand.apply(t, twin["strength"], case.moisture_pct, mean_x)
-            tests.append((case.moisture_pct, load, t))
-    backend = twin["engine"]
-    options = {"deposit_with": "dem"} if backend == "yade" else {}
-    futures = [(m, load, ex.submit(f"lab:{twin['index']}:{m}:{load}", jobs.run_shear, backend, options, t.to_dict(), 1800))
-               for m, load, t in tests]
-    out = []
-    for m, load, f in futures:
-        ex.wait([f])
-        payload = ex.result(f)
-        if not payload.get("ok"):
-            raise RuntimeError(f"twin {twin['index']} lab run at {m} % / {load} kPa failed: {payload.get('error')}")
-        r = ShearResult.from_dict(payload["result"])
-        out.append({"moisture_pct": m, "normal_stress_kpa": load, "h": r.displacement_mm.tolist(),
-                    "tau": r.shear_stress_kpa.tolist(), "z": (r.plate_z_mm - r.plate_z_mm[0]).tolist()})
-    return out
-
-
-def write_curves(path: Path, curves: list[dict]) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["moisture_pct", "normal_stress_kpa", "shear_displacement_mm", "shear_stress_kpa",
-                    "vertical_displacement_mm"])
-        for c in curves:
-            last = -1.0
-            for h, tau, z in zip(c["h"], c["tau"], c["z"]):
-                if h <= last:
-                    continue
-                last = h
-                w.writerow([c["moisture_pct"], c["normal_stress_kpa"], f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
-
-
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
     folder = work / f"twin-{twin['index']:02d}-{twin['engine']}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -177,7 +116,8 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     (folder / "base.yaml").write_text(yaml.safe_dump(base_doc))
     base = load_study(folder / "base.yaml")
     if not (folder / "curves.csv").exists():
-        write_curves(folder / "curves.csv", lab_curves(twin, base, ex, work))
+        write_curves(folder / "curves.csv", lab_curves(base, twin["params"], twin["effect"], twin["strength"],
+                                                       LAB_SEED + twin["index"], ex, engine=twin["engine"], cache=work))
     (folder / "twin.yaml").write_text(yaml.safe_dump(doc))
     study = load_study(folder / "twin.yaml")
     t0 = time.monotonic()

@@ -235,8 +235,10 @@ def _room(d, origin: dict[float, dict[str, float]] | None = None) -> tuple[np.nd
 
 
 def _errors(mean: np.ndarray, lay: st.Layout) -> np.ndarray:
+    """Eq. 25's relative error [%] at every tau point (NaN at the shape features, whose lab value may be 0)."""
     tau = lay.rows(st.TAU)
-    return np.where(tau, 100.0 * np.abs(mean - lay.lab) / lay.lab, np.nan)
+    lab = np.where(tau, lay.lab, 1.0)
+    return np.where(tau, 100.0 * np.abs(mean - lay.lab) / lab, np.nan)
 
 
 def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
@@ -247,7 +249,7 @@ def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
     err = _errors(res.mean, lay)
     tau = lay.rows(st.TAU) & np.isfinite(err)
     # the standard error of the mean tau error over points, by the delta method on independent points
-    se_err = np.where(tau, 100.0 * res.se / lay.lab, np.nan)
+    se_err = np.where(tau, 100.0 * res.se / np.where(tau, lay.lab, 1.0), np.nan)
     x2 = float(np.sum((res.residual[ok] / res.se[ok]) ** 2))
     return {
         "chi2": x2,
@@ -328,25 +330,24 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
             "signature": [_num(v) for v in r.signature], "signature_se": [_num(v) for v in r.signature_se],
             "notes": r.notes,
         })
-    # the answer
+    # the answer: the screening's likelihood-ratio test decides (it is calibrated against the scatter and pays
+    # for the strength); the refit measures the shrink on real runs, and says so when it does not reproduce it
     base_refit = next((f for f in refits if f["model"] == "base"), None)
     effect, why = None, ""
     top = ranking[0] if ranking else None
-    crit1 = float(sps.chi2.ppf(0.95, 1))
     if top is not None and top["significant"]:
-        fit = next((f for f in refits if f["model"] == top["effect"]), None)
-        if fit is None or base_refit is None or fit["in_sample"] is None or base_refit["in_sample"] is None:
-            why = f"screening names {top['effect']} but its refit has not run"
-        else:
+        effect = top["effect"]
+        why = (f"{effect} lowers the deviance by {top['lr_stat']:.1f} beyond re-tuning (p = {top['p']:.2g}, below "
+               f"{scr.threshold_p:.2g}), at strength {top['strength']:.3g} {top['unit']} "
+               f"[{top['interval'][0]:.3g}, {top['interval'][1]:.3g}]")
+        fit = next((f for f in refits if f["model"] == effect), None)
+        if fit is not None and base_refit is not None and fit["in_sample"] and base_refit["in_sample"]:
             gain = base_refit["in_sample"]["deviance"] - fit["in_sample"]["deviance"]
-            fit["confirmed_delta_chi2"] = gain
-            if gain > crit1:
-                effect = top["effect"]
-                why = (f"{effect} lowers the deviance by {top['lr_stat']:.1f} in screening (p = {top['p']:.2g}, "
-                       f"threshold {scr.threshold_p:.2g}) and by {gain:.1f} in its refit against the re-tuned base model")
-            else:
-                why = (f"screening names {top['effect']} (p = {top['p']:.2g}) but its refit lowers the deviance by only "
-                       f"{gain:.1f} against the re-tuned base model (needs > {crit1:.2f})")
+            fit["deviance_gain"] = gain
+            b, a = base_refit["in_sample"]["mean_error_pct"], fit["in_sample"]["mean_error_pct"]
+            why += (f"; its refit on real runs: tau error {b:.2f} -> {a:.2f} % in sample"
+                    + ("" if gain > 0 else " (the refit did not reproduce the predicted improvement: the linear "
+                                           "model or the runs' scatter; more samples or --budget steps would tell)"))
     elif top is not None:
         why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers the deviance "
                f"by {top['lr_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")

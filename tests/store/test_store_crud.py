@@ -251,3 +251,22 @@ def test_two_processes_create_the_same_new_file_at_once(tmp_path):
     outs = [p.communicate(timeout=120) for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], [e for _, e in outs]
     assert sorted(int(o) for o, _ in outs) == [0, 1, 2]
+
+
+def test_diagnosis_runs_keep_complete_runs_replace_failed_ones_and_are_found_from_every_table(store, study_id, make_result):
+    store.add_diagnosis_run(study_id, "k1", "base", 11.2, 1_000_000, 11.96, "dem", "FAILED", error="blew apart")
+    store.add_diagnosis_run(study_id, "k1", "base", 11.2, 1_000_000, 11.96, "dem", "COMPLETE", result=make_result(9.0))
+    with pytest.raises(StoreError, match="already has a COMPLETE diagnosis run"):
+        store.add_diagnosis_run(study_id, "k1", "base", 11.2, 1_000_000, 11.96, "dem", "COMPLETE", result=make_result())
+    with pytest.raises(StoreError, match="needs its result"):
+        store.add_diagnosis_run(study_id, "k2", "base", 11.2, 1_000_000, 11.96, "dem", "COMPLETE")
+    runs = store.diagnosis_runs(study_id)
+    assert [(r.test_key, r.status, r.label) for r in runs] == [("k1", "COMPLETE", "base")]
+    assert runs[0].tau_max_kpa == pytest.approx(9.0)
+    trial = store.create_trial(study_id, 11.2, {"cohesion_pa": 1e4, "eta": 0.05})
+    store.add_run(trial.id, 11.96, "dem", "search-key", "COMPLETE", result=make_result(7.0))
+    store.add_validation_run(trial.id, 1_000_001, 11.96, "dem", "valid-key", "COMPLETE", result=make_result(8.0))
+    store.add_validation_run(trial.id, 1_000_002, 11.96, "dem", "failed-key", "FAILED", error="x")
+    found = store.completed_results(["k1", "search-key", "valid-key", "failed-key", "none"])
+    assert set(found) == {"k1", "search-key", "valid-key"}
+    assert [found[k]["tau_max_kpa"] for k in ("k1", "search-key", "valid-key")] == pytest.approx([9.0, 7.0, 8.0])

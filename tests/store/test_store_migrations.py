@@ -20,8 +20,8 @@ from calib.store.models import Base
 
 
 def test_revisions_form_one_line():
-    assert known_revisions() == ["0001", "0002", "0003", "0004"]
-    assert head_revision() == "0004"
+    assert known_revisions() == ["0001", "0002", "0003", "0004", "0005"]
+    assert head_revision() == "0005"
 
 
 def test_0001_database_is_refused_then_upgraded_with_its_data(sqlite_url, tmp_path, monkeypatch, make_result):

@@ -1,0 +1,94 @@
+"""Twin lab data: what a study's lab would measure if the model, with one effect on, were the truth.
+
+A twin checks the diagnosis where the answer is known: its curves are made by
+a backend with an effect at a known strength (or none), on samples whose seeds
+the diagnosis never uses, and given to a study as measured curves
+(``lab.curves``). `benchmarks/diagnose_twins.py` and the tests use it; a user
+can use it to see which effects their data could tell apart.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from calib import jobs
+from calib.calibrator import deposit_test
+from calib.diagnosis.library import candidate
+from calib.shear import Packing, ShearResult
+
+
+def lab_curves(base, params: Mapping[float, Mapping[str, float]], effect: str | None, strength: float, seed: int,
+               executor, *, engine: str = "dem", cache: Path | None = None, timeout_s: float = 1800) -> list[dict[str, Any]]:
+    """Run one lab test per moisture and load of ``base`` (a Study) at ``params`` with ``effect`` at ``strength``,
+    on the sample of ``seed`` (deposited by the in-house engine; ``cache``: a folder keeping the packings).
+
+    Returns one dict per test: moisture_pct, normal_stress_kpa and the curve (h, tau, lid rise z).
+    """
+    cand = None if effect is None else candidate(effect)
+    mean_x = float(np.mean([c.moisture_pct for c in base.moistures]))
+    deps = []
+    for case in base.moistures:
+        dep = deposit_test(base, case, seed=seed)
+        if cand is not None and cand.changes_deposit:
+            dep = dep.replace(effects=cand.effects_at(dep.effects, strength, wall_friction_deg=0.0,
+                                                      particle_friction_deg=dep.particle.friction_deg))
+        deps.append((case, dep, None if cache is None else Path(cache) / f"lab-{dep.key()}.json"))
+    packings: dict[str, Packing] = {}
+    pending = []
+    for _, dep, path in deps:
+        if path is not None and path.exists():
+            packings[dep.key()] = Packing.from_dict(json.loads(path.read_text()))
+        elif dep.key() not in [p[0] for p in pending]:
+            pending.append((dep.key(), path, executor.submit(f"twin-deposit:{dep.key()}", jobs.deposit, "dem", {},
+                                                             dep.to_dict(), timeout_s)))
+    for key, path, fut in pending:
+        executor.wait([fut])
+        payload = executor.result(fut)
+        if not payload.get("ok"):
+            raise RuntimeError(f"twin lab deposition failed: {payload.get('error')}")
+        packings[key] = Packing.from_dict(payload["packing"])
+        if path is not None:
+            path.write_text(json.dumps(payload["packing"]))
+    options = {"deposit_with": "dem"} if engine == "yade" else {}
+    futures = []
+    for case, dep, _ in deps:
+        for p in case.points:
+            t = base.shear_test(case, p.normal_stress_kpa, params[case.moisture_pct], packing=packings[dep.key()], seed=seed)
+            if cand is not None:
+                t = cand.apply(t, strength, case.moisture_pct, mean_x)
+            futures.append((case.moisture_pct, p.normal_stress_kpa,
+                            executor.submit(f"twin:{case.moisture_pct}:{p.normal_stress_kpa}", jobs.run_shear, engine,
+                                            options, t.to_dict(), timeout_s)))
+    out = []
+    for m, load, fut in futures:
+        executor.wait([fut])
+        payload = executor.result(fut)
+        if not payload.get("ok"):
+            raise RuntimeError(f"twin lab run at {m} % / {load} kPa failed: {payload.get('error')}")
+        r = ShearResult.from_dict(payload["result"])
+        out.append({"moisture_pct": m, "normal_stress_kpa": load, "h": r.displacement_mm.tolist(),
+                    "tau": r.shear_stress_kpa.tolist(), "z": (r.plate_z_mm - r.plate_z_mm[0]).tolist()})
+    return out
+
+
+def write_curves(path: Path, curves: list[dict[str, Any]]) -> None:
+    """One long curve CSV (lab.curves): moisture, load, shear displacement, shear stress, lid rise."""
+    with Path(path).open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["moisture_pct", "normal_stress_kpa", "shear_displacement_mm", "shear_stress_kpa",
+                    "vertical_displacement_mm"])
+        for c in curves:
+            last = -1.0
+            for h, tau, z in zip(c["h"], c["tau"], c["z"]):
+                if h <= last:  # a repeated sample would read as displacement going backwards
+                    continue
+                last = h
+                w.writerow([c["moisture_pct"], c["normal_stress_kpa"], f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
+
+
+__all__ = ["lab_curves", "write_curves"]
