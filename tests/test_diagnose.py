@@ -212,7 +212,9 @@ def test_failed_runs_are_recorded_the_diagnosis_goes_on_and_a_rerun_retries_them
     before = len(fakes.CALLS)
     second = diagnose_study(study, Options(replicates=3, fresh=1), tmp_path / "d", executor=fakes.InlineExecutor(),
                             say=lambda m: None)
-    assert len(fakes.CALLS) - before == 9 and second["failed_runs"] == 0
+    new = fakes.CALLS[before:]
+    assert {r.test_key for r in failed} <= set(new) and second["failed_runs"] == 0  # the failed runs, retried
+    assert not set(new) & set(fakes.CALLS[:before])  # and nothing that had finished
 
 
 def _explode(*args, **kwargs):

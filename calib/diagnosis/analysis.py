@@ -153,8 +153,17 @@ def center_step(d, data: Data, J: np.ndarray, label: str, params) -> dict[float,
     return _moved(d, st.linear_step(res.residual, res.se, J, data.lay, lo, hi), origin=params)
 
 
+def with_correlation(data: Data) -> Data:
+    """``data`` whose layout carries the pooled correlation of a sample's deviations between points."""
+    import dataclasses
+
+    lay = dataclasses.replace(data.lay, corr=st.noise_correlation(list(data.values.values()), data.lay))
+    return dataclasses.replace(data, lay=lay)
+
+
 def screen(d, planned, center: str, center_params) -> Screening:
     data, J = sensitivities(d, planned)
+    data = with_correlation(data)
     lay = data.lay
     Y0 = data.values.get(center, np.full((lay.size, len(data.seeds)), np.nan))
     base = st.residuals(Y0, lay)
@@ -250,10 +259,16 @@ def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
     tau = lay.rows(st.TAU) & np.isfinite(err)
     # the standard error of the mean tau error over points, by the delta method on independent points
     se_err = np.where(tau, 100.0 * res.se / np.where(tau, lay.lab, 1.0), np.nan)
-    x2 = float(np.sum((res.residual[ok] / res.se[ok]) ** 2))
+    x2, logdet = 0.0, 0.0
+    for rows in lay.blocks:
+        rows = rows[ok[rows]]
+        if rows.size:
+            w, ld = st.whitener(lay, rows, res.se)
+            x2 += float(np.sum(w(res.residual[rows]) ** 2))
+            logdet += ld
     return {
         "chi2": x2,
-        "deviance": x2 + float(np.sum(np.log(res.se[ok] ** 2))),
+        "deviance": x2 + logdet,
         "points": int(ok.sum()),
         "mean_error_pct": float(np.nanmean(err[tau])) if tau.any() else None,
         "mean_error_se_pct": float(np.sqrt(np.nansum(se_err[tau] ** 2)) / max(tau.sum(), 1)) if tau.any() else None,

@@ -60,6 +60,7 @@ class Layout:
     lab: np.ndarray  # (P,)
     lab_var: np.ndarray  # (P,) variance of the lab value (given)
     lab_samples: float = 0.0  # > 0: the lab value scatters also like the mean of this many simulated samples
+    corr: np.ndarray | None = None  # (P, P) correlation of one sample's deviations between points (None: independent)
 
     @property
     def size(self) -> int:
@@ -170,20 +171,70 @@ def deviance(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None 
     return x2 + logdet
 
 
+def whitener(lay: Layout, rows: np.ndarray, se: np.ndarray):
+    """A function mapping values at ``rows`` (vector or matrix) to whitened ones, and the log-determinant of
+    their covariance (corr x se se^T; diagonal when the layout has no correlation)."""
+    if lay.corr is None:
+        return (lambda x: x / (se[rows][:, None] if np.ndim(x) == 2 else se[rows])), float(np.sum(np.log(se[rows] ** 2)))
+    from scipy.linalg import cho_factor, solve_triangular
+
+    C = lay.corr[np.ix_(rows, rows)] * np.outer(se[rows], se[rows])
+    L = np.linalg.cholesky(C + 1e-12 * np.diag(np.diag(C)))
+    return (lambda x: solve_triangular(L, x, lower=True)), float(2 * np.sum(np.log(np.diag(L))))
+
+
 def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> tuple[float, int, float]:
     res = residuals(Y, lay)
-    ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0)
+    ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0) & np.all(np.isfinite(J), axis=1)
     if keep is not None:
         ok &= keep
-    rw = np.where(ok, res.residual / np.where(ok, res.se, 1.0), np.nan)
-    Jw = J / np.where(ok, res.se, 1.0)[:, None]
-    e = projected(rw, Jw, lay, ok)
-    dof = 0
+    x2, dof, logdet = 0.0, 0, 0.0
     for rows in lay.blocks:
-        m = int(np.sum(ok[rows]))
-        if m:
-            dof += m - min(m, int(np.linalg.matrix_rank(Jw[rows][ok[rows]], tol=1e-10)) if J.shape[1] else 0)
-    return float(np.sum(e[ok] ** 2)), dof, float(np.sum(np.log(res.se[ok] ** 2)))
+        rows = rows[ok[rows]]
+        if rows.size == 0:
+            continue
+        w, ld = whitener(lay, rows, res.se)
+        rw = w(res.residual[rows])
+        logdet += ld
+        if J.shape[1]:
+            A = w(J[rows])
+            coef, *_ = np.linalg.lstsq(A, rw, rcond=1e-10)
+            rw = rw - A @ coef
+            dof += rows.size - min(rows.size, int(np.linalg.matrix_rank(A, tol=1e-10)))
+        else:
+            dof += rows.size
+        x2 += float(np.sum(rw ** 2))
+    return x2, dof, logdet
+
+
+def noise_correlation(sets: list[np.ndarray], lay: Layout, shrink: float = 0.5) -> np.ndarray:
+    """The correlation between points of one sample's deviation from the mean of its set, pooled.
+
+    Points are matched across moisture contents by (load, feature): every
+    moisture and every set of runs on the same samples adds to one estimate
+    (the loads of a sample share its packing, and a denser sample is stiffer,
+    stronger and dilates more at every load). Few samples estimate it poorly, so
+    it is shrunk toward independence: (1 - shrink) R + shrink I.
+    """
+    keys = list(dict.fromkeys(zip(np.round(lay.load_kpa, 6), lay.feature)))
+    kidx = np.array([keys.index(k) for k in zip(np.round(lay.load_kpa, 6), lay.feature)])
+    n = len(keys)
+    S = np.zeros((n, n))
+    for Y in sets:
+        var1 = pooled_variance(Y, lay)
+        D = (Y - _nanmean(Y)[:, None]) / np.sqrt(np.where(var1 > 0, var1, np.nan))[:, None]
+        for rows in lay.blocks:
+            Z = np.nan_to_num(D[rows], nan=0.0)
+            S[np.ix_(kidx[rows], kidx[rows])] += Z @ Z.T
+    d = np.sqrt(np.maximum(np.diag(S), 1e-300))
+    R = S / np.outer(d, d)
+    R = np.where(np.isfinite(R), R, 0.0)
+    np.fill_diagonal(R, 1.0)
+    R = (1 - shrink) * R + shrink * np.eye(n)
+    full = np.zeros((lay.size, lay.size))
+    for rows in lay.blocks:
+        full[np.ix_(rows, rows)] = R[np.ix_(kidx[rows], kidx[rows])]
+    return full
 
 
 def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> np.ndarray:
@@ -275,10 +326,11 @@ def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,
     for b, rows in enumerate(lay.blocks):
         rows = rows[ok[rows]]
         if rows.size and nd:
-            A = J[rows] / se[rows][:, None]
+            w, _ = whitener(lay, rows, se)
+            A = w(J[rows])
             lo, hi = np.minimum(lower[b], 0.0), np.maximum(upper[b], 0.0)
             hi = np.where(hi <= lo, lo + 1e-12, hi)
-            steps[b] = lsq_linear(A, -r[rows] / se[rows], bounds=(lo, hi)).x
+            steps[b] = lsq_linear(A, -w(r[rows]), bounds=(lo, hi)).x
     return steps
 
 
@@ -370,6 +422,7 @@ __all__ = [
     "envelope_per_sample",
     "leave_one_load_out",
     "linear_step",
+    "noise_correlation",
     "pooled_variance",
     "profile",
     "projected",
