@@ -8,12 +8,16 @@ or with none (null twins):
   friction angles and time steps), base parameters drawn per twin and
   moisture from the range calibrated on the paper's data (sigma_coh
   log-uniform in 8-30 kPa, eta uniform in 0.04-0.12);
-* one lab test per load, on a sample whose seed the diagnosis never uses
-  (5 000 000 + twin), given to the study as measured curves (lab.curves, with
-  the lid's rise), so that tau_max comes from the curve by Eq. 2;
+* per load the mean curve of three lab tests (--lab-samples), on samples whose
+  seeds the diagnosis never uses (three of a pool of six from 5 000 000 on, a
+  different choice per twin), given to the study as measured curves
+  (lab.curves, with the lid's rise), so that tau_max comes from the curve by
+  Eq. 2;
 * then, as a user would: `calib run` calibrates the base model (the effect
-  withheld) and `calib diagnose --lab-samples 1` (a lab test scatters like one
-  simulated sample) screens the whole library and refits the top candidates.
+  withheld; two replicate samples, 8 trials) and `calib diagnose
+  --lab-samples 3` (the lab's mean of three tests scatters like the mean of
+  three simulated samples) screens the whole library and refits the top
+  candidate.
 
 It prints one line per twin and the confusion table (true effect x named
 effect), and the figures the issue asks for: top-1 correct, false alarms on
@@ -79,7 +83,7 @@ def study_doc(name: str, fidelity: str, storage: str) -> dict:
         "objective": "mean",
         "optimizer": {"initial_points": 4, "budget": 8, "seed": 0, "batch_size": 2},
         "backend": {"name": "dem", "fidelity": {"preset": fidelity, "deposit_unbalanced": 1e-2}, "timestep": "fidelity",
-                    "timeout_s": 900, "seed": 0},
+                    "timeout_s": 900, "seed": 0, "replicates": 2},
         "executor": {"kind": "local", "workers": 2},
         "storage": storage,
     }
@@ -104,11 +108,28 @@ def twins(n: int, yade: int) -> list[dict]:
     return out
 
 
+def lab_seeds(index: int, n: int) -> list[int]:
+    """The lab samples of twin ``index``: n of a pool of 2n seeds (5 000 000 on), a different choice per twin."""
+    return [LAB_SEED + (index + j) % (2 * n) for j in range(n)]
+
+
+def averaged(tests: list[list[dict]]) -> list[dict]:
+    """The mean curve of each test over the lab samples (on the first sample's displacement grid): a lab that
+    reports the mean of repeated tests."""
+    out = []
+    for parts in zip(*tests):
+        h = np.asarray(parts[0]["h"])
+        mean = {k: np.mean([np.interp(h, p["h"], p[k]) for p in parts], axis=0).tolist() for k in ("tau", "z")}
+        out.append({"moisture_pct": parts[0]["moisture_pct"], "normal_stress_kpa": parts[0]["normal_stress_kpa"],
+                    "h": h.tolist(), **mean})
+    return out
+
+
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
     folder = work / f"twin-{twin['index']:02d}-{twin['engine']}"
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'twins.db').resolve()}"
-    doc = study_doc(f"twin-{twin['index']:02d}-{twin['engine']}", args.fidelity, storage)
+    doc = study_doc(f"twin-{twin['index']:02d}-{twin['engine']}-lab{args.lab_samples}", args.fidelity, storage)
     base_doc = dict(doc)
     base_doc["lab"] = {"moistures": [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi,
                                       "timestep_us": dt, "points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]}
@@ -116,14 +137,16 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     (folder / "base.yaml").write_text(yaml.safe_dump(base_doc))
     base = load_study(folder / "base.yaml")
     if not (folder / "curves.csv").exists():
-        write_curves(folder / "curves.csv", lab_curves(base, twin["params"], twin["effect"], twin["strength"],
-                                                       LAB_SEED + twin["index"], ex, engine=twin["engine"], cache=work))
+        tests = [lab_curves(base, twin["params"], twin["effect"], twin["strength"], seed, ex, engine=twin["engine"],
+                            cache=work) for seed in lab_seeds(twin["index"], args.lab_samples)]
+        write_curves(folder / "curves.csv", averaged(tests))
     (folder / "twin.yaml").write_text(yaml.safe_dump(doc))
     study = load_study(folder / "twin.yaml")
     t0 = time.monotonic()
     run_study(study, executor=ex)
     t1 = time.monotonic()
-    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, lab_samples=1), folder / "diagnosis",
+    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, lab_samples=args.lab_samples),
+                         folder / "diagnosis",
                          executor=ex, say=lambda m: None)
     t2 = time.monotonic()
     fits = {f["model"]: f for f in res["refits"]}
@@ -148,7 +171,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     labels = [str(e) for e in ORDER]
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
-             f"--replicates {args.replicates} --fresh {args.fresh}",
+             f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}",
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
                  f"{'strength (true)':>18s} {'shrink in/fresh':>16s} {'time':>6s}")
@@ -191,9 +214,17 @@ def main() -> None:
     ap.add_argument("--yade", type=int, default=2, help="twins made by Yade (bond re-formation, wall friction)")
     ap.add_argument("--replicates", type=int, default=4)
     ap.add_argument("--fresh", type=int, default=1)
+    ap.add_argument("--lab-samples", type=int, default=3, help="lab tests averaged per load (the lab's repeats)")
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
+    ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")
     args = ap.parse_args()
+    if args.report_only:
+        rows = json.loads(Path(args.out + ".json").read_text())
+        text = report(rows, args, os.getloadavg()[:2])
+        print(text)
+        Path(args.out + ".txt").write_text(text)
+        return
     work = HERE / ".cache" / f"twins-{args.fidelity}"
     work.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()[0]

@@ -89,57 +89,49 @@ def plots(result: dict[str, Any], out: Path) -> list[Path]:
     top = result["answer"]["effect"] or (result["ranking"][0]["effect"] if result["ranking"] else None)
     index = {(p["moisture_pct"], p["normal_stress_kpa"], p["feature"]): i for i, p in enumerate(result["gap"]["points"])}
 
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
-    for ax, m in zip(axes.flat, ms):
-        mp = [p for p in pts if p["moisture_pct"] == m]
-        x = [p["normal_stress_kpa"] for p in mp]
+    def tau_of(f, mp, m):
+        return [f["in_sample"]["tau_kpa"][index[(m, p["normal_stress_kpa"], "tau_kpa")]] for p in mp]
+
+    def residual_panel(ax, m, mp, x):
         r = [100 * (p["residual"] or np.nan) / p["lab"] for p in mp]
         band = [196 * (p["se"] or np.nan) / p["lab"] for p in mp]
         ax.fill_between(x, [-b for b in band], band, color="0.85", label="1.96 se")
-        ax.plot(x, r, "o-", label="calibrated")
-        for name, style in (("base", "s--"), (top, "^-")):
-            f = refit.get(name)
-            if f and f["in_sample"]:
-                e = [f["in_sample"]["tau_kpa"][index[(m, p["normal_stress_kpa"], "tau_kpa")]] for p in mp]
-                ax.plot(x, [100 * ((v if v is not None else np.nan) - p["lab"]) / p["lab"] for v, p in zip(e, mp)], style,
-                        label=f"refit {name}")
-        ax.axhline(0, color="k", lw=0.5)
-        ax.set_title(f"x = {m:g} %")
-        ax.set_xlabel("normal stress [kPa]")
-        ax.set_ylabel("tau sim - lab [% of lab]")
-    for ax in list(axes.flat)[n:]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
-    written.append(out / "residuals.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
-    for ax, m in zip(axes.flat, ms):
-        mp = [p for p in pts if p["moisture_pct"] == m]
-        x = np.array([p["normal_stress_kpa"] for p in mp])
-        ax.plot(x, [p["lab"] for p in mp], "ko", label="lab")
-        ax.errorbar(x, [p["sim"] or np.nan for p in mp], yerr=[1.96 * (p["se"] or 0) for p in mp], fmt="o-", label="calibrated")
+        ax.plot(x, r, "o-", label="re-tuned base model")
         f = refit.get(top)
         if f and f["in_sample"]:
-            ax.plot(x, [f["in_sample"]["tau_kpa"][index[(m, p["normal_stress_kpa"], "tau_kpa")]] or np.nan for p in mp],
-                    "^-", label=f"with {top}")
-        ax.set_title(f"x = {m:g} %")
-        ax.set_xlabel("normal stress [kPa]")
+            ax.plot(x, [100 * ((v if v is not None else np.nan) - p["lab"]) / p["lab"] for v, p in zip(tau_of(f, mp, m), mp)],
+                    "^-", label=f"refit with {top}")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_ylabel("tau sim - lab [% of lab]")
+
+    def envelope_panel(ax, m, mp, x):
+        ax.plot(x, [p["lab"] for p in mp], "ko", label="lab")
+        ax.errorbar(x, [p["sim"] or np.nan for p in mp], yerr=[1.96 * (p["se"] or 0) for p in mp], fmt="o-",
+                    label="re-tuned base model")
+        f = refit.get(top)
+        if f and f["in_sample"]:
+            ax.plot(x, [v if v is not None else np.nan for v in tau_of(f, mp, m)], "^-", label=f"with {top}")
         ax.set_ylabel("tau max [kPa]")
-    for ax in list(axes.flat)[n:]:
-        ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.tight_layout()
-    written.append(out / "envelopes.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+
+    for name, panel in (("residuals.png", residual_panel), ("envelopes.png", envelope_panel)):
+        fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+        for ax, m in zip(axes.flat, ms):
+            mp = [p for p in pts if p["moisture_pct"] == m]
+            panel(ax, m, mp, [p["normal_stress_kpa"] for p in mp])
+            ax.set_title(f"x = {m:g} %")
+            ax.set_xlabel("normal stress [kPa]")
+        for ax in list(axes.flat)[n:]:
+            ax.axis("off")
+        axes.flat[0].legend(fontsize=7)
+        fig.tight_layout()
+        written.append(out / name)
+        fig.savefig(written[-1], dpi=110)
+        plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(pts)), 3.5))
     k = np.arange(len(pts))
     res = [100 * (p["residual"] or np.nan) / p["lab"] for p in pts]
-    ax.bar(k, res, color="0.7", label="gap (calibrated)")
+    ax.bar(k, res, color="0.7", label="gap (re-tuned base model)")
     for r in result["ranking"][:3]:
         sig = [r["signature"][index[(p["moisture_pct"], p["normal_stress_kpa"], "tau_kpa")]] for p in pts]
         ax.plot(k, [-100 * (v if v is not None else np.nan) * r["strength"] / p["lab"] for v, p in zip(sig, pts)], "o-",
