@@ -322,6 +322,17 @@ def _result_columns(result: ShearResult | None, wall_s: float | None):
     return to_json(d, "result"), float(result.tau_max_kpa), float(result.displacement_at_peak_mm), wall_s
 
 
+def _replace_failed(s: Session, row, values: dict[str, Any], new, complete_message: str) -> None:
+    """Write a run: over a FAILED ``row`` (a retry), as ``new()`` where there is none; never over a COMPLETE one."""
+    if row is None:
+        s.add(new())
+        return
+    if row.status == "COMPLETE":
+        raise StoreError(complete_message)
+    for k, v in values.items():
+        setattr(row, k, v)
+
+
 def _study_record(r: StudyRow) -> StudyRecord:
     return StudyRecord(r.id, r.name, dict(r.spec_json), r.spec_hash, _aware(r.created_at), r.calib_version)
 
@@ -808,13 +819,9 @@ class TrialStore:
             row = s.scalar(select(ValidationRunRow).where(ValidationRunRow.trial_id == trial_id,
                                                           ValidationRunRow.seed == int(seed),
                                                           ValidationRunRow.normal_stress_kpa == load))
-            if row is not None:
-                if row.status == "COMPLETE":
-                    raise StoreError(f"trial {trial_id} already has a COMPLETE validation run at {load} kPa on seed {seed}")
-                for k, v in values.items():
-                    setattr(row, k, v)
-            else:
-                s.add(ValidationRunRow(trial_id=trial_id, seed=int(seed), normal_stress_kpa=load, **values))
+            _replace_failed(s, row, values, lambda: ValidationRunRow(trial_id=trial_id, seed=int(seed),
+                                                                     normal_stress_kpa=load, **values),
+                            f"trial {trial_id} already has a COMPLETE validation run at {load} kPa on seed {seed}")
 
     def validation_runs(self, trial_id: int) -> list[ValidationRunRecord]:
         """The validation runs of one trial, by seed then load."""
@@ -845,13 +852,8 @@ class TrialStore:
         with self._session(write=True) as s:
             row = s.scalar(select(DiagnosisRunRow).where(DiagnosisRunRow.study_id == study_id,
                                                          DiagnosisRunRow.test_key == test_key))
-            if row is not None:
-                if row.status == "COMPLETE":
-                    raise StoreError(f"study {study_id} already has a COMPLETE diagnosis run of test {test_key}")
-                for k, v in values.items():
-                    setattr(row, k, v)
-            else:
-                s.add(DiagnosisRunRow(study_id=study_id, test_key=test_key, **values))
+            _replace_failed(s, row, values, lambda: DiagnosisRunRow(study_id=study_id, test_key=test_key, **values),
+                            f"study {study_id} already has a COMPLETE diagnosis run of test {test_key}")
 
     def diagnosis_runs(self, study_id: int) -> list[DiagnosisRunRecord]:
         """Every diagnosis run of a study, in the order they were recorded."""
