@@ -46,8 +46,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from calib.calibrator import run_study  # noqa: E402
-from calib.diagnosis import Options, diagnose_study  # noqa: E402
-from calib.diagnosis.twins import lab_curves, write_curves  # noqa: E402
+from calib.diagnose import Options, diagnose_study  # noqa: E402
+from calib.diagnose.twins import lab_curves, write_curves  # noqa: E402
 from calib.executors import make_executor  # noqa: E402
 from calib.study import load_study  # noqa: E402
 

@@ -205,8 +205,8 @@ def cmd_validate(args) -> int:
 
 
 def cmd_diagnose(args) -> int:
-    from calib.diagnosis import Options, check_options, diagnose_study
-    from calib.diagnosis.output import table
+    from calib.diagnose import Options, check_options, diagnose_study
+    from calib.diagnose.output import table
     from calib.results import open_results
 
     study = _load(args)

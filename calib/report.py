@@ -168,7 +168,7 @@ def load_diagnosis(study) -> dict[str, Any] | None:
     :func:`calib.report_html.render_diagnosis` takes; None when there is none (or it cannot be read)."""
     import json
 
-    from calib.diagnosis import default_out_dir
+    from calib.diagnose import default_out_dir
 
     path = default_out_dir(study) / "diagnosis.json"
     try:

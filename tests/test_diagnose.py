@@ -17,8 +17,8 @@ import pytest
 from scipy import stats as sps
 
 from calib.calibrator import run_study
-from calib.diagnosis import Options, diagnose_study
-from calib.diagnosis import stats as st
+from calib.diagnose import Options, diagnose_study
+from calib.diagnose import stats as st
 from calib.errors import CalibError, StudyError
 from calib.store import TrialStore
 from calib.study import study_from_dict

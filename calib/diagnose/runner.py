@@ -19,7 +19,7 @@ whichever command ran it):
    samples and the H fresh ones ("refit:<effect>:<step>"); ``budget`` steps
    each.
 
-The analysis (:func:`calib.diagnosis.analysis.analyse`) needs only the stored
+The analysis (:func:`calib.diagnose.analysis.analyse`) needs only the stored
 results, so an interrupted diagnosis continues where it stopped.
 """
 
@@ -36,7 +36,7 @@ import numpy as np
 
 from calib import jobs
 from calib.calibrator import deposit_test
-from calib.diagnosis.library import LIBRARY, Candidate, candidate, supported
+from calib.diagnose.library import LIBRARY, Candidate, candidate, supported
 from calib.errors import CalibError, ExecutorError, StoreError, StudyError
 from calib.lab import MoistureCase
 from calib.results import best_trial, trial_fidelity

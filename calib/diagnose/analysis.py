@@ -3,7 +3,7 @@
 :func:`screen` reads the screening runs and ranks the candidates;
 :func:`refit_point` turns a ranking into the next refit's parameters;
 :func:`summarise` assembles the whole diagnosis (the content of diagnosis.json).
-Statistics are in :mod:`calib.diagnosis.stats`.
+Statistics are in :mod:`calib.diagnose.stats`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-from calib.diagnosis import stats as st
-from calib.diagnosis.library import Candidate, candidate
+from calib.diagnose import stats as st
+from calib.diagnose.library import Candidate, candidate
 from calib.envelope import fit_envelope
 from calib.lab_curves import curve_shape
 from calib.scoring import run_tau_kpa

@@ -1,6 +1,6 @@
 """The statistics of `calib diagnose`: residuals against scatter, effect screening, refit steps.
 
-Pure numpy on arrays; the runner (:mod:`calib.diagnosis.runner`) fills them
+Pure numpy on arrays; the runner (:mod:`calib.diagnose.runner`) fills them
 from stored runs. Notation: a *point* p is one observable at one moisture
 content and load (tau, or a shape feature of the curve when the lab gave one);
 ``Y`` holds a set's value of every point on every diagnosis sample, shape

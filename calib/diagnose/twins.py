@@ -18,7 +18,7 @@ import numpy as np
 
 from calib import jobs
 from calib.calibrator import deposit_test
-from calib.diagnosis.library import candidate
+from calib.diagnose.library import candidate
 from calib.shear import Packing, ShearResult
 
 

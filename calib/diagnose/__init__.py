@@ -1,11 +1,11 @@
 """`calib diagnose`: where the sim-to-real gap lies, which unmodelled effect causes it, how far it shrinks.
 
-    from calib.diagnosis import Options, diagnose_study
+    from calib.diagnose import Options, diagnose_study
     result = diagnose_study(study, Options(replicates=4), out_dir)
 
-See :mod:`calib.diagnosis.runner` (the stages and their runs),
-:mod:`calib.diagnosis.stats` (the statistics and their assumptions) and
-:mod:`calib.diagnosis.library` (the candidate effects).
+See :mod:`calib.diagnose.runner` (the stages and their runs),
+:mod:`calib.diagnose.stats` (the statistics and their assumptions) and
+:mod:`calib.diagnose.library` (the candidate effects).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
-from calib.diagnosis.runner import Diagnoser, Options, check_options
+from calib.diagnose.runner import Diagnoser, Options, check_options
 
 #: at most this many Gauss-Newton steps re-tune the base model before the screening
 MAX_CENTER_STEPS = 3
@@ -29,7 +29,7 @@ def default_out_dir(study) -> Path:
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
                    say: Callable[[str], None] = print) -> dict[str, Any]:
     """Run what the diagnosis still needs, analyse it, write diagnosis.json and the plots; return the result."""
-    from calib.diagnosis import analysis, output
+    from calib.diagnose import analysis, output
     from calib.errors import StudyError
     from calib.store import TrialStore
 
