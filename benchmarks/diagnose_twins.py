@@ -47,7 +47,7 @@ sys.path.insert(0, str(HERE.parent))
 
 from calib.calibrator import run_study  # noqa: E402
 from calib.diagnose import Options, diagnose_study  # noqa: E402
-from calib.diagnose.twins import lab_curves, write_curves  # noqa: E402
+from calib.diagnose.twins import lab_curves, mean_curves, write_curves  # noqa: E402
 from calib.executors import make_executor  # noqa: E402
 from calib.study import load_study  # noqa: E402
 
@@ -113,18 +113,6 @@ def lab_seeds(index: int, n: int) -> list[int]:
     return [LAB_SEED + (index + j) % (2 * n) for j in range(n)]
 
 
-def averaged(tests: list[list[dict]]) -> list[dict]:
-    """The mean curve of each test over the lab samples (on the first sample's displacement grid): a lab that
-    reports the mean of repeated tests."""
-    out = []
-    for parts in zip(*tests):
-        h = np.asarray(parts[0]["h"])
-        mean = {k: np.mean([np.interp(h, p["h"], p[k]) for p in parts], axis=0).tolist() for k in ("tau", "z")}
-        out.append({"moisture_pct": parts[0]["moisture_pct"], "normal_stress_kpa": parts[0]["normal_stress_kpa"],
-                    "h": h.tolist(), **mean})
-    return out
-
-
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
     folder = work / f"twin-{twin['index']:02d}-{twin['engine']}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -139,7 +127,7 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     if not (folder / "curves.csv").exists():
         tests = [lab_curves(base, twin["params"], twin["effect"], twin["strength"], seed, ex, engine=twin["engine"],
                             cache=work) for seed in lab_seeds(twin["index"], args.lab_samples)]
-        write_curves(folder / "curves.csv", averaged(tests))
+        write_curves(folder / "curves.csv", mean_curves(tests))
     (folder / "twin.yaml").write_text(yaml.safe_dump(doc))
     study = load_study(folder / "twin.yaml")
     t0 = time.monotonic()

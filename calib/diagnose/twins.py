@@ -76,6 +76,17 @@ def lab_curves(base, params: Mapping[float, Mapping[str, float]], effect: str | 
     return out
 
 
+def mean_curves(tests: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """The mean curve of each test over repeated lab tests (lists from :func:`lab_curves` on different samples), on
+    the first one's displacement grid: a lab that reports the mean of repeated tests."""
+    out = []
+    for parts in zip(*tests):
+        h = np.asarray(parts[0]["h"])
+        out.append({**parts[0], "h": h.tolist(),
+                    **{k: np.mean([np.interp(h, p["h"], p[k]) for p in parts], axis=0).tolist() for k in ("tau", "z")}})
+    return out
+
+
 def write_curves(path: Path, curves: list[dict[str, Any]]) -> None:
     """One long curve CSV (lab.curves): moisture, load, shear displacement, shear stress, lid rise."""
     with Path(path).open("w", newline="") as fh:
@@ -91,4 +102,4 @@ def write_curves(path: Path, curves: list[dict[str, Any]]) -> None:
                 w.writerow([c["moisture_pct"], c["normal_stress_kpa"], f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
 
 
-__all__ = ["lab_curves", "write_curves"]
+__all__ = ["lab_curves", "mean_curves", "write_curves"]
