@@ -351,18 +351,30 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
     effect, why = None, ""
     top = ranking[0] if ranking else None
     if top is not None and top["significant"]:
-        effect = top["effect"]
-        why = (f"{effect} lowers the deviance by {top['lr_stat']:.1f} beyond re-tuning (p = {top['p']:.2g}, below "
-               f"{scr.threshold_p:.2g}), at strength {top['strength']:.3g} {top['unit']} "
-               f"[{top['interval'][0]:.3g}, {top['interval'][1]:.3g}]")
+        # among the significant candidates that were refitted, the real runs decide: the one whose refit lowers the
+        # deviance most against the re-tuned base model (the screening's linear model only ranks them)
+        gains = {}
+        for f in refits:
+            if f["model"] != "base" and base_refit is not None and f["in_sample"] and base_refit["in_sample"]:
+                f["deviance_gain"] = base_refit["in_sample"]["deviance"] - f["in_sample"]["deviance"]
+                if next(r for r in ranking if r["effect"] == f["model"])["significant"]:
+                    gains[f["model"]] = f["deviance_gain"]
+        chosen = max(gains, key=gains.get) if gains and max(gains.values()) > 0 else top["effect"]
+        r = next(r for r in ranking if r["effect"] == chosen)
+        effect = chosen
+        why = (f"{effect} lowers the deviance by {r['lr_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
+               f"{scr.threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
+               f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
+        if len(gains) > 1:
+            why += "; of the significant candidates refitted (" + ", ".join(
+                f"{k}: {v:+.1f}" for k, v in gains.items()) + " deviance against the re-tuned base model) its refit fits best"
         fit = next((f for f in refits if f["model"] == effect), None)
         if fit is not None and base_refit is not None and fit["in_sample"] and base_refit["in_sample"]:
-            gain = base_refit["in_sample"]["deviance"] - fit["in_sample"]["deviance"]
-            fit["deviance_gain"] = gain
             b, a = base_refit["in_sample"]["mean_error_pct"], fit["in_sample"]["mean_error_pct"]
             why += (f"; its refit on real runs: tau error {b:.2f} -> {a:.2f} % in sample"
-                    + ("" if gain > 0 else " (the refit did not reproduce the predicted improvement: the linear "
-                                           "model or the runs' scatter; more samples or --budget steps would tell)"))
+                    + ("" if fit["deviance_gain"] > 0 else " (the refit did not reproduce the predicted improvement: the "
+                                                           "linear model or the runs' scatter; more samples or --budget "
+                                                           "steps would tell)"))
     elif top is not None:
         why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers the deviance "
                f"by {top['lr_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
