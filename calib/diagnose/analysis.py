@@ -329,7 +329,8 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         slope, sse, p = st.weighted_trend(x, y, s)
         trends[f"{key}_per_pct_moisture"] = {"slope": _num(slope), "se": _num(sse), "p": _num(p)}
     tau = lay.rows(st.TAU) & np.isfinite(z)
-    slope, sse, p = st.weighted_trend(lay.load_kpa[tau], (base.residual / lay.lab)[tau] * 100, (base.se / lay.lab)[tau] * 100)
+    slope, sse, p = st.weighted_trend(lay.load_kpa[tau], base.residual[tau] / lay.lab[tau] * 100,
+                                      base.se[tau] / lay.lab[tau] * 100)
     trends["tau_error_pct_per_kpa"] = {"slope": _num(slope), "se": _num(sse), "p": _num(p)}
     p_gap = float(sps.chi2.sf(scr.chi2, scr.dof)) if scr.dof > 0 else None
 
