@@ -59,7 +59,7 @@ def test_screening_statistic_is_chi2_with_one_degree_of_freedom_without_an_effec
         lay, Y0, Ye, J, _ = synthetic(rng, np.zeros(18))
         p.append(st.profile(Y0, Ye, 1.0, J, lay, -3.0, 3.0, grid=61).p_value)
     alarms = np.mean(np.array(p) < 0.05)
-    assert 0.015 <= alarms <= 0.08, alarms  # the test's level is what it says (binomial sd 1.3 %)
+    assert 0.02 <= alarms <= 0.08, alarms  # the test's level is what it says (binomial sd 1.3 %)
 
 
 def test_screening_finds_the_effect_and_its_strength():

@@ -326,6 +326,9 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
     for key, se_key in (("dphi_deg", "phi_se_deg"), ("dc_kpa", "c_se_kpa")):
         y = np.array([e.get(key, np.nan) for e in env], float)
         s = np.array([e.get(se_key, np.nan) for e in env], float)
+        # one standard error for every moisture (the root mean square): a moisture's own, from K samples' envelopes,
+        # is too uncertain to weight by (with K = 4 one came out at a third of the others')
+        s = np.full_like(s, np.sqrt(np.nanmean(s ** 2))) if np.isfinite(s).any() else s
         slope, sse, p = st.weighted_trend(x, y, s)
         trends[f"{key}_per_pct_moisture"] = {"slope": _num(slope), "se": _num(sse), "p": _num(p)}
     tau = lay.rows(st.TAU) & np.isfinite(z)

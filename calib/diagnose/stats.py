@@ -29,13 +29,15 @@ sigma_coh and eta cannot absorb. Its squared length X2 is chi-square with
 (points - params per moisture x moistures) degrees of freedom when the model
 is right. An effect at strength s moves the per-sample values to
 (1 - t) Y0 + t Ye (t = s / probe, Ye its probe runs on the same samples);
-the Gaussian deviance D(t) = X2(t) + sum log se(t)^2 is computed with that
-combination's own variance (so that the correlation that common samples
-give is accounted for, and a strength that only inflates the variance is not
-mistaken for a fit), and Delta D = D(0) - min_t D(t) is chi-square with one
-degree of freedom when the effect is absent (the likelihood-ratio test of one
-extra parameter). The profile stays within two probe strengths of the
-calibrated model, where the linear model is trusted.
+X2(t) is computed with that combination's own variance: it is the profile
+likelihood of the joint model in which the simulated samples are data too
+(the lab constrains the mixed mean; the means of Y0 and Ye are fitted), so
+that the correlation that common samples give is accounted for. Delta X2 =
+X2(0) - min_t X2(t) is chi-square with one degree of freedom when the effect
+is absent (the likelihood-ratio test of one extra parameter). The profile
+stays within MAX_PROBES probe strengths of the calibrated model: beyond the
+probe, the mixture extrapolates the runs' scatter, and a prediction made
+uncertain enough agrees with any gap.
 """
 
 from __future__ import annotations
@@ -249,7 +251,7 @@ def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> n
 
 @dataclass
 class Profile:
-    """-2 log likelihood (:func:`deviance`) and X2 against an effect's strength."""
+    """The profile (``deviance``: X2 of the joint model, see the module's notes) against an effect's strength."""
 
     strengths: np.ndarray
     deviance: np.ndarray
@@ -273,7 +275,7 @@ class Profile:
 
     @property
     def delta(self) -> float:
-        """The likelihood-ratio statistic: deviance at strength 0 less its minimum."""
+        """The likelihood-ratio statistic: the profile's value at strength 0 less its minimum."""
         return max(self.deviance_base - float(np.nanmin(self.deviance)), 0.0)
 
     @property
@@ -289,7 +291,7 @@ class Profile:
 
 
 #: the screening's linear model is trusted up to this many probe strengths from the calibrated model
-MAX_PROBES = 2.0
+MAX_PROBES = 1.5
 
 
 def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: Layout, low: float, high: float,
@@ -304,7 +306,7 @@ def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: La
     s = s[(s >= low) & (s <= high)]
     fits = [_fit((1 - v / probe) * A + (v / probe) * B, J, lay, keep) for v in s]
     x = np.array([f[0] for f in fits])
-    dev = np.array([f[0] + f[2] for f in fits])
+    dev = x  # the joint model's profile: no log-variance term (the simulated samples are data, not a model's spread)
     i0 = int(np.argmin(np.abs(s)))
     return Profile(s, dev, x, float(dev[i0]), float(x[i0]), fits[i0][1])
 
