@@ -128,12 +128,10 @@ def sensitivities(d, planned) -> tuple[Data, np.ndarray]:
     Y0 = data.values.get("base", np.full((lay.size, len(data.seeds)), np.nan))
     steps = {c.moisture_pct: d.steps(c) for c in d.cases}
     names = [d_.name for d_ in study.parameters.dimensions]
-    J = np.zeros((lay.size, len(names)))  # per point, the derivative of its own moisture's stepped parameter
-    for k, n in enumerate(names):
-        Yd = data.values.get(f"d:{n}", np.full_like(Y0, np.nan))
-        h = np.array([dict((s[0], s[2]) for s in steps[d.cases[b].moisture_pct])[n] for b in lay.block])
-        both = np.isfinite(Y0) & np.isfinite(Yd)
-        J[:, k] = st._nanmean(np.where(both, Yd - Y0, np.nan)) / h
+    # per point, the derivative of its own moisture's stepped parameter
+    J = st.sensitivities(Y0, [data.values.get(f"d:{n}", np.full_like(Y0, np.nan)) for n in names],
+                         [np.array([dict((s[0], s[2]) for s in steps[d.cases[b].moisture_pct])[n] for b in lay.block])
+                          for n in names])
     return data, np.where(np.isfinite(J), J, 0.0)
 
 
@@ -366,7 +364,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         chosen = max(gains, key=gains.get) if gains and max(gains.values()) > 0 else top["effect"]
         r = next(r for r in ranking if r["effect"] == chosen)
         effect = chosen
-        why = (f"{effect} lowers the deviance by {r['lr_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
+        why = (f"{effect} lowers X2 by {r['lr_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
                f"{scr.threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
                f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
         if len(gains) > 1:
@@ -380,7 +378,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
                                                            "linear model or the runs' scatter; more samples or --budget "
                                                            "steps would tell)"))
     elif top is not None:
-        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers the deviance "
+        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers X2 "
                f"by {top['lr_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
     gap = p_gap is not None and p_gap < 0.05
     return {

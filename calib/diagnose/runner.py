@@ -129,7 +129,6 @@ class Diagnoser:
                              f"budget); run `calib run {study.path or 'STUDY.yaml'}` first")
         self.timeout = Timeout.from_study(study)
         self.moisture_mean = float(np.mean([c.moisture_pct for c in self.cases]))
-        self.done = 0
         self._samples: dict[str, Packing] = {}
 
     # ------------------------------------------------------------------ what is calibrated

@@ -107,12 +107,6 @@ def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
     return out
 
 
-def pooled_dof(Y: np.ndarray) -> int:
-    """Degrees of freedom of the pooled variance: sum over points of (samples - 1)."""
-    n = np.sum(np.isfinite(Y), axis=1)
-    return int(np.sum(np.maximum(n - 1, 0)))
-
-
 def _nanmean(Y: np.ndarray) -> np.ndarray:
     n = np.sum(np.isfinite(Y), axis=1)
     s = np.nansum(Y, axis=1)
@@ -142,35 +136,9 @@ def residuals(Y: np.ndarray, lay: Layout) -> Residuals:
     return Residuals(mean, mean - lay.lab, se, n)
 
 
-def projected(r: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> np.ndarray:
-    """r (whitened) less its least-squares fit by J's columns, per moisture content; NaN rows dropped (0)."""
-    keep = np.isfinite(r) & np.all(np.isfinite(J), axis=1) if keep is None else keep & np.isfinite(r)
-    out = np.zeros_like(r)
-    for rows in lay.blocks:
-        rows = rows[keep[rows]]
-        if rows.size == 0:
-            continue
-        A = J[rows]
-        coef, *_ = np.linalg.lstsq(A, r[rows], rcond=1e-10) if A.size else (np.zeros(0),)
-        out[rows] = r[rows] - (A @ coef if A.size else 0.0)
-    return out
-
-
 def chi2(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> tuple[float, int]:
     """X2 of the projected whitened residual of ``Y``, and its degrees of freedom."""
-    x2, dof, _ = _fit(Y, J, lay, keep)
-    return x2, dof
-
-
-def deviance(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> float:
-    """-2 log likelihood (less constants) of the projected residual of ``Y``: X2 + sum of log variances.
-
-    The log-variance term is what keeps a profile over an effect's strength
-    honest: without it a strength that only inflates the variance of the
-    mixed runs (far outside the probe) would lower X2 and look like a fit.
-    """
-    x2, _, logdet = _fit(Y, J, lay, keep)
-    return x2 + logdet
+    return _fit(Y, J, lay, keep)
 
 
 def whitener(lay: Layout, rows: np.ndarray, se: np.ndarray):
@@ -185,19 +153,18 @@ def whitener(lay: Layout, rows: np.ndarray, se: np.ndarray):
     return (lambda x: solve_triangular(L, x, lower=True)), float(2 * np.sum(np.log(np.diag(L))))
 
 
-def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> tuple[float, int, float]:
+def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> tuple[float, int]:
     res = residuals(Y, lay)
     ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0) & np.all(np.isfinite(J), axis=1)
     if keep is not None:
         ok &= keep
-    x2, dof, logdet = 0.0, 0, 0.0
+    x2, dof = 0.0, 0
     for rows in lay.blocks:
         rows = rows[ok[rows]]
         if rows.size == 0:
             continue
-        w, ld = whitener(lay, rows, res.se)
+        w, _ = whitener(lay, rows, res.se)
         rw = w(res.residual[rows])
-        logdet += ld
         if J.shape[1]:
             A = w(J[rows])
             coef, *_ = np.linalg.lstsq(A, rw, rcond=1e-10)
@@ -206,7 +173,7 @@ def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> 
         else:
             dof += rows.size
         x2 += float(np.sum(rw ** 2))
-    return x2, dof, logdet
+    return x2, dof
 
 
 def noise_correlation(sets: list[np.ndarray], lay: Layout, shrink: float = 0.5) -> np.ndarray:
@@ -239,8 +206,9 @@ def noise_correlation(sets: list[np.ndarray], lay: Layout, shrink: float = 0.5) 
     return full
 
 
-def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> np.ndarray:
-    """J (points x parameters): finite differences of the mean over common samples, per unit of the scale."""
+def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float | np.ndarray]) -> np.ndarray:
+    """J (points x parameters): finite differences of the mean over common samples, per unit of the scale
+    (a step per parameter, or per point where each moisture stepped by its own)."""
     cols = []
     for Y, h in zip(Yd, steps):
         both = np.isfinite(Y0) & np.isfinite(Y)
@@ -251,18 +219,16 @@ def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float]) -> n
 
 @dataclass
 class Profile:
-    """The profile (``deviance``: X2 of the joint model, see the module's notes) against an effect's strength."""
+    """X2 of the joint model (see the module's notes) against an effect's strength."""
 
     strengths: np.ndarray
-    deviance: np.ndarray
     chi2: np.ndarray
-    deviance_base: float
-    chi2_base: float
+    chi2_base: float  # at strength 0
     dof: int
 
     @property
     def i_best(self) -> int:
-        return int(np.nanargmin(self.deviance))
+        return int(np.nanargmin(self.chi2))
 
     @property
     def best(self) -> float:
@@ -276,16 +242,16 @@ class Profile:
     @property
     def delta(self) -> float:
         """The likelihood-ratio statistic: the profile's value at strength 0 less its minimum."""
-        return max(self.deviance_base - float(np.nanmin(self.deviance)), 0.0)
+        return max(self.chi2_base - self.chi2_min, 0.0)
 
     @property
     def p_value(self) -> float:
         return float(sps.chi2.sf(self.delta, 1))
 
     def interval(self, level: float = 0.95) -> tuple[float, float, bool, bool]:
-        """(low, high) of {s: deviance(s) <= min + chi2_1 quantile}, and whether each end hit the searched range."""
-        cut = float(np.nanmin(self.deviance)) + float(sps.chi2.ppf(level, 1))
-        inside = np.flatnonzero(self.deviance <= cut)
+        """(low, high) of {s: X2(s) <= min + chi2_1 quantile}, and whether each end hit the searched range."""
+        cut = self.chi2_min + float(sps.chi2.ppf(level, 1))
+        inside = np.flatnonzero(self.chi2 <= cut)
         lo, hi = int(inside.min()), int(inside.max())
         return float(self.strengths[lo]), float(self.strengths[hi]), lo == 0, hi == len(self.strengths) - 1
 
@@ -304,11 +270,11 @@ def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: La
     low, high = max(low, -reach), min(high, reach)
     s = np.unique(np.concatenate([np.linspace(low, high, grid), [0.0, probe]]))
     s = s[(s >= low) & (s <= high)]
+    # the joint model's profile: no log-variance term (the simulated samples are data, not a model's spread)
     fits = [_fit((1 - v / probe) * A + (v / probe) * B, J, lay, keep) for v in s]
     x = np.array([f[0] for f in fits])
-    dev = x  # the joint model's profile: no log-variance term (the simulated samples are data, not a model's spread)
     i0 = int(np.argmin(np.abs(s)))
-    return Profile(s, dev, x, float(dev[i0]), float(x[i0]), fits[i0][1])
+    return Profile(s, x, float(x[i0]), fits[i0][1])
 
 
 def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,
@@ -427,7 +393,6 @@ __all__ = [
     "noise_correlation",
     "pooled_variance",
     "profile",
-    "projected",
     "residuals",
     "sensitivities",
     "weighted_trend",
