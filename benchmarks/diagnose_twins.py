@@ -142,7 +142,7 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     row = {"index": twin["index"], "effect": twin["effect"], "true_strength": twin["strength"], "engine": twin["engine"],
            "named": named, "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
            "gap_p": res["gap"]["p"], "calibrate_s": t1 - t0, "diagnose_s": t2 - t1,
-           "ranking": [(r["effect"], r["lr_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]]}
+           "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]]}
     if named is not None:
         r = next(r for r in res["ranking"] if r["effect"] == named)
         row["strength"], row["interval"] = r["strength"], r["interval"]

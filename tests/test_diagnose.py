@@ -37,8 +37,12 @@ LAB_SAMPLES = 4
 # --------------------------------------------------------------------------- statistics on synthetic data
 
 
-def synthetic(rng, lab_shift: np.ndarray, k: int = 4, blocks: int = 6, probe: float = 1.0):
-    """Samples around a linear model: tau = a + b sigma per block, noise 1; the effect adds g."""
+def synthetic(rng, lab_shift: np.ndarray, k: int = 4, blocks: int = 6, probe: float = 1.0, own: str = "common"):
+    """Samples around a linear model: tau = a + b sigma per block, noise 1; the effect adds g.
+
+    ``own``: how the effect's runs scatter: "common" (the same samples, a little scatter of their own), "noisy"
+    (the same samples, as much scatter of their own as the samples have), "redeposited" (samples of their own,
+    as the packing-density effect has)."""
     loads = np.tile(LOADS, blocks)
     block = np.repeat(np.arange(blocks), len(LOADS))
     truth = 5.0 + 0.7 * loads
@@ -48,31 +52,36 @@ def synthetic(rng, lab_shift: np.ndarray, k: int = 4, blocks: int = 6, probe: fl
     noise = rng.standard_normal((loads.size, k))
     g = ((loads - 20.0) / 10.0) ** 2  # a curvature: not in J's span
     Y0 = truth[:, None] + noise
-    Ye = Y0 + probe * g[:, None] + 0.3 * rng.standard_normal((loads.size, k))  # common samples, some scatter of its own
-    return lay, Y0, Ye, J, g
+    own_noise = rng.standard_normal((loads.size, k))
+    Ye = {"common": Y0 + 0.3 * own_noise, "noisy": Y0 + own_noise, "redeposited": truth[:, None] + own_noise}[own]
+    return lay, Y0, Ye + probe * g[:, None], J, g
 
 
-def test_screening_statistic_is_chi2_with_one_degree_of_freedom_without_an_effect():
+@pytest.mark.parametrize("own", ["common", "noisy", "redeposited"])
+def test_screening_statistic_is_chi2_with_one_degree_of_freedom_without_an_effect(own):
+    # the effect's runs share the residual's samples: a signature taken as Ye - Y0 carries minus the base's scatter,
+    # which alone gave 12 % (noisy, redeposited) false alarms at 5 % before the signature was decorrelated
     rng = np.random.default_rng(1)
     p = []
     for _ in range(300):
-        lay, Y0, Ye, J, _ = synthetic(rng, np.zeros(18))
-        p.append(st.profile(Y0, Ye, 1.0, J, lay, -3.0, 3.0, grid=61).p_value)
+        lay, Y0, Ye, J, _ = synthetic(rng, np.zeros(18), own=own)
+        p.append(st.profile(Y0, Ye, 1.0, J, lay, -3.0, 3.0, grid=5).p_value)  # the test reads strength 0 only
     alarms = np.mean(np.array(p) < 0.05)
     assert 0.02 <= alarms <= 0.08, alarms  # the test's level is what it says (binomial sd 1.3 %)
 
 
-def test_screening_finds_the_effect_and_its_strength():
+@pytest.mark.parametrize("own,power", [("common", 0.9), ("redeposited", 0.8)])
+def test_screening_finds_the_effect_and_its_strength(own, power):
     rng = np.random.default_rng(2)
     found = []
     for _ in range(40):
-        lay, Y0, Ye, J, g = synthetic(rng, np.zeros(18), probe=2.0)
+        lay, Y0, Ye, J, g = synthetic(rng, np.zeros(18), probe=2.0, own=own)
         # the lab has 3 x the effect (sim - lab = -3 g): about 2 standard errors per moisture once projected
         lay = st.Layout(lay.block, lay.moisture_pct, lay.load_kpa, lay.feature, lay.lab + 3.0 * g, lay.lab_var)
-        prof = st.profile(Y0, Ye, 2.0, J, lay, -6.0, 6.0, grid=241)
+        prof = st.profile(Y0, Ye, 2.0, J, lay, -6.0, 6.0, grid=121)
         lo, hi, *_ = prof.interval()
         found.append((prof.p_value < 0.01, prof.best, lo <= 3.0 <= hi))
-    assert np.mean([f[0] for f in found]) >= 0.9
+    assert np.mean([f[0] for f in found]) >= power  # a signature from samples of its own is noisier
     assert np.median([f[1] for f in found]) == pytest.approx(3.0, abs=0.3)
     assert np.mean([f[2] for f in found]) >= 0.85  # the 95 % interval covers the truth
 

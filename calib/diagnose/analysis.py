@@ -340,15 +340,15 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         lo, hi, lo_edge, hi_edge = r.profile.interval()
         ranking.append({
             "effect": r.name, "kind": r.kind, "unit": r.unit,
-            "lr_stat": r.profile.delta, "p": r.profile.p_value, "significant": r.profile.p_value < scr.threshold_p,
+            "score_stat": r.profile.delta, "p": r.profile.p_value, "significant": r.profile.p_value < scr.threshold_p,
             "strength": r.profile.best, "interval": [lo, hi], "interval_at_range_edge": [lo_edge, hi_edge],
             "chi2_after": r.profile.chi2_min,
             "explained_share": max(scr.chi2 - r.profile.chi2_min, 0.0) / scr.chi2 if scr.chi2 > 0 else None,
             "signature": [_num(v) for v in r.signature], "signature_se": [_num(v) for v in r.signature_se],
             "notes": r.notes,
         })
-    # the answer: the screening's likelihood-ratio test decides (it is calibrated against the scatter and pays
-    # for the strength); the refit measures the shrink on real runs, and says so when it does not reproduce it
+    # the answer: the screening's score test decides (it is calibrated against the scatter, its own runs' too, and
+    # pays for the strength); the refit measures the shrink on real runs, and says so when it does not reproduce it
     base_refit = next((f for f in refits if f["model"] == "base"), None)
     effect, why = None, ""
     top = ranking[0] if ranking else None
@@ -364,7 +364,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         chosen = max(gains, key=gains.get) if gains and max(gains.values()) > 0 else top["effect"]
         r = next(r for r in ranking if r["effect"] == chosen)
         effect = chosen
-        why = (f"{effect} lowers X2 by {r['lr_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
+        why = (f"{effect} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
                f"{scr.threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
                f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
         if len(gains) > 1:
@@ -378,8 +378,8 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
                                                            "linear model or the runs' scatter; more samples or --budget "
                                                            "steps would tell)"))
     elif top is not None:
-        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, lowers X2 "
-               f"by {top['lr_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
+        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, explains X2 "
+               f"{top['score_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
     gap = p_gap is not None and p_gap < 0.05
     return {
         "study": d.study.name,

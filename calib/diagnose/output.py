@@ -35,13 +35,13 @@ def table(result: dict[str, Any]) -> list[str]:
     for k, t in g["trends"].items():
         if t["slope"] is not None:
             lines.append(f"  trend {k}: {t['slope']:+.3g} +- {t['se']:.2g} (p = {t['p']:.2g})")
-    lines.append("ranking (likelihood-ratio statistic beyond re-tuning sigma_coh and eta, one parameter paid; "
+    lines.append("ranking (score statistic beyond re-tuning sigma_coh and eta, chi-square 1 without the effect; "
                  "* significant: p below the Bonferroni threshold):")
-    lines.append(f"  {'effect':28s} {'LR':>7s} {'p':>9s} {'strength':>9s} {'95 % interval':>20s}")
+    lines.append(f"  {'effect':28s} {'score':>7s} {'p':>9s} {'strength':>9s} {'95 % interval':>20s}")
     for r in result["ranking"]:
         lo, hi = r["interval"]
         mark = " *" if r["significant"] else ""
-        lines.append(f"  {r['effect']:28s} {r['lr_stat']:7.2f} {r['p']:9.2g} {r['strength']:9.3g} "
+        lines.append(f"  {r['effect']:28s} {r['score_stat']:7.2f} {r['p']:9.2g} {r['strength']:9.3g} "
                      f"{'[' + format(lo, '.3g') + ', ' + format(hi, '.3g') + ']':>20s} {r['unit']}{mark}")
     for f in result["refits"]:
         ins, fr, lo = f["in_sample"] or {}, f["fresh"] or {}, f["leave_one_load_out"]

@@ -28,16 +28,15 @@ J = d mean Y / d theta: what is left is the part of the gap that re-tuning
 sigma_coh and eta cannot absorb. Its squared length X2 is chi-square with
 (points - params per moisture x moistures) degrees of freedom when the model
 is right. An effect at strength s moves the per-sample values to
-(1 - t) Y0 + t Ye (t = s / probe, Ye its probe runs on the same samples);
-X2(t) is computed with that combination's own variance: it is the profile
-likelihood of the joint model in which the simulated samples are data too
-(the lab constrains the mixed mean; the means of Y0 and Ye are fitted), so
-that the correlation that common samples give is accounted for. Delta X2 =
-X2(0) - min_t X2(t) is chi-square with one degree of freedom when the effect
-is absent (the likelihood-ratio test of one extra parameter). The profile
-stays within MAX_PROBES probe strengths of the calibrated model: beyond the
-probe, the mixture extrapolates the runs' scatter, and a prediction made
-uncertain enough agrees with any gap.
+Y0 + t (Ye - Y0) (t = s / probe, Ye its probe runs on the same samples). It
+is screened by a score test (:func:`profile`): the projected residual's
+component along the effect's signature, with the signature first made
+uncorrelated with the residual, so that the statistic is chi-square with one
+degree of freedom when the effect is absent however noisy the effect's own
+runs are (with a signature drawn from the residual's own runs the level was
+12 % at 5 %). The strength's estimate and interval invert the same test;
+they stay within MAX_PROBES probe strengths of the calibrated model, where
+the linear model is trusted.
 """
 
 from __future__ import annotations
@@ -219,62 +218,158 @@ def sensitivities(Y0: np.ndarray, Yd: list[np.ndarray], steps: list[float | np.n
 
 @dataclass
 class Profile:
-    """X2 of the joint model (see the module's notes) against an effect's strength."""
+    """The screening of one effect: its score statistic against the strength it is tested at.
+
+    ``score[i]`` is the signed, standardised score of the hypothesis "the effect
+    is at strength ``strengths[i]``" (see :func:`profile`): standard normal when
+    that hypothesis holds, whatever the scatter of the effect's own runs.
+    """
 
     strengths: np.ndarray
-    chi2: np.ndarray
-    chi2_base: float  # at strength 0
+    score: np.ndarray
+    chi2_base: float  # X2 of the projected residual at strength 0
     dof: int
+    best: float  # the estimate: where the score crosses zero (nearest the one-step estimate from 0)
+    best_at_edge: bool  # no crossing inside the range: the estimate is the range's end
 
     @property
-    def i_best(self) -> int:
-        return int(np.nanargmin(self.chi2))
-
-    @property
-    def best(self) -> float:
-        return float(self.strengths[self.i_best])
-
-    @property
-    def chi2_min(self) -> float:
-        """X2 at the best strength."""
-        return float(self.chi2[self.i_best])
+    def stat(self) -> np.ndarray:
+        """The score statistic (chi-square with one degree of freedom at the true strength)."""
+        return self.score ** 2
 
     @property
     def delta(self) -> float:
-        """The likelihood-ratio statistic: the profile's value at strength 0 less its minimum."""
-        return max(self.chi2_base - self.chi2_min, 0.0)
+        """The test statistic of "no effect": the score statistic at strength 0."""
+        i0 = int(np.argmin(np.abs(self.strengths)))
+        return float(self.stat[i0]) if np.isfinite(self.stat[i0]) else 0.0
+
+    @property
+    def chi2_min(self) -> float:
+        """X2 of the base residual left once its component along the effect's signature is removed."""
+        return max(self.chi2_base - self.delta, 0.0)
 
     @property
     def p_value(self) -> float:
         return float(sps.chi2.sf(self.delta, 1))
 
     def interval(self, level: float = 0.95) -> tuple[float, float, bool, bool]:
-        """(low, high) of {s: X2(s) <= min + chi2_1 quantile}, and whether each end hit the searched range."""
-        cut = self.chi2_min + float(sps.chi2.ppf(level, 1))
-        inside = np.flatnonzero(self.chi2 <= cut)
-        lo, hi = int(inside.min()), int(inside.max())
+        """(low, high) of the strengths around the estimate not rejected at ``level`` (the score test
+        inverted), and whether each end reached the searched range."""
+        cut = float(sps.chi2.ppf(level, 1))
+        ok = np.isfinite(self.stat) & (self.stat <= cut)
+        i = int(np.argmin(np.abs(self.strengths - self.best)))
+        if not ok[i]:
+            return self.best, self.best, i == 0, i == len(self.strengths) - 1
+        lo = hi = i
+        while lo > 0 and ok[lo - 1]:
+            lo -= 1
+        while hi < len(ok) - 1 and ok[hi + 1]:
+            hi += 1
         return float(self.strengths[lo]), float(self.strengths[hi]), lo == 0, hi == len(self.strengths) - 1
 
 
 #: the screening's linear model is trusted up to this many probe strengths from the calibrated model
-MAX_PROBES = 1.5
+MAX_PROBES = 2.0
+
+
+def _regression_on_mixture(M: np.ndarray, D: np.ndarray, var1: np.ndarray, lay: Layout) -> np.ndarray:
+    """Per point, the coefficient of one sample's deviation of D on its deviation of M, pooled over every point
+    of a feature (deviations scaled by M's pooled sd: for tau, a relative coefficient common to all points)."""
+    Md = M - _nanmean(M)[:, None]
+    Dd = D - _nanmean(D)[:, None]
+    scale = np.where(var1 > 0, var1, np.nan)[:, None]
+    num = np.nan_to_num(Md * Dd / scale)
+    den = np.nan_to_num(Md * Md / scale)
+    out = np.zeros(lay.size)
+    feats = np.array(lay.feature)
+    for f in set(lay.feature):
+        g = feats == f
+        out[g] = np.sum(num[g]) / np.sum(den[g]) if np.sum(den[g]) > 0 else 0.0
+    return out
+
+
+def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, keep: np.ndarray | None):
+    """(numerator, denominator, X2) of the decorrelated score at t probes (see :func:`profile`)."""
+    D = B - A
+    M = A + t * D
+    res = residuals(M, lay)
+    var1 = pooled_variance(M, lay)
+    n = np.maximum(res.samples, 1)
+    k = np.where(res.se > 0, (var1 / n) / res.se ** 2, 0.0)  # the share of the residual's variance the runs give
+    beta = _regression_on_mixture(M, D, var1, lay)
+    d = _nanmean(D) - beta * k * res.residual  # the signature made uncorrelated with the residual
+    ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0) & np.isfinite(d) & np.all(np.isfinite(J), axis=1)
+    if keep is not None:
+        ok &= keep
+    num = den = raw = x2 = 0.0
+    for rows in lay.blocks:
+        rows = rows[ok[rows]]
+        if rows.size == 0:
+            continue
+        w, _ = whitener(lay, rows, res.se)
+        rho, delta = w(res.residual[rows]), w(d[rows])
+        raw += float(delta @ delta)
+        if J.shape[1]:
+            Q, R = np.linalg.qr(w(J[rows]))
+            Q = Q[:, np.abs(np.diag(R)) > 1e-10 * max(np.abs(np.diag(R)).max(), 1e-300)]
+            rho, delta = rho - Q @ (Q.T @ rho), delta - Q @ (Q.T @ delta)
+        num += float(delta @ rho)
+        den += float(delta @ delta)
+        x2 += float(rho @ rho)
+    if den <= 1e-9 * raw:  # the signature lies in J's span (to rounding): re-tuning absorbs it, the score is undefined
+        num = den = 0.0
+    return num, den, x2
 
 
 def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: Layout, low: float, high: float,
             keep: np.ndarray | None = None, grid: int = 121) -> Profile:
-    """The profile over strengths s in [low, high] within MAX_PROBES probes of 0 (s = t x probe; values
-    (1 - t) Y0 + t Ye on common samples)."""
+    """The screening of an effect whose probe runs ``Ye`` (strength ``probe``) shear the samples of ``Y0``.
+
+    At t = s / probe the model's samples are M = Y0 + t (Ye - Y0); if the
+    effect is at s, the residual r = mean M - lab lies in the span of J (per
+    moisture) up to noise. The score of that hypothesis is the projection of
+    the whitened residual on the whitened signature d = mean (Ye - Y0), both
+    projected off J. The signature is first made uncorrelated with the
+    residual (d - beta k r, beta the regression of a sample's deviation of
+    Ye - Y0 on its deviation of M, k the runs' share of the residual's
+    variance): it shares the runs of M, and a signature correlated with the
+    residual raises false alarms (an effect with its own samples, whose
+    difference carries minus the base's scatter, did so 11 % of the time at
+    5 %). With an uncorrelated signature the standardised score is standard
+    normal when the hypothesis holds, however noisy the signature is (the
+    conditional score test of weakly identified models); the inverted test
+    gives the strength's interval, its zero the estimate.
+    """
     both = np.isfinite(Y0) & np.isfinite(Ye)
     A, B = np.where(both, Y0, np.nan), np.where(both, Ye, np.nan)
     reach = MAX_PROBES * abs(probe)
     low, high = max(low, -reach), min(high, reach)
     s = np.unique(np.concatenate([np.linspace(low, high, grid), [0.0, probe]]))
-    s = s[(s >= low) & (s <= high)]
-    # the joint model's profile: no log-variance term (the simulated samples are data, not a model's spread)
-    fits = [_fit((1 - v / probe) * A + (v / probe) * B, J, lay, keep) for v in s]
-    x = np.array([f[0] for f in fits])
+    s = s[(s >= low - 1e-12) & (s <= high + 1e-12)]
+    parts = [_score(A, B, v / probe, J, lay, keep) for v in s]
+    num = np.array([p[0] for p in parts])
+    den = np.array([p[1] for p in parts])
+    score = np.where(den > 0, num / np.sqrt(np.where(den > 0, den, 1.0)), np.nan)
     i0 = int(np.argmin(np.abs(s)))
-    return Profile(s, x, float(x[i0]), fits[i0][1])
+    x2_0 = parts[i0][2]
+    dof = chi2(Y0, J, lay, keep)[1]
+    # the estimate: where the score crosses zero upward in t = s / probe (the residual grows with t past it), the
+    # crossing nearest the one-step estimate from 0; none in range: the end the score points to
+    one_step = s[i0] - (probe * num[i0] / den[i0] if den[i0] > 0 else 0.0)
+    order = np.argsort(s / probe)
+    ts, sc = s[order], score[order]
+    roots = []
+    for i in range(len(ts) - 1):
+        a, b = sc[i], sc[i + 1]
+        if np.isfinite(a) and np.isfinite(b) and a <= 0 < b:
+            roots.append(ts[i] + (ts[i + 1] - ts[i]) * (-a) / (b - a))
+    if roots:
+        best, edge = float(min(roots, key=lambda r: abs(r - one_step))), False
+    elif np.isfinite(sc).any():
+        best, edge = float(ts[-1] if np.nanmean(sc) < 0 else ts[0]), True
+    else:
+        best, edge = 0.0, True
+    return Profile(s, score, x2_0, dof, best, edge)
 
 
 def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,
