@@ -86,6 +86,21 @@ def test_screening_finds_the_effect_and_its_strength(own, power):
     assert np.mean([f[2] for f in found]) >= 0.85  # the 95 % interval covers the truth
 
 
+def test_a_switch_is_not_significant_for_a_gap_that_asks_for_it_with_the_wrong_sign():
+    # a switch's strength runs from 0 (off) up: the test is one-sided; a gap of the opposite sign is not explained
+    rng = np.random.default_rng(4)
+    wrong, right, null = [], [], []
+    for _ in range(200):
+        lay, Y0, Ye, J, g = synthetic(rng, np.zeros(18))
+        null.append(st.profile(Y0, Ye, 1.0, J, lay, 0.0, 2.0, grid=5).p_value)
+        for sign, out in ((-1.0, wrong), (1.0, right)):
+            shifted = st.Layout(lay.block, lay.moisture_pct, lay.load_kpa, lay.feature, lay.lab + sign * 1.5 * g, lay.lab_var)
+            out.append(st.profile(Y0, Ye, 1.0, J, shifted, 0.0, 2.0, grid=5).p_value)
+    assert 0.02 <= np.mean(np.array(null) < 0.05) <= 0.09  # one-sided, still its level
+    assert np.mean(np.array(right) < 0.01) >= 0.9
+    assert np.mean(np.array(wrong) < 0.05) == 0.0
+
+
 def test_the_residual_that_retuning_absorbs_is_projected_away():
     rng = np.random.default_rng(3)
     lay, Y0, _, J, _ = synthetic(rng, np.zeros(18))

@@ -180,7 +180,7 @@ def screen(d, planned, center: str, center_params) -> Screening:
         if np.sum(np.isfinite(sig)) < lay.size:
             notes.append(f"{lay.size - int(np.sum(np.isfinite(sig)))} of {lay.size} points without probe runs")
         rankings.append(st.Ranking(c.name, c.kind, c.unit, prof, sig, se, notes))
-    rankings.sort(key=lambda r: -r.profile.delta)
+    rankings.sort(key=lambda r: (r.profile.p_value, -r.profile.delta))
     return Screening(data, J, center, center_params, base, x2, dof, rankings, 0.05 / max(len(d.candidates), 1))
 
 

@@ -231,6 +231,7 @@ class Profile:
     dof: int
     best: float  # the estimate: where the score crosses zero (nearest the one-step estimate from 0)
     best_at_edge: bool  # no crossing inside the range: the estimate is the range's end
+    side: int = 0  # +1: only strengths of the probe's sign are physical (0 is the range's end), -1 the other; 0 both
 
     @property
     def stat(self) -> np.ndarray:
@@ -249,8 +250,18 @@ class Profile:
         return max(self.chi2_base - self.delta, 0.0)
 
     @property
+    def score_at_zero(self) -> float:
+        i0 = int(np.argmin(np.abs(self.strengths)))
+        return float(self.score[i0]) if np.isfinite(self.score[i0]) else 0.0
+
+    @property
     def p_value(self) -> float:
-        return float(sps.chi2.sf(self.delta, 1))
+        """Two-sided; one-sided where the range ends at 0 (a switch, a cohesion): a gap that asks for the effect
+        with the unphysical sign is not explained by it."""
+        if self.side == 0:
+            return float(sps.chi2.sf(self.delta, 1))
+        # the score is negative at 0 when the data ask for t = s / probe > 0
+        return float(sps.norm.cdf(self.side * self.score_at_zero))
 
     def interval(self, level: float = 0.95) -> tuple[float, float, bool, bool]:
         """(low, high) of the strengths around the estimate not rejected at ``level`` (the score test
@@ -369,7 +380,10 @@ def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: La
         best, edge = float(ts[-1] if np.nanmean(sc) < 0 else ts[0]), True
     else:
         best, edge = 0.0, True
-    return Profile(s, score, x2_0, dof, best, edge)
+    side = 0
+    if low >= 0 or high <= 0:  # the range ends at 0: only one sign of t is physical
+        side = 1 if (high > 0) == (probe > 0) else -1
+    return Profile(s, score, x2_0, dof, best, edge, side)
 
 
 def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,
