@@ -5,7 +5,8 @@ samples around a linear model, whose screening statistic must be chi-square
 with one degree of freedom when no effect is present. The whole command is
 checked on twins made by the analytic double (tests/fakes.py), whose
 wall-friction effect bends the envelope by a known amount; the real engine's
-twins are in tests/test_diagnose_twins.py and benchmarks/diagnose_twins.py.
+twins are in benchmarks/diagnose_twins.py (no reduced real-engine twin check
+runs here yet: the diagnosis does not pass those twins, see the README).
 """
 
 from __future__ import annotations
