@@ -230,7 +230,6 @@ class Profile:
     chi2_base: float  # X2 of the projected residual at strength 0
     dof: int
     best: float  # the estimate: where the score crosses zero (nearest the one-step estimate from 0)
-    best_at_edge: bool  # no crossing inside the range: the estimate is the range's end
     side: int = 0  # +1: only strengths of the probe's sign are physical (0 is the range's end), -1 the other; 0 both
 
     @property
@@ -241,8 +240,7 @@ class Profile:
     @property
     def delta(self) -> float:
         """The test statistic of "no effect": the score statistic at strength 0."""
-        i0 = int(np.argmin(np.abs(self.strengths)))
-        return float(self.stat[i0]) if np.isfinite(self.stat[i0]) else 0.0
+        return self.score_at_zero ** 2
 
     @property
     def chi2_min(self) -> float:
@@ -345,7 +343,7 @@ def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: La
     Ye - Y0 on its deviation of M, k the runs' share of the residual's
     variance): it shares the runs of M, and a signature correlated with the
     residual raises false alarms (an effect with its own samples, whose
-    difference carries minus the base's scatter, did so 11 % of the time at
+    difference carries minus the base's scatter, did so 12 % of the time at
     5 %). With an uncorrelated signature the standardised score is standard
     normal when the hypothesis holds, however noisy the signature is (the
     conditional score test of weakly identified models); the inverted test
@@ -375,15 +373,15 @@ def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: La
         if np.isfinite(a) and np.isfinite(b) and a <= 0 < b:
             roots.append(ts[i] + (ts[i + 1] - ts[i]) * (-a) / (b - a))
     if roots:
-        best, edge = float(min(roots, key=lambda r: abs(r - one_step))), False
+        best = float(min(roots, key=lambda r: abs(r - one_step)))
     elif np.isfinite(sc).any():
-        best, edge = float(ts[-1] if np.nanmean(sc) < 0 else ts[0]), True
+        best = float(ts[-1] if np.nanmean(sc) < 0 else ts[0])
     else:
-        best, edge = 0.0, True
+        best = 0.0
     side = 0
     if low >= 0 or high <= 0:  # the range ends at 0: only one sign of t is physical
         side = 1 if (high > 0) == (probe > 0) else -1
-    return Profile(s, score, x2_0, dof, best, edge, side)
+    return Profile(s, score, x2_0, dof, best, side)
 
 
 def linear_step(r: np.ndarray, se: np.ndarray, J: np.ndarray, lay: Layout,
