@@ -8,15 +8,18 @@ or with none (null twins):
   friction angles and time steps), base parameters drawn per twin and
   moisture from the range calibrated on the paper's data (sigma_coh
   log-uniform in 8-30 kPa, eta uniform in 0.04-0.12);
-* per load the mean curve of three lab tests (--lab-samples), on samples whose
-  seeds the diagnosis never uses (three of a pool of six from 5 000 000 on, a
-  different choice per twin), given to the study as measured curves
-  (lab.curves, with the lid's rise), so that tau_max comes from the curve by
-  Eq. 2;
+* per load three lab tests (--lab-samples), on samples whose seeds the
+  diagnosis never uses (three of a pool of six from 5 000 000 on, a different
+  choice per twin), given to the study as measured curves, one per test
+  (lab.curves with a replicate column, with the lid's rise), so that tau_max
+  is the mean of the tests' peaks (Eq. 2 on each) and the diagnosis compares
+  the mean of the tests' shapes with the mean of the samples' shapes;
+  --mean-curve gives the mean curve of the tests instead (the first design,
+  whose shape is not the mean of the shapes: the reason it was replaced);
 * then, as a user would: `calib run` calibrates the base model (the effect
-  withheld; two replicate samples, 8 trials) and `calib diagnose
-  --lab-samples 3` (the lab's mean of three tests scatters like the mean of
-  three simulated samples) screens the whole library and refits the top
+  withheld; two replicate samples, 8 trials) and `calib diagnose`
+  (the lab's mean of three tests scatters like the mean of three simulated
+  samples: the diagnosis counts the repeats) screens the whole library and refits the top
   candidate.
 
 It prints one line per twin and the confusion table (true effect x named
@@ -114,10 +117,11 @@ def lab_seeds(index: int, n: int) -> list[int]:
 
 
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
-    folder = work / f"twin-{twin['index']:02d}-{twin['engine']}"
+    folder = work / f"twin-{twin['index']:02d}-{twin['engine']}" / ("mean-curve" if args.mean_curve else "repeats")
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'twins.db').resolve()}"
-    doc = study_doc(f"twin-{twin['index']:02d}-{twin['engine']}-lab{args.lab_samples}", args.fidelity, storage)
+    lab = f"lab{args.lab_samples}" + ("" if args.mean_curve else "x")  # x: the repeats' curves one by one
+    doc = study_doc(f"twin-{twin['index']:02d}-{twin['engine']}-{lab}", args.fidelity, storage)
     base_doc = dict(doc)
     base_doc["lab"] = {"moistures": [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi,
                                       "timestep_us": dt, "points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]}
@@ -127,13 +131,15 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     if not (folder / "curves.csv").exists():
         tests = [lab_curves(base, twin["params"], twin["effect"], twin["strength"], seed, ex, engine=twin["engine"],
                             cache=work) for seed in lab_seeds(twin["index"], args.lab_samples)]
-        write_curves(folder / "curves.csv", mean_curves(tests))
+        write_curves(folder / "curves.csv", mean_curves(tests) if args.mean_curve else tests)
     (folder / "twin.yaml").write_text(yaml.safe_dump(doc))
     study = load_study(folder / "twin.yaml")
     t0 = time.monotonic()
     run_study(study, executor=ex)
     t1 = time.monotonic()
-    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, lab_samples=args.lab_samples),
+    # with the repeats' curves the diagnosis counts the lab's samples itself (one per repeat)
+    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh,
+                                        lab_samples=args.lab_samples if args.mean_curve else 0.0),
                          folder / "diagnosis",
                          executor=ex, say=lambda m: None)
     t2 = time.monotonic()
@@ -159,7 +165,8 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     labels = [str(e) for e in ORDER]
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
-             f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}",
+             f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
+             + (" --mean-curve" if args.mean_curve else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
                  f"{'strength (true)':>18s} {'shrink in/fresh':>16s} {'time':>6s}")
@@ -203,6 +210,9 @@ def main() -> None:
     ap.add_argument("--replicates", type=int, default=4)
     ap.add_argument("--fresh", type=int, default=1)
     ap.add_argument("--lab-samples", type=int, default=3, help="lab tests averaged per load (the lab's repeats)")
+    ap.add_argument("--mean-curve", action="store_true",
+                    help="give the study the mean curve of the lab tests per load (the first design) instead of each "
+                         "test's curve (a replicate column)")
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
     ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")

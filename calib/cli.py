@@ -394,7 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the lab's relative standard error of tau_max [%%] (default 0: the lab values taken as exact)")
     sp.add_argument("--lab-samples", type=float, default=0.0, metavar="N",
                     help="the lab values also scatter like the mean of N simulated samples (one lab test per load on "
-                         "a sample like the simulated ones: 1; default 0: only --lab-cv)")
+                         "a sample like the simulated ones: 1; default 0: only --lab-cv); a test given as n >= 2 repeated "
+                         "curves (lab.curves with a replicate column) scatters like the mean of n samples")
     sp.add_argument("-o", "--output", help="directory (default: <study>-diagnosis beside the study file)")
     sp.set_defaults(func=cmd_diagnose)
 

@@ -28,7 +28,7 @@ file, the row and the column.
 
 Measured shear curves (``lab.curves``) are read by :mod:`calib.lab_curves`
 with the same CSV reader (:func:`read_table`); a point measured with its
-curve keeps it in :attr:`LabPoint.curve`.
+curve keeps it (or its repeats' curves) in :attr:`LabPoint.curves`.
 """
 
 from __future__ import annotations
@@ -61,9 +61,10 @@ class LabPoint:
     """One measured point of the failure envelope, with its measured curve where the study gives one."""
 
     normal_stress_kpa: float
-    tau_kpa: float  # measured peak shear stress (Eq. 2)
-    #: the shear stress-displacement curve of this test (``lab.curves``); not part of the point's identity
-    curve: LabCurve | None = field(default=None, compare=False, repr=False)
+    tau_kpa: float  # measured peak shear stress (Eq. 2; with repeats, the mean of their peaks)
+    #: the shear stress-displacement curves of this test (``lab.curves``), one per repeat; not part of the
+    #: point's identity
+    curves: tuple[LabCurve, ...] = field(default=(), compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -86,9 +87,10 @@ class MoistureCase:
         return [p.tau_kpa for p in self.points]
 
     @property
-    def curves(self) -> dict[float, LabCurve]:
-        """The measured curves of this moisture content by load key (:func:`calib.shear.keys.load_key`)."""
-        return {load_key(p.normal_stress_kpa): p.curve for p in self.points if p.curve is not None}
+    def curves(self) -> dict[float, tuple[LabCurve, ...]]:
+        """The measured curves of this moisture content by load key (:func:`calib.shear.keys.load_key`), one per
+        repeat of the test."""
+        return {load_key(p.normal_stress_kpa): p.curves for p in self.points if p.curves}
 
     def to_dict(self) -> dict:
         return {

@@ -12,7 +12,16 @@ A curve file holds one or more shear tests, one row per sample::
   lid, positive upwards (dilation), negative when the sample compacts;
 * ``moisture_pct`` and ``normal_stress`` (``kPa`` or ``Pa``) name the test;
   either may be left out of a file when the study entry gives it for the
-  whole file.
+  whole file;
+* ``replicate`` (optional, no unit; ``repeat`` is read the same): a label
+  of the repeated test (``1``, ``2``, ``A``) where a lab sheared several
+  samples at one moisture and load. Each repeat is a curve of its own; the
+  test's tau_max is the mean of its repeats' peaks (Eq. 2 on each), and a
+  diagnosis describes the shape of each repeat, not of a mean curve (the
+  shape of a mean curve is not the mean of the shapes: averaging curves
+  whose peaks lie at different displacements flattens the peak). A file of
+  one repeat may leave the column out where the study entry gives
+  ``replicate``.
 
 The unit is part of the header, either as a suffix (``shear_force_kn``) or in
 brackets (``shear force [kN]``, ``normal stress (Pa)``); case, spaces and
@@ -21,7 +30,8 @@ of :mod:`calib.lab` apply: a BOM, blank lines before the header, semicolons
 between columns with decimal commas.
 
 Rows are grouped into tests by the canonical keys of moisture and load
-(:mod:`calib.shear.keys`); within a test the rows are in shear order. Each
+(:mod:`calib.shear.keys`) and the repeat's label; within a test the rows are
+in shear order. Each
 test must hold at least :data:`MIN_POINTS` samples, its displacement must
 never go backwards, and its values must be plausible for the box and the
 load, which catches a unit off by 1000 under the header (metres written under
@@ -65,6 +75,9 @@ MIN_SPAN_OF_BOX = 0.01
 #: tau_max / sigma outside [LOW, HIGH] is a unit off by 1000, not a granular material
 STRESS_RATIO_LOW = 0.01
 STRESS_RATIO_HIGH = 100.0
+
+#: header cells (lower case, spaces and hyphens as "_") that name the repeat of a test
+REPLICATE_HEADERS = ("replicate", "repeat")
 
 #: quantity -> {unit in a header (lower case): factor to the unit used here}
 UNITS: dict[str, dict[str, float]] = {
@@ -145,11 +158,18 @@ class LabCurve:
     vertical_mm: np.ndarray | None  # lid rise, + up; None when the file has no such column
     tau_max_kpa: float  # Eq. 2: F_max / A, or the peak of a given stress
     source: str
+    replicate: str | None = None  # the repeat's label (a ``replicate`` column); None: the test's only curve
 
     @property
     def key(self) -> tuple[float, float]:
-        """``(moisture_key, load_key)`` of this test."""
+        """``(moisture_key, load_key)`` of this test (shared by its repeats)."""
         return moisture_key(self.moisture_pct), load_key(self.normal_stress_kpa)
+
+    @property
+    def name(self) -> str:
+        """The test as messages name it: ``moisture_pct 18.7, normal_stress_kpa 11.96[, replicate 2]``."""
+        rep = "" if self.replicate is None else f", replicate {self.replicate}"
+        return f"moisture_pct {_fmt(self.moisture_pct)}, normal_stress_kpa {_fmt(self.normal_stress_kpa)}{rep}"
 
     def shape(self) -> CurveShape:
         return curve_shape(self.displacement_mm, self.shear_stress_kpa, self.vertical_mm)
@@ -335,6 +355,7 @@ def read_curves(
     moisture_pct: float | None = None,
     normal_stress_kpa: float | None = None,
     source: str | None = None,
+    replicate: str | None = None,
 ) -> list[LabCurve]:
     """The shear tests of one curve file, in order of first appearance, each checked.
 
@@ -347,6 +368,8 @@ def read_curves(
             where the file has the column too, every row must agree.
         source: the file as the curves name it (:attr:`LabCurve.source`,
             without the study file's label); default ``where``.
+        replicate: the repeat's label for the whole file; where the file
+            has a ``replicate`` column too, every row must agree.
     Raises:
         StudyError: one line naming the file, the line and the column.
     """
@@ -359,8 +382,21 @@ def read_curves(
     given = {"moisture": moisture_pct, "normal_stress": normal_stress_kpa}
     checks = {"moisture": {"nonnegative": True}, "normal_stress": {"positive": True}}
 
-    tests: dict[tuple[float, float], dict] = {}
+    rep_col = _replicate_column(table.header, f"{where} line {table.header_line}")
+
+    tests: dict[tuple[float, float, str | None], dict] = {}
     for line, row in table.rows:
+        label = replicate
+        if rep_col is not None:
+            cell = str(row.get(rep_col) or "").strip()
+            if not cell:
+                raise StudyError(f"{where} line {line}: {rep_col} is empty; give every row the label of its repeat")
+            if replicate is not None and cell != replicate:
+                raise StudyError(
+                    f"{where} line {line}: {rep_col} is {cell!r} but the study gives replicate {replicate!r} for this "
+                    f"file; make them agree or leave the column out"
+                )
+            label = cell
         values: dict[str, float] = {}
         for q, col in cols.items():
             x = parse_number(row.get(col.name), f"{where} line {line}: {col.name}", **checks.get(q, {}))
@@ -376,10 +412,10 @@ def read_curves(
                 )
             values[q] = g
         m, s = values["moisture"], values["normal_stress"]
-        key = (moisture_key(m), load_key(s))
+        key = (moisture_key(m), load_key(s), label)
         test = tests.get(key)
         if test is None:
-            tests[key] = {"m": m, "s": s, "lines": [line], "rows": [values]}
+            tests[key] = {"m": m, "s": s, "rep": label, "lines": [line], "rows": [values]}
             continue
         for q, first, same in (("moisture", test["m"], same_moisture), ("normal_stress", test["s"], same_load)):
             if values[q] != first:
@@ -393,10 +429,20 @@ def read_curves(
     return [_curve(t, cols, shear, where, source or where, box) for t in tests.values()]
 
 
+def _replicate_column(header: list[str], at: str) -> str | None:
+    """The header cell naming the repeat of a test (``replicate``, ``Repeat``), or None."""
+    found = [h for h in header if re.sub(r"[\s\-]+", "_", h.strip().lower()) in REPLICATE_HEADERS]
+    if len(found) > 1:
+        raise StudyError(f"{at}: columns '{found[0]}' and '{found[1]}' both name the repeat of a test; keep one")
+    return found[0] if found else None
+
+
 def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, source: str, box: BoxGeometry) -> LabCurve:
     m, s, lines, rows = test["m"], test["s"], test["lines"], test["rows"]
     disp = cols["shear_displacement"]
     name = f"moisture_pct {_fmt(m)}, normal_stress_kpa {_fmt(s)}"
+    if test["rep"] is not None:
+        name += f", replicate {test['rep']}"
     span_lines = f"lines {lines[0]}-{lines[-1]}" if len(lines) > 1 else f"line {lines[0]}"
     if len(rows) < MIN_POINTS:
         raise StudyError(
@@ -410,6 +456,7 @@ def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, sourc
                 f"{where} line {lines[k]}: {disp.name} goes backwards ({_g(h[k] / disp.factor())} after "
                 f"{_g(h[k - 1] / disp.factor())} on line {lines[k - 1]}) in the test at {name}; rows of a test are "
                 f"in shear order, one test per moisture and load"
+                + ("" if test["rep"] is not None else " (repeated tests: label each in a replicate column)")
             )
     span = float(h[-1] - h[0])
     k_end = lines[-1]
@@ -469,6 +516,7 @@ def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, sourc
         vertical_mm=vertical,
         tau_max_kpa=float(tau_max),
         source=f"{source} {span_lines}",
+        replicate=test["rep"],
     )
 
 
@@ -481,12 +529,13 @@ def attach_curves(
     curves: Sequence[LabCurve],
     label: str,
 ) -> tuple[tuple[LabPoint, ...], list[str]]:
-    """The points of one moisture content with its curves attached, and where each point comes from.
+    """The points of one moisture content with their curves attached, and where each point comes from.
 
-    A curve at the load of a table point lends it the curve; the table's
-    tau_max stays (the curve's Eq. 2 value must lie within
-    :data:`TAU_TOLERANCE` of it). A curve at a load the table lacks adds a
-    point whose tau_max is the curve's (Eq. 2); its label is the curve's source.
+    The curves at the load of a table point (one, or its repeats) lend it
+    their curves; the table's tau_max stays (the mean of the curves' Eq. 2
+    values must lie within :data:`TAU_TOLERANCE` of it). Curves at a load the
+    table lacks add a point whose tau_max is the mean of the curves' (Eq. 2);
+    its label is the curves' source.
 
     Args:
         points, labels: the table's points and where each comes from
@@ -494,47 +543,64 @@ def attach_curves(
         curves: the curves of this moisture content.
         label: the study file's label that every message starts with.
     Raises:
-        StudyError: two curves of one test, a load written two ways, or tau_max
-            from the table and the curve more than 1 % apart.
+        StudyError: two curves of one test (an unlabelled repeat, or a label
+            given twice), a load written two ways, or tau_max from the table
+            and the curves more than 1 % apart.
     """
     out = list(points)
     out_labels = list(labels)
-    by_load: dict[float, LabCurve] = {}
+    by_load: dict[float, list[LabCurve]] = {}
     for c in curves:
-        k = load_key(c.normal_stress_kpa)
-        test = f"moisture_pct {_fmt(c.moisture_pct)}, normal_stress_kpa {_fmt(c.normal_stress_kpa)}"
-        if k in by_load:
-            raise StudyError(
-                f"{label}: {c.source}: the test at {test} has a curve in {by_load[k].source} already; "
-                f"give one curve per test"
-            )
-        by_load[k] = c
+        group = by_load.setdefault(load_key(c.normal_stress_kpa), [])
+        for other in group:
+            if c.replicate is None or other.replicate is None:
+                raise StudyError(
+                    f"{label}: {c.source}: the test at {c.name} has a curve in {other.source} already; give one curve "
+                    f"per test, or label repeated tests (a replicate column, or replicate: in the lab.curves entry)"
+                )
+            if c.replicate == other.replicate:
+                raise StudyError(
+                    f"{label}: {c.source}: the test at {c.name} has a curve in {other.source} already; give each "
+                    f"repeat its own replicate label"
+                )
+            if c.normal_stress_kpa != other.normal_stress_kpa:
+                pair = near_duplicate("normal_stress_kpa", other.normal_stress_kpa, other.source, c.normal_stress_kpa,
+                                      c.source)
+                raise StudyError(f"{label}: {c.source} gives {pair}; write the load the same way in every curve")
+        group.append(c)
+    for group in by_load.values():
+        c = group[0]
+        tau = float(np.mean([k.tau_max_kpa for k in group]))
+        source = ", ".join(k.source for k in group)
         j = next((n for n, p in enumerate(out) if same_load(p.normal_stress_kpa, c.normal_stress_kpa)), None)
         if j is None:
-            out.append(LabPoint(c.normal_stress_kpa, c.tau_max_kpa, curve=c))
-            out_labels.append(c.source)
+            out.append(LabPoint(c.normal_stress_kpa, tau, curves=tuple(group)))
+            out_labels.append(source)
             continue
         p = out[j]
         if p.normal_stress_kpa != c.normal_stress_kpa:
             pair = near_duplicate("normal_stress_kpa", p.normal_stress_kpa, out_labels[j], c.normal_stress_kpa, c.source)
             raise StudyError(f"{label}: {c.source} gives {pair}; write the load the same way in the table and the curve")
-        gap = abs(c.tau_max_kpa - p.tau_kpa) / p.tau_kpa
+        gap = abs(tau - p.tau_kpa) / p.tau_kpa
         if gap > TAU_TOLERANCE:
+            test = f"moisture_pct {_fmt(c.moisture_pct)}, normal_stress_kpa {_fmt(c.normal_stress_kpa)}"
+            whence = (f"from its curve ({c.source}, Eq. 2)" if len(group) == 1 else
+                      f"as the mean of its {len(group)} repeats' peaks ({source}, Eq. 2)")
             raise StudyError(
                 f"{label}: {out_labels[j]}: the test at {test} has tau_max {_fmt(p.tau_kpa)} kPa in the table but "
-                f"{c.tau_max_kpa:.4g} kPa from its curve ({c.source}, Eq. 2), {gap:.1%} apart (more than "
+                f"{tau:.4g} kPa {whence}, {gap:.1%} apart (more than "
                 f"{TAU_TOLERANCE:.0%}); correct one, or leave the table's value out to take the curve's"
             )
-        out[j] = LabPoint(p.normal_stress_kpa, p.tau_kpa, curve=c)
+        out[j] = LabPoint(p.normal_stress_kpa, p.tau_kpa, curves=tuple(group))
     order = sorted(range(len(out)), key=lambda n: (load_key(out[n].normal_stress_kpa), out[n].normal_stress_kpa))
     return tuple(out[n] for n in order), [out_labels[n] for n in order]
 
 
-def curves_by_key(cases) -> dict[tuple[float, float], LabCurve]:
-    """Every measured curve of ``cases`` (MoistureCase) by ``(moisture_key, load_key)``."""
+def curves_by_key(cases) -> dict[tuple[float, float], tuple[LabCurve, ...]]:
+    """The measured curves of ``cases`` (MoistureCase) by ``(moisture_key, load_key)``: one per repeat."""
     return {
-        (moisture_key(c.moisture_pct), load_key(p.normal_stress_kpa)): p.curve
+        (moisture_key(c.moisture_pct), load_key(p.normal_stress_kpa)): p.curves
         for c in cases
         for p in c.points
-        if p.curve is not None
+        if p.curves
     }

@@ -238,10 +238,10 @@ def _replicate_scatter(details: dict[str, Any]) -> list[float] | None:
 
 
 def _lab_curves(case) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """Measured (load, displacement_mm, shear_stress_kpa) curves of ``case``, when the study has them."""
-    curves = getattr(case, "curves", None) or ()
+    """Measured (load, displacement_mm, shear_stress_kpa) curves of ``case`` (each repeat of a test), when the study
+    has them."""
     return [(float(c.normal_stress_kpa), np.asarray(c.displacement_mm, float), np.asarray(c.shear_stress_kpa, float))
-            for c in curves]
+            for p in case.points for c in p.curves]
 
 
 def _envelope_axes(ax, case, row: dict[str, Any], details: dict[str, Any]) -> None:
@@ -312,8 +312,11 @@ def _curve_axes(ax, case, runs, lab_curves) -> None:
         ax.plot([res.displacement_at_peak_mm], [res.tau_max_kpa], "k.")
         if key in lab_tau:
             ax.axhline(lab_tau[key], color=colour, ls=":", lw=1)
-    for load, x, tau in lab_curves:
-        ax.plot(x, tau, "--", color=colours.get(round(load, 6), "tab:gray"), lw=1, label=f"lab {load:g} kPa")
+    labelled = set()
+    for load, x, tau in lab_curves:  # a test's repeats: one legend entry
+        ax.plot(x, tau, "--", color=colours.get(round(load, 6), "tab:gray"), lw=1,
+                label=None if round(load, 6) in labelled else f"lab {load:g} kPa")
+        labelled.add(round(load, 6))
     ax.set_xlabel("shear displacement [mm]")
     ax.set_ylabel("shear stress [kPa]")
     ax.legend(fontsize=8, loc="lower right")

@@ -117,6 +117,41 @@ def test_pooled_variance_is_a_common_coefficient_of_variation_for_tau():
     assert st.pooled_variance(Y, lay) == pytest.approx((0.1 * np.sqrt(2) * Y.mean(axis=1)) ** 2)
 
 
+def test_a_lab_test_with_repeats_is_described_as_the_mean_of_its_curves_and_scatters_like_that_many_samples():
+    """Like with like: the simulated side averages each run's shape over samples, so the lab side averages each
+    repeat's shape, not the shape of the mean curve; a test of n repeats scatters like the mean of n samples."""
+    from types import SimpleNamespace
+
+    from calib.diagnose.analysis import layout
+    from calib.lab import LabPoint, MoistureCase
+    from calib.lab_curves import LabCurve
+
+    h = np.linspace(0.0, 6.0, 61)
+    def curve(peak_mm: float, label: str | None) -> LabCurve:
+        tau = np.interp(h, [0.0, peak_mm, peak_mm + 1.0, 6.0], [0.0, 10.0, 8.0, 8.0])
+        return LabCurve(18.7, 11.96, h, tau, None, 10.0, "c.csv", replicate=label)
+
+    repeats = (curve(1.0, "1"), curve(3.0, "2"))
+    case = MoistureCase(18.7, 1393, 41.6, 4.8e-6, (LabPoint(11.96, 10.0, curves=repeats),
+                                                    LabPoint(19.61, 10.0, curves=(curve(2.0, None),))))
+    d = SimpleNamespace(cases=[case], opts=SimpleNamespace(lab_cv_pct=0.0, lab_samples=1.0))
+    lay = layout(d, shear_distance_mm=6.0)
+    at = {(l, f): i for i, (l, f) in enumerate(zip(lay.load_kpa, lay.feature))}
+    # each repeat peaks at its place and drops by 20 %: the mean of the shapes; the mean curve peaks lower (9 kPa
+    # at 1 and 3 mm between two ramps), drops less and elsewhere
+    assert lay.lab[at[(11.96, "displacement_at_peak_mm")]] == pytest.approx(2.0, abs=1e-12)
+    assert lay.lab[at[(11.96, "post_peak_drop")]] == pytest.approx(0.2, abs=1e-12)
+    mean_curve = np.mean([c.shear_stress_kpa for c in repeats], axis=0)
+    assert 1.0 - mean_curve[-1] / mean_curve.max() < 0.15
+    assert lay.lab_samples[at[(11.96, st.TAU)]] == 2.0 and lay.lab_samples[at[(11.96, "post_peak_drop")]] == 2.0
+    assert lay.lab_samples[at[(19.61, st.TAU)]] == 1.0  # one curve: the option's number
+    # the residual's standard error carries the lab's share: var / n_lab
+    Y = np.tile(np.array([0.0, 2.0, 4.0, 6.0]), (lay.size, 1))
+    var1 = st.pooled_variance(Y, lay)
+    res = st.residuals(Y, lay)
+    np.testing.assert_allclose(res.se ** 2, var1 / 4 + var1 / lay.lab_samples, rtol=1e-12)
+
+
 def test_bounded_step_stays_inside_the_range():
     lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.zeros(3), np.zeros(3))
     J = np.column_stack([np.ones(3), np.array(LOADS)])

@@ -239,12 +239,12 @@ def test_long_csv_lends_curves_to_the_table_and_adds_the_tests_it_lacks(tmp_path
     (case,) = study.moistures
     assert case.normal_stresses_kpa == list(LOADS)
     assert case.taus_kpa == pytest.approx(list(TAUS), rel=1e-12)
-    assert all(p.curve is not None for p in case.points)
+    assert all(len(p.curves) == 1 for p in case.points)
     assert set(case.curves) == {load_key(s) for s in LOADS}
-    assert case.curves[load_key(29.42)].source == "lab.curves (c.csv) lines 84-124"
+    assert case.curves[load_key(29.42)][0].source == "lab.curves (c.csv) lines 84-124"
     by_key = curves_by_key(study.moistures)
     assert set(by_key) == {(moisture_key(18.7), load_key(s)) for s in LOADS}
-    assert by_key[(18.7, 19.61)].shape().initial_stiffness_kpa_per_mm == pytest.approx(17.78 / 2.0, rel=1e-12)
+    assert by_key[(18.7, 19.61)][0].shape().initial_stiffness_kpa_per_mm == pytest.approx(17.78 / 2.0, rel=1e-12)
     # the added load enters the study's identity; the curve's samples do not
     assert [p["normal_stress_kpa"] for p in study.spec()["moistures"][0]["points"]] == list(LOADS)
 
@@ -284,7 +284,7 @@ def test_per_test_files_semicolons_decimal_commas_bom_and_unicode_names(tmp_path
     path = write(tmp_path, study_doc({"materials": "m.csv", "curves": entries, "moisture_pct": 18.7}), files)
     case = load_study(path).moisture(18.7)
     assert case.taus_kpa == pytest.approx(list(TAUS), rel=1e-12)
-    assert case.curves[load_key(11.96)].source == "lab.curves[0] (Versuche/feuchte_18,7_σ=11.96kPa_ü.csv) lines 3-43"
+    assert case.curves[load_key(11.96)][0].source == "lab.curves[0] (Versuche/feuchte_18,7_σ=11.96kPa_ü.csv) lines 3-43"
 
 
 def test_inline_moistures_take_their_points_from_the_curves(tmp_path: Path) -> None:
@@ -294,8 +294,8 @@ def test_inline_moistures_take_their_points_from_the_curves(tmp_path: Path) -> N
                  {"c.csv": csv_text(HEADER.rsplit(",", 1)[0], rows)})
     case = load_study(path).moisture(18.7)
     assert case.taus_kpa == pytest.approx(list(TAUS), rel=1e-12)
-    assert all(p.curve.vertical_mm is None for p in case.points)
-    assert case.points[0].curve.shape().dilation_mm is None
+    assert all(p.curves[0].vertical_mm is None for p in case.points)
+    assert case.points[0].curves[0].shape().dilation_mm is None
 
 
 def test_a_curve_at_a_moisture_without_materials_is_refused_unless_a_subset_is_picked(tmp_path: Path) -> None:
@@ -322,7 +322,91 @@ def test_two_curves_of_one_test_are_refused(tmp_path: Path) -> None:
     path = write(tmp_path, study_doc({"materials": "m.csv", "curves": ["a.csv", "b.csv"], "moisture_pct": 18.7}),
                  {"m.csv": materials_csv(), "a.csv": text, "b.csv": text})
     assert refused(path) == (f"{path}: lab.curves[1] (b.csv) lines 2-42: the test at moisture_pct 18.7, normal_stress_kpa "
-                             f"11.96 has a curve in lab.curves[0] (a.csv) lines 2-42 already; give one curve per test")
+                             f"11.96 has a curve in lab.curves[0] (a.csv) lines 2-42 already; give one curve per test, or "
+                             f"label repeated tests (a replicate column, or replicate: in the lab.curves entry)")
+
+
+REPEATS = {"1": 1.0, "2": 1.1, "B": 0.85}  # repeat label -> its peak as a share of the test's TAUS value
+
+
+def repeat_rows(moisture: float = 18.7, repeats=REPEATS) -> list[list]:
+    """Rows of a long curve CSV with a replicate column: three repeats per load, peaks at 2, 2.4 and 3 mm (samples)."""
+    rows = []
+    for s, t in zip(LOADS, TAUS):
+        for k, (label, f) in enumerate(repeats.items()):
+            h, tau, v = peaked(t * f, h_peak=(2.0, 2.4, 3.0)[k])
+            rows += [[moisture, s, label, x, y * AREA_MM2 / 1000.0, z] for x, y, z in zip(h, tau, v)]
+    return rows
+
+
+REPEAT_HEADER = "moisture_pct,normal_stress_kpa,Replicate,shear_displacement_mm,shear_force_n,vertical_displacement_mm"
+
+
+def test_repeated_tests_are_kept_one_by_one_and_tau_max_is_the_mean_of_their_peaks(tmp_path: Path) -> None:
+    path = write(tmp_path, study_doc({"materials": "m.csv", "curves": "c.csv", "moisture_pct": 18.7}),
+                 {"m.csv": materials_csv(), "c.csv": csv_text(REPEAT_HEADER, repeat_rows())})
+    case = load_study(path).moisture(18.7)
+    mean_share = sum(REPEATS.values()) / len(REPEATS)
+    # Eq. 2 per repeat, then the mean: not the peak of the mean curve (lower: the repeats peak at different places)
+    assert case.taus_kpa == pytest.approx([t * mean_share for t in TAUS], rel=1e-12)
+    for p, t in zip(case.points, TAUS):
+        assert [c.replicate for c in p.curves] == list(REPEATS)
+        assert [c.tau_max_kpa for c in p.curves] == pytest.approx([t * f for f in REPEATS.values()], rel=1e-12)
+        assert [c.shape().displacement_at_peak_mm for c in p.curves] == pytest.approx([2.0, 2.4, 3.0], abs=1e-12)
+        mean_curve = np.mean([c.shear_stress_kpa for c in p.curves], axis=0)
+        assert mean_curve.max() < p.tau_kpa * (1 - 1e-3)
+    assert case.points[0].curves[2].source == "lab.curves (c.csv) lines 84-124"
+
+
+def test_one_file_per_repeat_named_in_the_study(tmp_path: Path) -> None:
+    files = {"m.csv": materials_csv()}
+    entries = []
+    for k, (label, f) in enumerate(REPEATS.items()):
+        rows = [r[:2] + r[3:] for r in repeat_rows() if r[2] == label]
+        files[f"r{k}.csv"] = csv_text(HEADER, rows)
+        entries.append({"file": f"r{k}.csv", "replicate": 7 if label == "1" else label})  # a number is a label too
+    path = write(tmp_path, study_doc({"materials": "m.csv", "curves": entries, "moisture_pct": 18.7}), files)
+    case = load_study(path).moisture(18.7)
+    assert [c.replicate for c in case.points[0].curves] == ["7", "2", "B"]
+    assert case.taus_kpa == pytest.approx([t * sum(REPEATS.values()) / 3 for t in TAUS], rel=1e-12)
+
+
+def test_a_table_value_is_checked_against_the_mean_of_the_repeats(tmp_path: Path) -> None:
+    share = sum(REPEATS.values()) / len(REPEATS)
+    rows = ((18.7, 11.96, 12.58 * share * 1.02),)
+    path = write(tmp_path, study_doc({"materials": "m.csv", "shear_strength": "s.csv", "curves": "c.csv",
+                                      "moisture_pct": 18.7}),
+                 {"m.csv": materials_csv(), "s.csv": shear_csv(rows), "c.csv": csv_text(REPEAT_HEADER, repeat_rows())})
+    msg = refused(path)
+    assert f"kPa as the mean of its 3 repeats' peaks (lab.curves (c.csv) lines 2-42, lab.curves (c.csv) lines 43-83, " in msg
+    assert msg.endswith("2.0% apart (more than 1%); correct one, or leave the table's value out to take the curve's"), msg
+
+
+def test_repeats_that_cannot_be_told_apart_are_refused(tmp_path: Path) -> None:
+    # the same label twice (two files)
+    rows = [r for r in repeat_rows() if r[2] == "1"]
+    files = {"m.csv": materials_csv(), "a.csv": csv_text(REPEAT_HEADER, rows), "b.csv": csv_text(REPEAT_HEADER, rows)}
+    path = write(tmp_path, study_doc({"materials": "m.csv", "curves": ["a.csv", "b.csv"], "moisture_pct": 18.7}), files)
+    assert refused(path).endswith("lines 2-42: the test at moisture_pct 18.7, normal_stress_kpa 11.96, replicate 1 has a "
+                                  "curve in lab.curves[0] (a.csv) lines 2-42 already; give each repeat its own replicate label")
+    # a labelled repeat beside an unlabelled curve of the same test
+    files["b.csv"] = csv_text(HEADER, [r[:2] + r[3:] for r in rows])
+    path = write(tmp_path, study_doc({"materials": "m.csv", "curves": ["a.csv", "b.csv"], "moisture_pct": 18.7}), files)
+    assert "give one curve per test, or label repeated tests" in refused(path)
+    # an empty label, and a file label that contradicts the study's
+    bad = repeat_rows()
+    bad[50][2] = " "
+    files["c.csv"] = csv_text(REPEAT_HEADER, bad)
+    path = write(tmp_path, study_doc({"materials": "m.csv", "curves": "c.csv", "moisture_pct": 18.7}), files)
+    assert refused(path) == f"{path}: lab.curves (c.csv) line 52: Replicate is empty; give every row the label of its repeat"
+    path = write(tmp_path, study_doc({"materials": "m.csv", "moisture_pct": 18.7,
+                                      "curves": [{"file": "a.csv", "replicate": "2"}]}), files)
+    assert refused(path) == (f"{path}: lab.curves[0] (a.csv) line 2: Replicate is '1' but the study gives replicate '2' "
+                             f"for this file; make them agree or leave the column out")
+    # without labels, rows of two repeats read as one test going backwards; the message says how to label them
+    files["d.csv"] = csv_text(HEADER, [r[:2] + r[3:] for r in repeat_rows()])
+    path = write(tmp_path, study_doc({"materials": "m.csv", "curves": "d.csv", "moisture_pct": 18.7}), files)
+    assert refused(path).endswith("one test per moisture and load (repeated tests: label each in a replicate column)")
 
 
 def test_a_file_column_that_contradicts_the_study_entry_is_refused(tmp_path: Path) -> None:

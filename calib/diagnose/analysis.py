@@ -57,6 +57,14 @@ def lab_features(curve, shear_distance_mm: float) -> dict[str, float]:
     return _shape_of(curve.displacement_mm[keep], curve.shear_stress_kpa[keep], v)
 
 
+def lab_test_features(curves, shear_distance_mm: float) -> dict[str, float]:
+    """The shape features of one lab test: the mean over its repeats' curves of each curve's features (as the
+    simulated side takes the mean over samples of each run's features), for the features every repeat has."""
+    each = [lab_features(c, shear_distance_mm) for c in curves]
+    common = set.intersection(*(set(f) for f in each)) if each else set()
+    return {f: float(np.mean([e[f] for e in each])) for f in SHAPES if f in common}
+
+
 @dataclass
 class Data:
     """The observables of the diagnosis: layout and, per set label, the values on each sample."""
@@ -74,13 +82,14 @@ def layout(d, shear_distance_mm: float) -> st.Layout:
     lab_cv = d.opts.lab_cv_pct / 100.0
     for b, case in enumerate(d.cases):
         for p in case.points:
-            rows.append((b, case.moisture_pct, p.normal_stress_kpa, st.TAU, p.tau_kpa, (lab_cv * p.tau_kpa) ** 2))
-            if p.curve is not None:
-                for f, v in lab_features(p.curve, shear_distance_mm).items():
-                    rows.append((b, case.moisture_pct, p.normal_stress_kpa, f, v, 0.0))
+            # a test measured on n >= 2 repeats scatters like the mean of n samples; else the option says
+            n = float(len(p.curves)) if len(p.curves) >= 2 else float(d.opts.lab_samples)
+            rows.append((b, case.moisture_pct, p.normal_stress_kpa, st.TAU, p.tau_kpa, (lab_cv * p.tau_kpa) ** 2, n))
+            for f, v in lab_test_features(p.curves, shear_distance_mm).items():
+                rows.append((b, case.moisture_pct, p.normal_stress_kpa, f, v, 0.0, n))
     cols = list(zip(*rows))
     return st.Layout(np.array(cols[0]), np.array(cols[1], float), np.array(cols[2], float), tuple(cols[3]),
-                     np.array(cols[4], float), np.array(cols[5], float), float(d.opts.lab_samples))
+                     np.array(cols[4], float), np.array(cols[5], float), np.array(cols[6], float))
 
 
 def collect(d, planned, lay: st.Layout) -> Data:
@@ -386,7 +395,8 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         "backend": d.study.backend.name,
         "fidelity": d.study.fidelity.name,
         "options": {"replicates": d.opts.replicates, "fresh": d.opts.fresh, "budget": d.opts.budget,
-                    "lab_cv_pct": d.opts.lab_cv_pct, "lab_samples": d.opts.lab_samples, "alpha": d.opts.alpha,
+                    "lab_cv_pct": d.opts.lab_cv_pct, "lab_samples": d.opts.lab_samples,
+                    "lab_repeats": sorted({len(p.curves) for c in data.cases for p in c.points}), "alpha": d.opts.alpha,
                     "effects": [c.name for c in d.candidates]},
         "seeds": data.seeds, "fresh_seeds": data.fresh,
         "moistures": [c.moisture_pct for c in data.cases],

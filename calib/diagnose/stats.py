@@ -17,7 +17,8 @@ Assumptions (stated in the README):
 - the lab value has the variance ``lab_var`` (0 by default: taken as exact),
   plus, with ``lab_samples`` N > 0, the variance of the mean of N simulated
   samples (a lab that tests one sample per point scatters as one simulated
-  sample does: N = 1);
+  sample does: N = 1; a test given as n >= 2 repeated curves, lab.curves
+  with a replicate column, has N = n);
 - near the calibrated parameters every observable is linear in the searched
   parameters (in the scale they are searched on) and in an effect's strength;
   the refit checks this with real runs.
@@ -60,7 +61,8 @@ class Layout:
     feature: tuple[str, ...]  # (P,)
     lab: np.ndarray  # (P,)
     lab_var: np.ndarray  # (P,) variance of the lab value (given)
-    lab_samples: float = 0.0  # > 0: the lab value scatters also like the mean of this many simulated samples
+    #: > 0: the lab value scatters also like the mean of this many simulated samples (one number, or one per point)
+    lab_samples: float | np.ndarray = 0.0
     corr: np.ndarray | None = None  # (P, P) correlation of one sample's deviations between points (None: independent)
 
     @property
@@ -130,7 +132,8 @@ def residuals(Y: np.ndarray, lay: Layout) -> Residuals:
     mean = _nanmean(Y)
     n = np.sum(np.isfinite(Y), axis=1)
     var1 = pooled_variance(Y, lay)
-    like_sim = var1 / lay.lab_samples if lay.lab_samples > 0 else 0.0
+    n_lab = np.asarray(lay.lab_samples, float)
+    like_sim = np.where(n_lab > 0, var1 / np.where(n_lab > 0, n_lab, 1.0), 0.0)
     se = np.sqrt(var1 / np.maximum(n, 1) + lay.lab_var + like_sim)
     return Residuals(mean, mean - lay.lab, se, n)
 

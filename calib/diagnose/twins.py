@@ -61,24 +61,35 @@ def lab_curves(base, params: Mapping[float, Mapping[str, float]], effect: str | 
             t = base.shear_test(case, p.normal_stress_kpa, params[case.moisture_pct], packing=packings[dep.key()], seed=seed)
             if cand is not None:
                 t = cand.apply(t, strength, case.moisture_pct, mean_x)
-            futures.append((case.moisture_pct, p.normal_stress_kpa,
+            path = None if cache is None else Path(cache) / f"labrun-{engine}-{t.key()}.json"
+            if path is not None and path.exists():
+                futures.append((case.moisture_pct, p.normal_stress_kpa, path, None))
+                continue
+            futures.append((case.moisture_pct, p.normal_stress_kpa, path,
                             executor.submit(f"twin:{case.moisture_pct}:{p.normal_stress_kpa}", jobs.run_shear, engine,
                                             options, t.to_dict(), timeout_s)))
     out = []
-    for m, load, fut in futures:
+    for m, load, path, fut in futures:
+        if fut is None:
+            out.append(json.loads(path.read_text()))
+            continue
         executor.wait([fut])
         payload = executor.result(fut)
         if not payload.get("ok"):
             raise RuntimeError(f"twin lab run at {m} % / {load} kPa failed: {payload.get('error')}")
         r = ShearResult.from_dict(payload["result"])
-        out.append({"moisture_pct": m, "normal_stress_kpa": load, "h": r.displacement_mm.tolist(),
-                    "tau": r.shear_stress_kpa.tolist(), "z": (r.plate_z_mm - r.plate_z_mm[0]).tolist()})
+        test = {"moisture_pct": m, "normal_stress_kpa": load, "h": r.displacement_mm.tolist(),
+                "tau": r.shear_stress_kpa.tolist(), "z": (r.plate_z_mm - r.plate_z_mm[0]).tolist()}
+        if path is not None:
+            path.write_text(json.dumps(test))
+        out.append(test)
     return out
 
 
 def mean_curves(tests: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
     """The mean curve of each test over repeated lab tests (lists from :func:`lab_curves` on different samples), on
-    the first one's displacement grid: a lab that reports the mean of repeated tests."""
+    the first one's displacement grid: a lab that reports only the mean of repeated tests. (Its shape is not the
+    mean of the repeats' shapes; :func:`write_curves` keeps the repeats.)"""
     out = []
     for parts in zip(*tests):
         h = np.asarray(parts[0]["h"])
@@ -87,19 +98,26 @@ def mean_curves(tests: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
     return out
 
 
-def write_curves(path: Path, curves: list[dict[str, Any]]) -> None:
-    """One long curve CSV (lab.curves): moisture, load, shear displacement, shear stress, lid rise."""
+def write_curves(path: Path, curves: list[dict[str, Any]] | list[list[dict[str, Any]]]) -> None:
+    """One long curve CSV (lab.curves): moisture, load, [replicate,] shear displacement, shear stress, lid rise.
+
+    ``curves``: one list of tests (from :func:`lab_curves` or :func:`mean_curves`), or one such list per repeated
+    lab test (each on its own sample), written with a replicate column labelled 1, 2, ...
+    """
+    repeats = curves if curves and isinstance(curves[0], list) else None
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["moisture_pct", "normal_stress_kpa", "shear_displacement_mm", "shear_stress_kpa",
-                    "vertical_displacement_mm"])
-        for c in curves:
-            last = -1.0
-            for h, tau, z in zip(c["h"], c["tau"], c["z"]):
-                if h <= last:  # a repeated sample would read as displacement going backwards
-                    continue
-                last = h
-                w.writerow([c["moisture_pct"], c["normal_stress_kpa"], f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
+        w.writerow(["moisture_pct", "normal_stress_kpa"] + (["replicate"] if repeats else [])
+                   + ["shear_displacement_mm", "shear_stress_kpa", "vertical_displacement_mm"])
+        for k, tests in enumerate(repeats or [curves], start=1):
+            for c in tests:
+                last = -1.0
+                for h, tau, z in zip(c["h"], c["tau"], c["z"]):
+                    if h <= last:  # a repeated sample would read as displacement going backwards
+                        continue
+                    last = h
+                    w.writerow([c["moisture_pct"], c["normal_stress_kpa"]] + ([k] if repeats else [])
+                               + [f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
 
 
 __all__ = ["lab_curves", "mean_curves", "write_curves"]

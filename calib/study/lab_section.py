@@ -7,10 +7,11 @@ returns where each moisture content came from so that later checks
 (:mod:`calib.study.physics`) can name it too.
 
 ``lab.curves`` (optional) is one curve CSV or a list of them; an item is a
-path, or ``{file, moisture_pct, normal_stress_kpa}`` where the study gives
-the test's moisture and load for the whole file. A curve lends its test's
-point the curve; a test the table lacks becomes a point with tau_max from its
-curve (Eq. 2). With curves, ``lab.shear_strength`` and an inline moisture's
+path, or ``{file, moisture_pct, normal_stress_kpa, replicate}`` where the
+study gives the test's moisture, load and repeat label for the whole file.
+A curve (or the curves of a test's repeats) lends its test's point the
+curves; a test the table lacks becomes a point with tau_max from its curve
+(Eq. 2; with repeats, the mean of their peaks). With curves, ``lab.shear_strength`` and an inline moisture's
 ``points`` may be left out.
 """
 
@@ -59,6 +60,8 @@ CURVE_FIELDS = (
           nonnegative=True, below=100.0, why="a moisture content in %"),
     Field("normal_stress_kpa", "number", "normal load [kPa] of every test in the file (else a normal_stress column)",
           positive=True),
+    Field("replicate", "label", "label of the repeat every test in the file is (else a replicate column, or no "
+          "repeats)"),
 )  # fmt: skip
 
 #: moisture key -> where its material values come from ("lab.moistures[2]", "lab.materials (m.csv) line 4")
@@ -243,11 +246,11 @@ def _parse_csvs(
     return cases, points_at, point_labels
 
 
-def _curve_entries(ctx: Ctx, node: Any, base_dir: Path) -> list[tuple[Path, str, float | None, float | None]]:
-    """``(path, name in messages, moisture_pct, normal_stress_kpa)`` of each curve file of ``lab.curves``."""
+def _curve_entries(ctx: Ctx, node: Any, base_dir: Path) -> list[tuple[Path, str, float | None, float | None, str | None]]:
+    """``(path, name in messages, moisture_pct, normal_stress_kpa, replicate)`` of each curve file of ``lab.curves``."""
     p = "lab.curves"
     if isinstance(node, str):
-        return [(_csv_path(ctx, node, p, base_dir), f"{p} ({node.strip()})", None, None)]
+        return [(_csv_path(ctx, node, p, base_dir), f"{p} ({node.strip()})", None, None, None)]
     items = listing(ctx, node, p)
     if not items:
         raise ctx.fail(p, "must name at least one curve CSV, got an empty list")
@@ -255,13 +258,13 @@ def _curve_entries(ctx: Ctx, node: Any, base_dir: Path) -> list[tuple[Path, str,
     for i, item in enumerate(items):
         ip = f"{p}[{i}]"
         if isinstance(item, str):
-            out.append((_csv_path(ctx, item, ip, base_dir), f"{ip} ({item.strip()})", None, None))
+            out.append((_csv_path(ctx, item, ip, base_dir), f"{ip} ({item.strip()})", None, None, None))
             continue
         if not isinstance(item, dict):
-            raise ctx.fail(ip, "must be a CSV path or a mapping {file, moisture_pct, normal_stress_kpa}")
+            raise ctx.fail(ip, "must be a CSV path or a mapping {file, moisture_pct, normal_stress_kpa, replicate}")
         e = read_fields(ctx, item, ip, CURVE_FIELDS)
         out.append((_csv_path(ctx, e["file"], f"{ip}.file", base_dir), f"{ip} ({e['file']})",
-                    e.get("moisture_pct"), e.get("normal_stress_kpa")))
+                    e.get("moisture_pct"), e.get("normal_stress_kpa"), e.get("replicate")))
     return out
 
 
@@ -279,8 +282,9 @@ def _with_curves(
 ) -> list[MoistureCase]:
     """``cases`` with the curves of ``lab.curves`` attached (and the tests the table lacks added as points)."""
     curves: list[LabCurve] = []
-    for path, source, m, s in _curve_entries(ctx, lab["curves"], base_dir):
-        curves.extend(read_curves(path, ctx.at(source), box, moisture_pct=m, normal_stress_kpa=s, source=source))
+    for path, source, m, s, rep in _curve_entries(ctx, lab["curves"], base_dir):
+        curves.extend(read_curves(path, ctx.at(source), box, moisture_pct=m, normal_stress_kpa=s, source=source,
+                                  replicate=rep))
     declared = "lab.moistures" if inline else f"lab.materials ({lab.get('materials')})"
     out = []
     for c in cases:

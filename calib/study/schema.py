@@ -53,6 +53,8 @@ def field_schema(f: Field, nullable: bool | None = None) -> dict[str, Any]:
         s = {"type": ["boolean"]}
     elif f.kind == "string":
         s = {"type": ["string"], "minLength": 1}
+    elif f.kind == "label":
+        s = {"type": ["string", "integer"], "minLength": 1}
     elif f.kind == "choice":
         s = {"enum": list(f.choices)}
     else:  # pragma: no cover - a table of ours is wrong

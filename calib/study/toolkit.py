@@ -117,6 +117,15 @@ def string(ctx: Ctx, value: Any, path: str) -> str:
     return value.strip()
 
 
+def label(ctx: Ctx, value: Any, path: str) -> str:
+    """A name written as text or as a whole number (``replicate: 2``), as text."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return str(value)
+    if not isinstance(value, str) or not value.strip():
+        raise ctx.fail(path, f"must be a non-empty name or a whole number, got {type_name(value)}")
+    return value.strip()
+
+
 def choice(ctx: Ctx, value: Any, path: str, choices: Iterable[str]) -> str:
     choices = list(choices)
     if not isinstance(value, str):
@@ -153,8 +162,9 @@ def jsonable(value: Any) -> Any:
 class Field:
     """One plain-valued key of a section: its type, bounds and meaning.
 
-    ``kind`` is ``number``, ``integer``, ``boolean``, ``string``, ``choice``
-    or ``angle`` (degrees in [0, 90)). ``below`` is an exclusive upper bound
+    ``kind`` is ``number``, ``integer``, ``boolean``, ``string``, ``label``
+    (a string or a whole number, kept as text), ``choice`` or ``angle``
+    (degrees in [0, 90)). ``below`` is an exclusive upper bound
     of a number, ``why`` the reason quoted when it is broken. An ``integer``
     with ``choices`` also takes those words (``threads: auto``).
     """
@@ -191,6 +201,8 @@ class Field:
             return boolean(ctx, value, path)
         if self.kind == "string":
             return string(ctx, value, path)
+        if self.kind == "label":
+            return label(ctx, value, path)
         if self.kind == "choice":
             return choice(ctx, value, path, self.choices)
         if self.kind == "angle":
