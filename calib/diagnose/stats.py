@@ -155,6 +155,17 @@ def whitener(lay: Layout, rows: np.ndarray, se: np.ndarray):
     return (lambda x: solve_triangular(L, x, lower=True)), float(2 * np.sum(np.log(np.diag(L))))
 
 
+def _off_span(A: np.ndarray, *xs: np.ndarray) -> tuple[list[np.ndarray], int]:
+    """Each vector of ``xs`` less its projection on the column span of ``A`` (whitened J of one moisture), and the
+    rank of that span (columns whose QR pivot is below 1e-10 of the largest do not count)."""
+    if A.shape[1] == 0:
+        return list(xs), 0
+    Q, R = np.linalg.qr(A)
+    piv = np.abs(np.diag(R))
+    Q = Q[:, piv > 1e-10 * max(piv.max(), 1e-300)]
+    return [x - Q @ (Q.T @ x) for x in xs], Q.shape[1]
+
+
 def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> tuple[float, int]:
     res = residuals(Y, lay)
     ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0) & np.all(np.isfinite(J), axis=1)
@@ -166,14 +177,8 @@ def _fit(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None) -> 
         if rows.size == 0:
             continue
         w, _ = whitener(lay, rows, res.se)
-        rw = w(res.residual[rows])
-        if J.shape[1]:
-            A = w(J[rows])
-            coef, *_ = np.linalg.lstsq(A, rw, rcond=1e-10)
-            rw = rw - A @ coef
-            dof += rows.size - min(rows.size, int(np.linalg.matrix_rank(A, tol=1e-10)))
-        else:
-            dof += rows.size
+        (rw,), rank = _off_span(w(J[rows]), w(res.residual[rows]))
+        dof += rows.size - rank
         x2 += float(np.sum(rw ** 2))
     return x2, dof
 
@@ -301,7 +306,7 @@ def _regression_on_mixture(M: np.ndarray, D: np.ndarray, var1: np.ndarray, lay: 
 
 
 def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, keep: np.ndarray | None):
-    """(numerator, denominator, X2) of the decorrelated score at t probes (see :func:`profile`)."""
+    """(numerator, denominator, X2, degrees of freedom) of the decorrelated score at t probes (see :func:`profile`)."""
     D = B - A
     M = A + t * D
     res = residuals(M, lay)
@@ -314,23 +319,22 @@ def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, k
     if keep is not None:
         ok &= keep
     num = den = raw = x2 = 0.0
+    dof = 0
     for rows in lay.blocks:
         rows = rows[ok[rows]]
         if rows.size == 0:
             continue
         w, _ = whitener(lay, rows, res.se)
-        rho, delta = w(res.residual[rows]), w(d[rows])
+        delta = w(d[rows])
         raw += float(delta @ delta)
-        if J.shape[1]:
-            Q, R = np.linalg.qr(w(J[rows]))
-            Q = Q[:, np.abs(np.diag(R)) > 1e-10 * max(np.abs(np.diag(R)).max(), 1e-300)]
-            rho, delta = rho - Q @ (Q.T @ rho), delta - Q @ (Q.T @ delta)
+        (rho, delta), rank = _off_span(w(J[rows]), w(res.residual[rows]), delta)
+        dof += rows.size - rank
         num += float(delta @ rho)
         den += float(delta @ delta)
         x2 += float(rho @ rho)
     if den <= 1e-9 * raw:  # the signature lies in J's span (to rounding): re-tuning absorbs it, the score is undefined
         num = den = 0.0
-    return num, den, x2
+    return num, den, x2, dof
 
 
 def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: Layout, low: float, high: float,
@@ -363,8 +367,7 @@ def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: La
     den = np.array([p[1] for p in parts])
     score = np.where(den > 0, num / np.sqrt(np.where(den > 0, den, 1.0)), np.nan)
     i0 = int(np.argmin(np.abs(s)))
-    x2_0 = parts[i0][2]
-    dof = chi2(Y0, J, lay, keep)[1]
+    x2_0, dof = parts[i0][2], parts[i0][3]
     # the estimate: where the score crosses zero upward in t = s / probe (the residual grows with t past it), the
     # crossing nearest the one-step estimate from 0; none in range: the end the score points to
     one_step = s[i0] - (probe * num[i0] / den[i0] if den[i0] > 0 else 0.0)
