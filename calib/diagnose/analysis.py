@@ -23,6 +23,9 @@ from calib.scoring import run_tau_kpa
 from calib.shear import load_key
 
 SHAPES = st.FEATURES[1:]
+#: a candidate is named when its refit lowers the deviance (-2 log likelihood) against the base model's refit by
+#: more than this: the 95 % point of chi2 with one degree of freedom, the price of its one strength
+CONFIRM_GAIN = float(sps.chi2.ppf(0.95, 1))
 
 
 def _shape_of(h, tau, v) -> dict[str, float]:
@@ -356,36 +359,49 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
             "signature": [_num(v) for v in r.signature], "signature_se": [_num(v) for v in r.signature_se],
             "notes": r.notes,
         })
-    # the answer: the screening's score test decides (it is calibrated against the scatter, its own runs' too, and
-    # pays for the strength); the refit measures the shrink on real runs, and says so when it does not reproduce it
+    # the answer: screening first (the score test, calibrated against the scatter, its own runs' too), then the
+    # refit confirms on real runs: a candidate is named when its refit lowers the deviance against the re-tuned base
+    # model's refit by more than its strength costs (CONFIRM_GAIN); the screening's linear model only ranks them
     base_refit = next((f for f in refits if f["model"] == "base"), None)
-    effect, why = None, ""
+    effect, why, confirmed = None, "", None
     top = ranking[0] if ranking else None
+    for f in refits:
+        if f["model"] != "base" and base_refit is not None and f["in_sample"] and base_refit["in_sample"]:
+            f["deviance_gain"] = base_refit["in_sample"]["deviance"] - f["in_sample"]["deviance"]
     if top is not None and top["significant"]:
-        # among the significant candidates that were refitted, the real runs decide: the one whose refit lowers the
-        # deviance most against the re-tuned base model (the screening's linear model only ranks them)
-        gains = {}
-        for f in refits:
-            if f["model"] != "base" and base_refit is not None and f["in_sample"] and base_refit["in_sample"]:
-                f["deviance_gain"] = base_refit["in_sample"]["deviance"] - f["in_sample"]["deviance"]
-                if next(r for r in ranking if r["effect"] == f["model"])["significant"]:
-                    gains[f["model"]] = f["deviance_gain"]
-        chosen = max(gains, key=gains.get) if gains and max(gains.values()) > 0 else top["effect"]
-        r = next(r for r in ranking if r["effect"] == chosen)
-        effect = chosen
-        why = (f"{effect} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
-               f"{scr.threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
-               f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
-        if len(gains) > 1:
-            why += "; of the significant candidates refitted (" + ", ".join(
-                f"{k}: {v:+.1f}" for k, v in gains.items()) + " deviance against the re-tuned base model) its refit fits best"
-        fit = next((f for f in refits if f["model"] == effect), None)
-        if fit is not None and base_refit is not None and fit["in_sample"] and base_refit["in_sample"]:
+        significant = {r["effect"] for r in ranking if r["significant"]}
+        gains = {f["model"]: f["deviance_gain"] for f in refits if f["model"] in significant and "deviance_gain" in f}
+        passed = {k: v for k, v in gains.items() if v > CONFIRM_GAIN}
+
+        def screened(r: dict) -> str:
+            return (f"{r['effect']} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
+                    f"{scr.threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
+                    f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
+
+        def shrink(name: str) -> str:
+            fit = next(f for f in refits if f["model"] == name)
             b, a = base_refit["in_sample"]["mean_error_pct"], fit["in_sample"]["mean_error_pct"]
-            why += (f"; its refit on real runs: tau error {b:.2f} -> {a:.2f} % in sample"
-                    + ("" if fit["deviance_gain"] > 0 else " (the refit did not reproduce the predicted improvement: the "
-                                                           "linear model or the runs' scatter; more samples or --budget "
-                                                           "steps would tell)"))
+            return f"tau error {b:.2f} -> {a:.2f} % in sample"
+
+        if passed:
+            effect, confirmed = max(passed, key=passed.get), True
+            why = (f"{screened(next(r for r in ranking if r['effect'] == effect))}; its refit on real runs lowers the "
+                   f"deviance by {passed[effect]:.1f} (more than {CONFIRM_GAIN:.2f}, the price of its strength): "
+                   f"{shrink(effect)}")
+            if len(gains) > 1:
+                why += "; of the significant candidates refitted (" + ", ".join(
+                    f"{k}: {v:+.1f}" for k, v in gains.items()) + " deviance) its refit fits best"
+        elif gains:
+            confirmed = False
+            best = max(gains, key=gains.get)
+            why = (f"no effect confirmed: the screening's best, {screened(top)}, but no significant candidate's refit "
+                   f"on real runs lowers the deviance by more than {CONFIRM_GAIN:.2f} ("
+                   + ", ".join(f"{k}: {v:+.1f}" for k, v in gains.items())
+                   + f"; {best}: {shrink(best)}): the screening's linear model or the runs' scatter; more samples "
+                     f"(--replicates) or refit steps (--budget) would tell")
+        else:
+            effect, confirmed = top["effect"], False
+            why = f"{screened(top)}; screening only, not confirmed by a refit (--budget 0, or its refit runs failed)"
     elif top is not None:
         why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, explains X2 "
                f"{top['score_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
@@ -409,7 +425,8 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
                 "base_fit": _fit_stats(Y0, lay)},
         "ranking": ranking,
         "refits": refits,
-        "answer": {"gap_beyond_noise": gap, "effect": effect, "why": why},
+        "answer": {"gap_beyond_noise": gap, "effect": effect, "confirmed": confirmed,
+                   "screened": top["effect"] if top is not None and top["significant"] else None, "why": why},
     }
 
 

@@ -49,7 +49,9 @@ def table(result: dict[str, Any]) -> list[str]:
                      f"(X2 {_f(ins.get('chi2'), '.1f')}), fresh samples {_f(fr.get('mean_error_pct'))} % "
                      f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %")
     a = result["answer"]
-    lines.append(f"answer: {'effect ' + a['effect'] if a['effect'] else 'no effect named'}. {a['why']}")
+    named = "no effect named" if not a["effect"] else (
+        f"effect {a['effect']}" + ("" if a.get("confirmed") else " (screening only, not confirmed by a refit)"))
+    lines.append(f"answer: {named}. {a['why']}")
     return lines
 
 
