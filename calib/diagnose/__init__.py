@@ -84,10 +84,9 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         scr = analysis.screen(d, planned, center, center_params)
         models = ["base"]
         ranks = scr.rankings
-        if ranks and opts.budget > 0:
+        if ranks and opts.budget > 0:  # the top candidate, and the next significant ones up to opts.top in all
             models.append(ranks[0].name)
-            if opts.top > 1 and len(ranks) > 1 and ranks[1].profile.p_value < scr.threshold_p:
-                models.append(ranks[1].name)
+            models += [r.name for r in ranks[1:opts.top] if r.profile.p_value < scr.threshold_p]
         refits = []
         if opts.budget > 0:
             for name in models:

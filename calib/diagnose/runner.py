@@ -59,7 +59,7 @@ class Options:
     replicates: int = 4  # diagnosis samples per moisture content (K)
     fresh: int = 2  # further fresh samples for the refit's held-out check (H)
     budget: int = 1  # refit steps per refitted model
-    top: int = 2  # refit at most this many candidates (the second only if it is significant too)
+    top: int = 3  # refit at most this many candidates (the top one, and the next ones where significant too)
     lab_cv_pct: float = 0.0  # the lab's relative standard error of tau [%]; 0: exact
     lab_samples: float = 0.0  # > 0: the lab also scatters like the mean of this many simulated samples
     alpha: float = 0.05  # family-wise level of the screening (Bonferroni over the candidates)
