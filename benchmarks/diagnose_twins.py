@@ -146,13 +146,18 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     fits = {f["model"]: f for f in res["refits"]}
     named = res["answer"]["effect"]
     row = {"index": twin["index"], "effect": twin["effect"], "true_strength": twin["strength"], "engine": twin["engine"],
-           "named": named, "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
+           "named": named, "screened": res["answer"].get("screened"),
+           "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
            "gap_p": res["gap"]["p"], "calibrate_s": t1 - t0, "diagnose_s": t2 - t1,
            "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]]}
     if named is not None:
         r = next(r for r in res["ranking"] if r["effect"] == named)
         row["strength"], row["interval"] = r["strength"], r["interval"]
         b, e = fits["base"], fits.get(named)
+        row["confirmed"] = res["answer"].get("confirmed")
+        if e and e.get("chi2_gain") is not None and b["in_sample"]:
+            row["chi2_base"], row["chi2_gain"] = b["in_sample"]["chi2"], e["chi2_gain"]
+            row["points"] = b["in_sample"]["points"]
         for where in ("in_sample", "fresh"):
             if e and b[where] and e[where] and b[where]["mean_error_pct"]:
                 row[f"{where}_before_pct"] = b[where]["mean_error_pct"]
@@ -187,6 +192,9 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     fresh = [r["fresh_shrink"] for r in named_ok if r.get("fresh_shrink") is not None]
     strength_ok = [abs(r["strength"] - r["true_strength"]) <= 0.5 * abs(r["true_strength"]) for r in named_ok
                    if r.get("strength") is not None]
+    x2g = [r["chi2_gain"] for r in named_ok if r.get("chi2_gain") is not None]
+    x2b = [r["chi2_base"] for r in named_ok if r.get("chi2_gain") is not None]
+    npts = [r.get("points", 0) for r in named_ok if r.get("chi2_gain") is not None]
     n = len(rows)
     lines += ["",
               f"top-1 correct: {len(correct)} of {n} ({100 * len(correct) / max(n, 1):.0f} %; target >= 80 % over >= 20 twins)",
@@ -194,6 +202,11 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
               f"twins named correctly (effect on): {len(named_ok)}; median gap shrink in sample "
               f"{100 * float(np.median(shrink)) if shrink else float('nan'):.0f} %, on fresh samples "
               f"{100 * float(np.median(fresh)) if fresh else float('nan'):.0f} % (target >= 60 %)",
+              f"the same twins' X2 (all observables, one yardstick) lowered by the effect's refit: median "
+              f"{float(np.median(x2g)) if x2g else float('nan'):.1f} of a base X2 of "
+              f"{float(np.median(x2b)) if x2b else float('nan'):.1f} on {int(np.median(npts)) if npts else 0} points",
+              f"screening alone (before the refit confirms): top-1 correct {sum(r.get('screened') == r['effect'] for r in rows)} "
+              f"of {n}, null twins with an effect screened {sum(r.get('screened') is not None for r in nulls)} of {len(nulls)}",
               f"fitted strength within +-50 % of the true one: {sum(strength_ok)} of {len(strength_ok)} "
               f"(switches: the fraction of the switch's signature, true 1)",
               f"by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "

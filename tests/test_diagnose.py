@@ -215,7 +215,7 @@ def test_a_twin_with_wall_friction_is_diagnosed_with_its_strength_and_the_gap_sh
     assert after < 0.4 * before  # the gap shrinks by more than 60 %
     assert fits["wall_friction"]["fresh"]["mean_error_pct"] < 0.4 * fits["base"]["fresh"]["mean_error_pct"]
     assert fits["wall_friction"]["leave_one_load_out"]["mean_abs_error_pct"] < fits["base"]["leave_one_load_out"]["mean_abs_error_pct"]
-    assert res["answer"]["confirmed"] is True and fits["wall_friction"]["deviance_gain"] > 3.84
+    assert res["answer"]["confirmed"] is True and fits["wall_friction"]["chi2_gain"] > 3.84
     saved = json.loads((tmp_path / "d" / "diagnosis.json").read_text())
     assert saved["answer"]["effect"] == "wall_friction"
     assert {p.split("/")[-1] for p in res["files"]} == {"diagnosis.json", "residuals.png", "envelopes.png", "signatures.png"}
@@ -223,7 +223,7 @@ def test_a_twin_with_wall_friction_is_diagnosed_with_its_strength_and_the_gap_sh
     # stored runs, the price raised beyond the refit's gain)
     import calib.diagnose.analysis as analysis
 
-    monkeypatch.setattr(analysis, "CONFIRM_GAIN", fits["wall_friction"]["deviance_gain"] + 1.0)
+    monkeypatch.setattr(analysis, "CONFIRM_GAIN", fits["wall_friction"]["chi2_gain"] + 1.0)
     again = diagnose_study(study, Options(replicates=4, lab_samples=LAB_SAMPLES), tmp_path / "d2",
                            executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
     assert again["answer"]["effect"] is None and again["answer"]["confirmed"] is False

@@ -23,8 +23,8 @@ from calib.scoring import run_tau_kpa
 from calib.shear import load_key
 
 SHAPES = st.FEATURES[1:]
-#: a candidate is named when its refit lowers the deviance (-2 log likelihood) against the base model's refit by
-#: more than this: the 95 % point of chi2 with one degree of freedom, the price of its one strength
+#: a candidate is named when its refit lowers X2 against the base model's refit (:func:`chi2_gain`) by more than
+#: this: the 95 % point of chi2 with one degree of freedom, the price of its one strength
 CONFIRM_GAIN = float(sps.chi2.ppf(0.95, 1))
 
 
@@ -288,6 +288,29 @@ def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
     }
 
 
+def chi2_gain(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -> float | None:
+    """How much lower X2 is with ``fit``'s means than with ``base_fit``'s (two :func:`_fit_stats` on the same
+    samples), both residuals whitened with one standard error per point, the root mean square of the two fits'.
+
+    One yardstick for both: a deviance with each fit's own variance rewards a model whose runs merely scatter less
+    (K samples estimate a variance within about +-25 %, which moves the log-variance sum by several units)."""
+    def arr(f, key):
+        return np.array([np.nan if v is None else v for v in f[key]], float)
+
+    mb, me, sb, se = arr(base_fit, "tau_kpa"), arr(fit, "tau_kpa"), arr(base_fit, "se"), arr(fit, "se")
+    common = np.sqrt((sb ** 2 + se ** 2) / 2.0)
+    ok = np.isfinite(mb) & np.isfinite(me) & np.isfinite(common) & (common > 0)
+    if not ok.any():
+        return None
+    gain = 0.0
+    for rows in lay.blocks:
+        rows = rows[ok[rows]]
+        if rows.size:
+            w, _ = st.whitener(lay, rows, common)
+            gain += float(np.sum(w(mb[rows] - lay.lab[rows]) ** 2) - np.sum(w(me[rows] - lay.lab[rows]) ** 2))
+    return gain
+
+
 def envelope_table(Y: np.ndarray, lay: st.Layout, cases) -> list[dict[str, Any]]:
     """Per moisture: the simulated and lab envelopes (friction angle, cohesion) with the simulation's standard error."""
     out = []
@@ -360,17 +383,19 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
             "notes": r.notes,
         })
     # the answer: screening first (the score test, calibrated against the scatter, its own runs' too), then the
-    # refit confirms on real runs: a candidate is named when its refit lowers the deviance against the re-tuned base
-    # model's refit by more than its strength costs (CONFIRM_GAIN); the screening's linear model only ranks them
+    # refit confirms on real runs: a candidate is named when its refit lowers X2 (one yardstick for both, see
+    # chi2_gain) against the re-tuned base model's refit by more than its strength costs (CONFIRM_GAIN); the
+    # screening's linear model only ranks them
     base_refit = next((f for f in refits if f["model"] == "base"), None)
     effect, why, confirmed = None, "", None
     top = ranking[0] if ranking else None
     for f in refits:
         if f["model"] != "base" and base_refit is not None and f["in_sample"] and base_refit["in_sample"]:
             f["deviance_gain"] = base_refit["in_sample"]["deviance"] - f["in_sample"]["deviance"]
+            f["chi2_gain"] = chi2_gain(base_refit["in_sample"], f["in_sample"], scr.data.lay)
     if top is not None and top["significant"]:
         significant = {r["effect"] for r in ranking if r["significant"]}
-        gains = {f["model"]: f["deviance_gain"] for f in refits if f["model"] in significant and "deviance_gain" in f}
+        gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in significant and f.get("chi2_gain") is not None}
         passed = {k: v for k, v in gains.items() if v > CONFIRM_GAIN}
 
         def screened(r: dict) -> str:
@@ -385,17 +410,17 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
 
         if passed:
             effect, confirmed = max(passed, key=passed.get), True
-            why = (f"{screened(next(r for r in ranking if r['effect'] == effect))}; its refit on real runs lowers the "
-                   f"deviance by {passed[effect]:.1f} (more than {CONFIRM_GAIN:.2f}, the price of its strength): "
+            why = (f"{screened(next(r for r in ranking if r['effect'] == effect))}; its refit on real runs lowers "
+                   f"X2 by {passed[effect]:.1f} (more than {CONFIRM_GAIN:.2f}, the price of its strength): "
                    f"{shrink(effect)}")
             if len(gains) > 1:
-                why += "; of the significant candidates refitted (" + ", ".join(
-                    f"{k}: {v:+.1f}" for k, v in gains.items()) + " deviance) its refit fits best"
+                why += "; of the significant candidates refitted (X2 lower by " + ", ".join(
+                    f"{k}: {v:+.1f}" for k, v in gains.items()) + ") its refit fits best"
         elif gains:
             confirmed = False
             best = max(gains, key=gains.get)
             why = (f"no effect confirmed: the screening's best, {screened(top)}, but no significant candidate's refit "
-                   f"on real runs lowers the deviance by more than {CONFIRM_GAIN:.2f} ("
+                   f"on real runs lowers X2 by more than {CONFIRM_GAIN:.2f} ("
                    + ", ".join(f"{k}: {v:+.1f}" for k, v in gains.items())
                    + f"; {best}: {shrink(best)}): the screening's linear model or the runs' scatter; more samples "
                      f"(--replicates) or refit steps (--budget) would tell")
