@@ -155,9 +155,12 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
         row["strength"], row["interval"] = r["strength"], r["interval"]
         b, e = fits["base"], fits.get(named)
         row["confirmed"] = res["answer"].get("confirmed")
-        if e and e.get("chi2_gain") is not None and b["in_sample"]:
-            row["chi2_base"], row["chi2_gain"] = b["in_sample"]["chi2"], e["chi2_gain"]
-            row["points"] = b["in_sample"]["points"]
+        if e and e.get("common_chi2"):
+            cc = e["common_chi2"]
+            row["chi2_base"], row["chi2_effect"], row["points"] = cc["base"], cc["effect"], cc["points"]
+            # the gap beyond noise: X2 in excess of its expectation (one per point), on one yardstick
+            if cc["base"] > cc["points"]:
+                row["excess_shrink"] = 1.0 - max(cc["effect"] - cc["points"], 0.0) / (cc["base"] - cc["points"])
         for where in ("in_sample", "fresh"):
             if e and b[where] and e[where] and b[where]["mean_error_pct"]:
                 row[f"{where}_before_pct"] = b[where]["mean_error_pct"]
@@ -192,9 +195,9 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     fresh = [r["fresh_shrink"] for r in named_ok if r.get("fresh_shrink") is not None]
     strength_ok = [abs(r["strength"] - r["true_strength"]) <= 0.5 * abs(r["true_strength"]) for r in named_ok
                    if r.get("strength") is not None]
-    x2g = [r["chi2_gain"] for r in named_ok if r.get("chi2_gain") is not None]
-    x2b = [r["chi2_base"] for r in named_ok if r.get("chi2_gain") is not None]
-    npts = [r.get("points", 0) for r in named_ok if r.get("chi2_gain") is not None]
+    excess = [r["excess_shrink"] for r in named_ok if r.get("excess_shrink") is not None]
+    x2 = [f"{r['chi2_base']:.0f} -> {r['chi2_effect']:.0f}" for r in named_ok if r.get("chi2_base") is not None]
+    pts = sorted({r["points"] for r in named_ok if r.get("points")})
     n = len(rows)
     lines += ["",
               f"top-1 correct: {len(correct)} of {n} ({100 * len(correct) / max(n, 1):.0f} %; target >= 80 % over >= 20 twins)",
@@ -202,9 +205,9 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
               f"twins named correctly (effect on): {len(named_ok)}; median gap shrink in sample "
               f"{100 * float(np.median(shrink)) if shrink else float('nan'):.0f} %, on fresh samples "
               f"{100 * float(np.median(fresh)) if fresh else float('nan'):.0f} % (target >= 60 %)",
-              f"the same twins' X2 (all observables, one yardstick) lowered by the effect's refit: median "
-              f"{float(np.median(x2g)) if x2g else float('nan'):.1f} of a base X2 of "
-              f"{float(np.median(x2b)) if x2b else float('nan'):.1f} on {int(np.median(npts)) if npts else 0} points",
+              f"the same twins' X2 over every observable (one yardstick), base -> effect refit: {', '.join(x2) or '-'} "
+              f"on {'/'.join(map(str, pts)) or '-'} points; median shrink of the excess over its expectation "
+              f"(X2 - points) {100 * float(np.median(excess)) if excess else float('nan'):.0f} %",
               f"screening alone (before the refit confirms): top-1 correct {sum(r.get('screened') == r['effect'] for r in rows)} "
               f"of {n}, null twins with an effect screened {sum(r.get('screened') is not None for r in nulls)} of {len(nulls)}",
               f"fitted strength within +-50 % of the true one: {sum(strength_ok)} of {len(strength_ok)} "

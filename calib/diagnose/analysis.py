@@ -23,7 +23,7 @@ from calib.scoring import run_tau_kpa
 from calib.shear import load_key
 
 SHAPES = st.FEATURES[1:]
-#: a candidate is named when its refit lowers X2 against the base model's refit (:func:`chi2_gain`) by more than
+#: a candidate is named when its refit lowers X2 against the base model's refit (:func:`common_chi2`) by more than
 #: this: the 95 % point of chi2 with one degree of freedom, the price of its one strength
 CONFIRM_GAIN = float(sps.chi2.ppf(0.95, 1))
 
@@ -288,9 +288,9 @@ def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
     }
 
 
-def chi2_gain(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -> float | None:
-    """How much lower X2 is with ``fit``'s means than with ``base_fit``'s (two :func:`_fit_stats` on the same
-    samples), both residuals whitened with one standard error per point, the root mean square of the two fits'.
+def common_chi2(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -> tuple[float, float, int] | None:
+    """X2 of ``base_fit``'s and of ``fit``'s means (two :func:`_fit_stats` on the same samples) and the points they
+    share, both residuals whitened with one standard error per point, the root mean square of the two fits'.
 
     One yardstick for both: a deviance with each fit's own variance rewards a model whose runs merely scatter less
     (K samples estimate a variance within about +-25 %, which moves the log-variance sum by several units)."""
@@ -302,13 +302,14 @@ def chi2_gain(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -> 
     ok = np.isfinite(mb) & np.isfinite(me) & np.isfinite(common) & (common > 0)
     if not ok.any():
         return None
-    gain = 0.0
+    xb = xe = 0.0
     for rows in lay.blocks:
         rows = rows[ok[rows]]
         if rows.size:
             w, _ = st.whitener(lay, rows, common)
-            gain += float(np.sum(w(mb[rows] - lay.lab[rows]) ** 2) - np.sum(w(me[rows] - lay.lab[rows]) ** 2))
-    return gain
+            xb += float(np.sum(w(mb[rows] - lay.lab[rows]) ** 2))
+            xe += float(np.sum(w(me[rows] - lay.lab[rows]) ** 2))
+    return xb, xe, int(ok.sum())
 
 
 def envelope_table(Y: np.ndarray, lay: st.Layout, cases) -> list[dict[str, Any]]:
@@ -384,7 +385,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         })
     # the answer: screening first (the score test, calibrated against the scatter, its own runs' too), then the
     # refit confirms on real runs: a candidate is named when its refit lowers X2 (one yardstick for both, see
-    # chi2_gain) against the re-tuned base model's refit by more than its strength costs (CONFIRM_GAIN); the
+    # common_chi2) against the re-tuned base model's refit by more than its strength costs (CONFIRM_GAIN); the
     # screening's linear model only ranks them
     base_refit = next((f for f in refits if f["model"] == "base"), None)
     effect, why, confirmed = None, "", None
@@ -392,7 +393,11 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
     for f in refits:
         if f["model"] != "base" and base_refit is not None and f["in_sample"] and base_refit["in_sample"]:
             f["deviance_gain"] = base_refit["in_sample"]["deviance"] - f["in_sample"]["deviance"]
-            f["chi2_gain"] = chi2_gain(base_refit["in_sample"], f["in_sample"], scr.data.lay)
+            both = common_chi2(base_refit["in_sample"], f["in_sample"], scr.data.lay)
+            if both is not None:
+                # the gap that is not noise: X2 beyond its expectation (one per point), before and after
+                f["common_chi2"] = {"base": both[0], "effect": both[1], "points": both[2]}
+                f["chi2_gain"] = both[0] - both[1]
     if top is not None and top["significant"]:
         significant = {r["effect"] for r in ranking if r["significant"]}
         gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in significant and f.get("chi2_gain") is not None}
