@@ -19,13 +19,16 @@ or with none (null twins):
 * then, as a user would: `calib run` calibrates the base model (the effect
   withheld; two replicate samples, 8 trials) and `calib diagnose`
   (the lab's mean of three tests scatters like the mean of three simulated
-  samples: the diagnosis counts the repeats) screens the whole library and refits the top
-  candidate.
+  samples: the diagnosis counts the repeats) screens the whole library, refits the top
+  candidates (up to three) and names the one whose refit confirms it (X2
+  lower than the base model's refit by more than 3.84), or none.
 
 It prints one line per twin and the confusion table (true effect x named
 effect), and the figures the issue asks for: top-1 correct, false alarms on
 null twins, the median gap shrink and the fitted strength of the twins named
-correctly. Runs and samples are kept in one store under benchmarks/.cache
+correctly (the shrink both of the tau error and of the X2 in excess of its
+expectation, over every observable), and the screening's answer before the
+refit confirms it. Runs and samples are kept in one store under benchmarks/.cache
 (git-ignored), so a rerun only adds what is missing.
 
 Run:  python benchmarks/diagnose_twins.py [--twins 20] [--fidelity smoke] [--workers 2] [--yade 2]
