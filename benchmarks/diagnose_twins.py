@@ -235,6 +235,9 @@ def main() -> None:
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
     ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")
+    ap.add_argument("--times-from", nargs="*", default=[], metavar="JSON",
+                    help="earlier results of this script whose runs this run reuses: each twin's time column is the "
+                         "longest of theirs and this run's (a re-diagnosis of stored runs takes seconds)")
     args = ap.parse_args()
     if args.report_only:
         rows = json.loads(Path(args.out + ".json").read_text())
@@ -246,6 +249,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()[0]
     ex = make_executor("local", workers=args.workers)
+    earlier = [r for f in args.times_from for r in json.loads(Path(f).read_text())]
     rows = []
     try:
         for twin in twins(args.twins, args.yade):
@@ -253,6 +257,9 @@ def main() -> None:
                 continue
             t0 = time.monotonic()
             row = run_twin(twin, args, ex, work)
+            for r in earlier:
+                if r["index"] == row["index"] and r["calibrate_s"] + r["diagnose_s"] > row["calibrate_s"] + row["diagnose_s"]:
+                    row["calibrate_s"], row["diagnose_s"] = r["calibrate_s"], r["diagnose_s"]
             rows.append(row)
             print(f"twin {row['index']:2d} ({row['engine']}): true {row['effect']}, named {row['named']} "
                   f"(top {row['top']}, p {row['top_p']:.2g}), {time.monotonic() - t0:.0f} s", flush=True)
