@@ -112,12 +112,17 @@ class Column:
         return UNITS[self.quantity][self.unit]  # type: ignore[index]
 
 
+def _underscored(text: str) -> str:
+    """A header's words joined by "_" (spaces and hyphens, runs of them too), for matching column names."""
+    return re.sub(r"[\s\-]+", "_", text.strip())
+
+
 def parse_header(name: str) -> Column | None:
     """The curve column a header cell names (``shear_force_kn``, ``Shear force [kN]``), or None for another column."""
     text = name.strip().lower()
     m = _BRACKETED.match(text)
     q, unit = (m.group("q"), m.group("u")) if m else (text, None)
-    q = re.sub(r"[\s\-]+", "_", q.strip())
+    q = _underscored(q)
     if unit is not None:
         return Column(q, name, unit.replace("%", "pct").strip()) if q in UNITS else None
     for quantity in UNITS:
@@ -126,6 +131,12 @@ def parse_header(name: str) -> Column | None:
         if q.startswith(quantity + "_"):
             return Column(quantity, name, q[len(quantity) + 1 :].replace("%", "pct"))
     return None
+
+
+def describe_test(moisture_pct: float, normal_stress_kpa: float, replicate: str | None = None) -> str:
+    """A test as messages name it: ``moisture_pct 18.7, normal_stress_kpa 11.96[, replicate 2]``."""
+    rep = "" if replicate is None else f", replicate {replicate}"
+    return f"moisture_pct {_fmt(moisture_pct)}, normal_stress_kpa {_fmt(normal_stress_kpa)}{rep}"
 
 
 def _g(x: float) -> str:
@@ -167,9 +178,8 @@ class LabCurve:
 
     @property
     def name(self) -> str:
-        """The test as messages name it: ``moisture_pct 18.7, normal_stress_kpa 11.96[, replicate 2]``."""
-        rep = "" if self.replicate is None else f", replicate {self.replicate}"
-        return f"moisture_pct {_fmt(self.moisture_pct)}, normal_stress_kpa {_fmt(self.normal_stress_kpa)}{rep}"
+        """The test as messages name it (:func:`describe_test`)."""
+        return describe_test(self.moisture_pct, self.normal_stress_kpa, self.replicate)
 
     def shape(self) -> CurveShape:
         return curve_shape(self.displacement_mm, self.shear_stress_kpa, self.vertical_mm)
@@ -431,7 +441,7 @@ def read_curves(
 
 def _replicate_column(header: list[str], at: str) -> str | None:
     """The header cell naming the repeat of a test (``replicate``, ``Repeat``), or None."""
-    found = [h for h in header if re.sub(r"[\s\-]+", "_", h.strip().lower()) in REPLICATE_HEADERS]
+    found = [h for h in header if _underscored(h.lower()) in REPLICATE_HEADERS]
     if len(found) > 1:
         raise StudyError(f"{at}: columns '{found[0]}' and '{found[1]}' both name the repeat of a test; keep one")
     return found[0] if found else None
@@ -440,9 +450,7 @@ def _replicate_column(header: list[str], at: str) -> str | None:
 def _curve(test: dict, cols: dict[str, Column], shear: Column, where: str, source: str, box: BoxGeometry) -> LabCurve:
     m, s, lines, rows = test["m"], test["s"], test["lines"], test["rows"]
     disp = cols["shear_displacement"]
-    name = f"moisture_pct {_fmt(m)}, normal_stress_kpa {_fmt(s)}"
-    if test["rep"] is not None:
-        name += f", replicate {test['rep']}"
+    name = describe_test(m, s, test["rep"])
     span_lines = f"lines {lines[0]}-{lines[-1]}" if len(lines) > 1 else f"line {lines[0]}"
     if len(rows) < MIN_POINTS:
         raise StudyError(
@@ -583,7 +591,7 @@ def attach_curves(
             raise StudyError(f"{label}: {c.source} gives {pair}; write the load the same way in the table and the curve")
         gap = abs(tau - p.tau_kpa) / p.tau_kpa
         if gap > TAU_TOLERANCE:
-            test = f"moisture_pct {_fmt(c.moisture_pct)}, normal_stress_kpa {_fmt(c.normal_stress_kpa)}"
+            test = describe_test(c.moisture_pct, c.normal_stress_kpa)
             whence = (f"from its curve ({c.source}, Eq. 2)" if len(group) == 1 else
                       f"as the mean of its {len(group)} repeats' peaks ({source}, Eq. 2)")
             raise StudyError(
