@@ -141,7 +141,7 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     run_study(study, executor=ex)
     t1 = time.monotonic()
     # with the repeats' curves the diagnosis counts the lab's samples itself (one per repeat)
-    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh,
+    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, budget=args.budget,
                                         lab_samples=args.lab_samples if args.mean_curve else 0.0),
                          folder / "diagnosis",
                          executor=ex, say=lambda m: None)
@@ -152,7 +152,10 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
            "named": named, "screened": res["answer"].get("screened"),
            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
            "gap_p": res["gap"]["p"], "calibrate_s": t1 - t0, "diagnose_s": t2 - t1,
-           "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]]}
+           "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]],
+           # every refitted model: its X2 gain over the base model's refit and its tau error in sample / fresh [%]
+           "refits": [(f["model"], f.get("chi2_gain"), (f["in_sample"] or {}).get("mean_error_pct"),
+                       (f["fresh"] or {}).get("mean_error_pct")) for f in res["refits"]]}
     if named is not None:
         r = next(r for r in res["ranking"] if r["effect"] == named)
         row["strength"], row["interval"] = r["strength"], r["interval"]
@@ -177,6 +180,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
+             + f" --budget {getattr(args, 'budget', 1)}" + (f" --only {' '.join(map(str, args.only))}" if getattr(args, "only", None) else "")
              + (" --mean-curve" if args.mean_curve else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
@@ -232,7 +236,9 @@ def main() -> None:
     ap.add_argument("--mean-curve", action="store_true",
                     help="give the study the mean curve of the lab tests per load (the first design) instead of each "
                          "test's curve (a replicate column)")
-    ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices")
+    ap.add_argument("--budget", type=int, default=Options().budget,
+                    help="refit steps per refitted model (calib diagnose --budget)")
+    ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices, in this order")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
     ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")
     ap.add_argument("--times-from", nargs="*", default=[], metavar="JSON",
@@ -252,9 +258,10 @@ def main() -> None:
     earlier = [r for f in args.times_from for r in json.loads(Path(f).read_text())]
     rows = []
     try:
-        for twin in twins(args.twins, args.yade):
-            if args.only and twin["index"] not in args.only:
-                continue
+        planned = twins(args.twins, args.yade)
+        if args.only:
+            planned = [t for i in args.only for t in planned if t["index"] == i]
+        for twin in planned:
             t0 = time.monotonic()
             row = run_twin(twin, args, ex, work)
             for r in earlier:

@@ -28,11 +28,15 @@ from calib.errors import BackendError
 CALLS: list[str] = []
 
 
-def analytic_tau_kpa(normal_stress_kpa: float, cohesion_pa: float, eta: float) -> float:
-    """tau = c(cohesion) + sigma * tan(phi(eta)): intercept from bonds, slope from rolling resistance."""
+def analytic_tau_kpa(normal_stress_kpa: float, cohesion_pa: float, eta: float, moments_unbonded: bool = False) -> float:
+    """tau = c(cohesion) + sigma * tan(phi(eta)): intercept from bonds, slope from rolling resistance.
+
+    ``moments_unbonded``: rolling resistance on every contact, so the slope answers eta twice as strongly
+    (phi = 22 + 120 eta deg) and the envelope bends up by 0.01 kPa x (sigma - 20)^2 / 1 kPa."""
     c_kpa = 4.0 * math.log10(max(cohesion_pa, 1.0)) - 8.0
-    phi = math.radians(22.0 + 60.0 * eta)
-    return c_kpa + normal_stress_kpa * math.tan(phi)
+    phi = math.radians(22.0 + (120.0 if moments_unbonded else 60.0) * eta)
+    bend = 0.01 * (normal_stress_kpa - 20.0) ** 2 if moments_unbonded else 0.0
+    return c_kpa + normal_stress_kpa * math.tan(phi) + bend
 
 
 def sample_offset(seed: int, normal_stress_kpa: float) -> float:
@@ -52,12 +56,14 @@ def wall_friction_shift_kpa(normal_stress_kpa: float, delta_deg: float) -> float
 
 
 class AnalyticBackend(Backend):
-    """Also models two effects in closed form: ``wall_friction_deg`` bends the envelope
-    (:func:`wall_friction_shift_kpa`, a shape that re-tuning cohesion and eta cannot give), and
-    ``bond_reformation`` adds 1 kPa at every load (a shift that re-tuning absorbs)."""
+    """Also models three effects in closed form: ``wall_friction_deg`` bends the envelope
+    (:func:`wall_friction_shift_kpa`, a shape that re-tuning cohesion and eta cannot give),
+    ``bond_reformation`` adds 1 kPa at every load (a shift that re-tuning absorbs), and
+    ``rolling_resistance_unbonded`` doubles the slope's answer to eta and bends the envelope the other way
+    (:func:`analytic_tau_kpa`)."""
 
     name = "analytic"
-    supported_effects = frozenset({"wall_friction_deg", "bond_reformation"})
+    supported_effects = frozenset({"wall_friction_deg", "bond_reformation", "rolling_resistance_unbonded"})
     option_names = Backend.option_names | {"sleep_s", "fail_above_pa", "nan_above_pa", "fail_deposit", "seed_noise_kpa",
                                                 "box_bias"}
 
@@ -68,7 +74,8 @@ class AnalyticBackend(Backend):
         if fail_above is not None and p.cohesion_normal_pa > fail_above:
             raise BackendError(f"bond strength {p.cohesion_normal_pa:.3g} Pa blew the packing apart (test double)")
         nan_above = self.options.get("nan_above_pa")
-        tau = analytic_tau_kpa(test.normal_stress_kpa, p.cohesion_normal_pa, p.eta_roll)
+        tau = analytic_tau_kpa(test.normal_stress_kpa, p.cohesion_normal_pa, p.eta_roll,
+                               bool(test.effects.rolling_resistance_unbonded))
         if test.effects.wall_friction_deg is not None:
             tau += wall_friction_shift_kpa(test.normal_stress_kpa, test.effects.wall_friction_deg - test.wall.friction_deg)
         if test.effects.bond_reformation:

@@ -164,23 +164,41 @@ def test_bounded_step_stays_inside_the_range():
     assert bounded[0, 1] < 0
 
 
+def test_the_secant_update_answers_the_step_taken_and_keeps_the_other_directions():
+    from calib.diagnose.analysis import secant_update
+
+    rng = np.random.default_rng(4)
+    loads = np.tile(LOADS, 2)
+    lay = st.Layout(np.repeat(np.arange(2), 3), np.repeat([1.0, 2.0], 3), loads, (st.TAU,) * 6, loads, np.zeros(6))
+    J = rng.standard_normal((6, 2))
+    dx = np.array([[0.3, -0.05], [0.0, 0.0]])  # the second moisture did not move
+    scale = np.array([[0.4, 0.045], [0.4, 0.045]])
+    dy = rng.standard_normal(6)
+    new = secant_update(J, dx, dy, lay, scale)
+    assert new[:3] @ dx[0] == pytest.approx(dy[:3])  # the step's change, exactly
+    other = np.array([dx[0, 1] / scale[0, 1] ** 2, -dx[0, 0] / scale[0, 0] ** 2])  # orthogonal in the scaled metric
+    assert new[:3] @ other == pytest.approx(J[:3] @ other)
+    assert np.array_equal(new[3:], J[3:])
+
+
 # --------------------------------------------------------------------------- twins of the analytic double
 
 
-def lab_tau(moisture: float, load: float, delta_deg: float) -> float:
+def lab_tau(moisture: float, load: float, delta_deg: float, moments_unbonded: bool = False) -> float:
     c, eta = TRUE[moisture]
-    taus = [fakes.analytic_tau_kpa(load, c, eta) + fakes.wall_friction_shift_kpa(load, delta_deg)
+    taus = [fakes.analytic_tau_kpa(load, c, eta, moments_unbonded) + fakes.wall_friction_shift_kpa(load, delta_deg)
             + NOISE_KPA * fakes.sample_offset(7_000_000 + j, load) for j in range(LAB_SAMPLES)]
     return float(np.mean(taus))
 
 
-def twin_doc(delta_deg: float, budget: int = 8) -> dict:
+def twin_doc(delta_deg: float, budget: int = 8, moments_unbonded: bool = False) -> dict:
     return {
         "name": "twin",
         "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2},
         "lab": {"moistures": [
             {"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi, "timestep_us": dt,
-             "points": [{"normal_stress_kpa": s, "tau_kpa": round(lab_tau(m, s, delta_deg), 6)} for s in LOADS]}
+             "points": [{"normal_stress_kpa": s, "tau_kpa": round(lab_tau(m, s, delta_deg, moments_unbonded), 6)}
+                        for s in LOADS]}
             for m, (rho, phi, dt) in CASES.items()]},
         "parameters": {"cohesion_pa": {"low": 1e3, "high": 1e6, "scale": "log"}, "eta": {"low": 0.0, "high": 0.3}},
         "optimizer": {"initial_points": 4, "budget": budget, "seed": 3, "batch_size": 1},
@@ -190,8 +208,8 @@ def twin_doc(delta_deg: float, budget: int = 8) -> dict:
     }
 
 
-def calibrated_twin(tmp_path, delta_deg: float):
-    study = study_from_dict(twin_doc(delta_deg), base_dir=tmp_path, source="twin.yaml")
+def calibrated_twin(tmp_path, delta_deg: float, moments_unbonded: bool = False):
+    study = study_from_dict(twin_doc(delta_deg, moments_unbonded=moments_unbonded), base_dir=tmp_path, source="twin.yaml")
     run_study(study, executor=fakes.InlineExecutor(slots=2))
     return study
 
@@ -229,6 +247,32 @@ def test_a_twin_with_wall_friction_is_diagnosed_with_its_strength_and_the_gap_sh
     assert again["answer"]["effect"] is None and again["answer"]["confirmed"] is False
     assert again["answer"]["screened"] == "wall_friction" and again["ranking"][0]["significant"]
     assert again["answer"]["why"].startswith("no effect confirmed: the screening's best, wall_friction")
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_a_switch_is_refitted_with_its_own_sensitivities(tmp_path):
+    """Moments on unbonded contacts double how the slope answers eta: the base model calibrates eta about
+    twice too high, and a refit step with the base model's sensitivities takes it to 0 (the range's end).
+    With the switch's own sensitivities, updated by each step's secant, three steps land at the twin's eta
+    and close the gap (the first alone stops near 0.15 where the twin has 0.12: tan phi is convex).
+
+    (The double's switch also bends the envelope as wall friction does, so that only this switch is
+    screened here: with tau alone the two cannot be told apart.)"""
+    study = calibrated_twin(tmp_path, 0.0, moments_unbonded=True)
+    res = diagnose_study(study, Options(effects=("rolling_resistance_unbonded",), replicates=4, budget=3,
+                                        lab_samples=LAB_SAMPLES), tmp_path / "d",
+                         executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    assert res["ranking"][0]["effect"] == "rolling_resistance_unbonded" and res["ranking"][0]["significant"]
+    fits = {f["model"]: f for f in res["refits"]}
+    fit = fits["rolling_resistance_unbonded"]
+    for m, (c, eta) in TRUE.items():
+        assert fits["base"]["params"][str(m)]["eta"] > 1.4 * eta  # the base model's eta absorbs the switch
+        assert fit["params"][str(m)]["eta"] == pytest.approx(eta, abs=0.008)
+    assert fit["in_sample"]["mean_error_pct"] < 0.4 * fits["base"]["in_sample"]["mean_error_pct"]
+    assert res["answer"]["effect"] == "rolling_resistance_unbonded" and res["answer"]["confirmed"] is True
+    with TrialStore(study.storage_url, create=False) as store:
+        labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
+    assert {"dc:rolling_resistance_unbonded:cohesion_pa", "dc:rolling_resistance_unbonded:eta"} <= labels
 
 
 @pytest.mark.usefixtures("analytic_backend")

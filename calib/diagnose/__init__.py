@@ -47,11 +47,13 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         k, h = opts.replicates, opts.fresh
         loads = sum(len(c.points) for c in d.cases)
         per_set = k * loads
-        refit_runs = (1 + min(opts.top, len(d.candidates))) * opts.budget * (k + h) * loads
+        ndim = len(study.parameters.dimensions)
+        top = min(opts.top, len(d.candidates))
+        refit_runs = ((1 + top) * opts.budget * (k + h) * loads + top * ndim * per_set) if opts.budget else 0
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
-            f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs}; "
+            f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs} (with each candidate's own sensitivities); "
             f"{per_set} runs a set (a finished run is never redone)")
         if d.skipped:
             say(f"  left out (calibration not finished): {', '.join(f'{m:g} %' for m in d.skipped)}")
@@ -92,13 +94,21 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
             for name in models:
                 rank = next((r for r in ranks if r.name == name), None)
                 strength = 0.0 if rank is None else analysis.refit_strength(rank)
-                params = analysis.refit_point(d, scr, name, strength)
+                J = scr.J
+                if name != "base":
+                    jobs = d.candidate_sensitivity_jobs(name, center_params)
+                    planned += jobs
+                    d.execute(jobs, f"sensitivities with {name}")
+                    J = analysis.candidate_jacobian(d, scr, name, strength, planned)
+                params = analysis.refit_point(d, scr, name, strength, J)
+                previous = center_params
                 for step in range(1, opts.budget + 1):
                     jobs = d.refit_jobs(name, step, params, strength)
                     planned += jobs
                     d.execute(jobs, f"refit {name} step {step}")
                     if step < opts.budget:
-                        params = analysis.next_point(d, scr, name, step, params, strength, planned)
+                        nxt, J = analysis.next_point(d, scr, name, step, params, strength, planned, J, previous)
+                        previous, params = params, nxt
                 refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned))
         result = analysis.summarise(d, scr, refits, planned)
         result["failed_runs"] = len(d.failures())

@@ -201,9 +201,33 @@ def refit_strength(rank: st.Ranking) -> float:
     return 1.0 if rank.kind == "switch" else rank.profile.best
 
 
-def refit_point(d, scr: Screening, name: str, strength: float) -> dict[float, dict[str, float]]:
+def candidate_jacobian(d, scr: Screening, name: str, strength: float, planned) -> np.ndarray:
+    """J of the model with candidate ``name`` at ``strength``, at the re-tuned point: the candidate's own
+    sensitivities ("dc:<name>:<parameter>" against "probe:<name>", both at its probe strength) mixed with the
+    base model's as the observables are, linearly in strength / probe (a switch, at 1: its own). A point
+    without the candidate's runs keeps the base model's derivative."""
+    if name == "base":
+        return scr.J
+    c = candidate(name)
+    lay = scr.data.lay
+    data = collect(d, planned, lay)
+    Yp = data.values.get(f"probe:{name}")
+    if Yp is None:
+        return scr.J
+    names = [dim.name for dim in d.study.parameters.dimensions]
+    h = {case.moisture_pct: {n: step for n, _, step in d.steps(case, scr.center_params[case.moisture_pct])}
+         for case in d.cases}
+    Jc = st.sensitivities(Yp, [data.values.get(f"dc:{name}:{n}", np.full_like(Yp, np.nan)) for n in names],
+                          [np.array([h[d.cases[b].moisture_pct][n] for b in lay.block]) for n in names])
+    Jc = np.where(np.isfinite(Jc), Jc, scr.J)
+    t = strength / c.probe
+    return (1.0 - t) * scr.J + t * Jc
+
+
+def refit_point(d, scr: Screening, name: str, strength: float, J: np.ndarray | None = None) -> dict[float, dict[str, float]]:
     """Every moisture's parameters after one Gauss-Newton step of the linear model at ``strength``, from the
-    re-tuned base model (the base model's own refit is that point)."""
+    re-tuned base model, with sensitivities ``J`` (default: the base model's; the base model's own refit is
+    the re-tuned point itself)."""
     lay, data = scr.data.lay, scr.data
     if name == "base":
         return scr.center_params
@@ -212,7 +236,8 @@ def refit_point(d, scr: Screening, name: str, strength: float) -> dict[float, di
     Y = st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
     res = st.residuals(Y, lay)
     lo, hi = _room(d, scr.center_params)
-    return _moved(d, st.linear_step(res.residual, res.se, scr.J, lay, lo, hi), origin=scr.center_params)
+    return _moved(d, st.linear_step(res.residual, res.se, scr.J if J is None else J, lay, lo, hi),
+                  origin=scr.center_params)
 
 
 def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = None) -> dict[float, dict[str, float]]:
@@ -228,16 +253,60 @@ def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = N
     return out
 
 
-def next_point(d, scr: Screening, name: str, step_no: int, params, strength: float, planned) -> dict[float, dict[str, float]]:
-    """Parameters of refit step ``step_no`` + 1 from the runs of step ``step_no`` (the same J: a chord step)."""
+def _search_scale(d, params) -> np.ndarray:
+    """Every moisture's parameters (moistures x searched parameters) in the search scale (log or linear)."""
+    dims = d.study.parameters.dimensions
+    return np.array([[math.log(params[c.moisture_pct][dim.name]) if dim.scale == "log" else params[c.moisture_pct][dim.name]
+                      for dim in dims] for c in d.cases])
+
+
+def secant_update(J: np.ndarray, dx: np.ndarray, dy: np.ndarray, lay: st.Layout,
+                  scale: np.ndarray | None = None) -> np.ndarray:
+    """Broyden's rank-one update of every moisture's block of J: after a step ``dx`` (moistures x parameters,
+    the search scale) that changed the mean observables by ``dy`` (points), J answers that step exactly and
+    changes least otherwise, least measured in units of ``scale`` (moistures x parameters, the finite-difference
+    steps: a unit of log sigma_coh and a unit of eta are not alike). A chord step keeps the sensitivities of
+    where the refit began; the update lets a far step (a switch moves eta by half) converge in a few steps.
+    Points with no change measured keep J."""
+    out = J.copy()
+    scale = np.ones_like(dx) if scale is None else np.abs(scale)
+    for b, rows in enumerate(lay.blocks):
+        s = dx[b]
+        w = s / scale[b] ** 2
+        n2 = float(s @ w)
+        if not n2 > 0:
+            continue
+        ok = rows[np.isfinite(dy[rows])]
+        out[ok] += np.outer(dy[ok] - J[ok] @ s, w) / n2
+    return out
+
+
+def next_point(d, scr: Screening, name: str, step_no: int, params, strength: float, planned,
+               J: np.ndarray | None = None, previous=None) -> tuple[dict[float, dict[str, float]], np.ndarray]:
+    """Parameters of refit step ``step_no`` + 1 from the runs of step ``step_no``, and the sensitivities it
+    used: ``J`` (default the base model's) updated by the secant of step ``step_no``, from ``previous``
+    (the parameters the step began at; default the re-tuned point) to ``params``."""
     lay = scr.data.lay
+    J = scr.J if J is None else J
     data = collect(d, planned, lay)
     Y = data.values.get(f"refit:{name}:{step_no}")
     if Y is None:
-        return params
+        return params, J
+    if step_no == 1:
+        Y0 = data.values.get(scr.center)
+        c = None if name == "base" else candidate(name)
+        Yp = Y0 if c is None else st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
+    else:
+        Yp = data.values.get(f"refit:{name}:{step_no - 1}")
+    if Yp is not None:
+        both = np.isfinite(Y) & np.isfinite(Yp)
+        dy = st._nanmean(np.where(both, Y - Yp, np.nan))
+        dx = _search_scale(d, params) - _search_scale(d, scr.center_params if previous is None else previous)
+        h = np.array([[step for _, _, step in d.steps(c)] for c in d.cases])
+        J = secant_update(J, dx, dy, lay, h)
     res = st.residuals(Y, lay)
     lo, hi = _room(d, params)
-    return _moved(d, st.linear_step(res.residual, res.se, scr.J, lay, lo, hi), origin=params)
+    return _moved(d, st.linear_step(res.residual, res.se, J, lay, lo, hi), origin=params), J
 
 
 def _room(d, origin: dict[float, dict[str, float]] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -483,5 +552,5 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     }
 
 
-__all__ = ["Screening", "center_step", "collect", "deviance_of", "layout", "next_point", "refit_point", "refit_strength",
+__all__ = ["Screening", "candidate_jacobian", "center_step", "collect", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
            "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]

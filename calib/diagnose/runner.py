@@ -17,7 +17,11 @@ whichever command ran it):
    samples too) and the top candidates: a Gauss-Newton step of every
    moisture's parameters with the candidate's shared strength, on the K
    samples and the H fresh ones ("refit:<effect>:<step>"); ``budget`` steps
-   each.
+   each. A candidate's steps use its own sensitivities, measured at the
+   re-tuned point with the candidate at its probe strength ("dc:<effect>:<name>",
+   K samples): with moments on unbonded contacts, say, tau answers eta
+   several times more strongly than in the base model, and a step with the
+   base model's sensitivities overshoots.
 
 The analysis (:func:`calib.diagnose.analysis.analyse`) needs only the stored
 results, so an interrupted diagnosis continues where it stopped.
@@ -173,10 +177,11 @@ class Diagnoser:
                     dep.effects, strength, wall_friction_deg=0.0, particle_friction_deg=dep.particle.friction_deg))
         return Job(label, case, seed, float(load_kpa), base, dep)
 
-    def steps(self, case: MoistureCase) -> list[tuple[str, dict[str, float], float]]:
-        """(name, stepped parameters, step in the search scale) of every searched parameter."""
+    def steps(self, case: MoistureCase, origin: Mapping[str, float] | None = None) -> list[tuple[str, dict[str, float], float]]:
+        """(name, stepped parameters, step in the search scale) of every searched parameter, from ``origin``
+        (default: the calibrated parameters)."""
         out = []
-        p = self.params(case)
+        p = dict(origin) if origin is not None else self.params(case)
         for d in self.study.parameters.dimensions:
             q = dict(p)
             if d.scale == "log":
@@ -210,6 +215,16 @@ class Diagnoser:
     def probe_jobs(self, params: Mapping[float, Mapping[str, float]]) -> list[Job]:
         """Every candidate at its probe strength at ``params`` ("probe:<effect>"), on the K samples."""
         return [j for c in self.candidates for j in self.set_jobs(f"probe:{c.name}", params, c, c.probe)]
+
+    def candidate_sensitivity_jobs(self, name: str, params: Mapping[float, Mapping[str, float]]) -> list[Job]:
+        """The candidate's own sensitivities: each searched parameter stepped from ``params`` with the candidate
+        at its probe strength ("dc:<effect>:<name>"; their origin is the screening's "probe:<effect>"), on the
+        K samples. A switch changes how tau answers sigma_coh and eta, so its refit steps with these."""
+        cand = candidate(name)
+        seeds, _ = self.seeds()
+        return [self.job(f"dc:{name}:{n}", case, seed, pt.normal_stress_kpa, q, cand, cand.probe)
+                for case in self.cases for n, q, _ in self.steps(case, params[case.moisture_pct])
+                for seed in seeds for pt in case.points]
 
     def refit_jobs(self, name: str, step: int, params: Mapping[float, Mapping[str, float]], strength: float) -> list[Job]:
         cand = None if name == "base" else candidate(name)
