@@ -119,6 +119,19 @@ def lab_seeds(index: int, n: int) -> list[int]:
     return [LAB_SEED + (index + j) % (2 * n) for j in range(n)]
 
 
+class StoredOnly:
+    """An executor that runs nothing (--stored-only): a re-diagnosis of the stored runs with today's code, or
+    with other options (--budget 1 on runs made with --budget 2), fails where a run is missing."""
+
+    slots = 2
+
+    def submit(self, key, *args, **kwargs):
+        raise RuntimeError(f"--stored-only: '{key}' has no stored run")
+
+    def close(self) -> None:
+        pass
+
+
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
     folder = work / f"twin-{twin['index']:02d}-{twin['engine']}" / ("mean-curve" if args.mean_curve else "repeats")
     folder.mkdir(parents=True, exist_ok=True)
@@ -181,6 +194,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
              + f" --budget {getattr(args, 'budget', 1)}" + (f" --only {' '.join(map(str, args.only))}" if getattr(args, "only", None) else "")
+             + (" --stored-only" if getattr(args, "stored_only", False) else "")
              + (" --mean-curve" if args.mean_curve else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
@@ -241,6 +255,8 @@ def main() -> None:
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices, in this order")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
     ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")
+    ap.add_argument("--stored-only", action="store_true",
+                    help="diagnose again from the stored runs only (a twin that would need a new run fails)")
     ap.add_argument("--times-from", nargs="*", default=[], metavar="JSON",
                     help="earlier results of this script whose runs this run reuses: each twin's time column is the "
                          "longest of theirs and this run's (a re-diagnosis of stored runs takes seconds)")
@@ -254,7 +270,7 @@ def main() -> None:
     work = HERE / ".cache" / f"twins-{args.fidelity}"
     work.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()[0]
-    ex = make_executor("local", workers=args.workers)
+    ex = StoredOnly() if args.stored_only else make_executor("local", workers=args.workers)
     earlier = [r for f in args.times_from for r in json.loads(Path(f).read_text())]
     rows = []
     try:

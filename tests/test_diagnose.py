@@ -4,9 +4,9 @@ The statistics are checked where the answer is known in closed form: Gaussian
 samples around a linear model, whose screening statistic must be chi-square
 with one degree of freedom when no effect is present. The whole command is
 checked on twins made by the analytic double (tests/fakes.py), whose
-wall-friction effect bends the envelope by a known amount; the real engine's
-twins are in benchmarks/diagnose_twins.py (no reduced real-engine twin check
-runs here yet: the diagnosis does not pass those twins, see the README).
+wall-friction effect bends the envelope by a known amount; a reduced twin
+check on the real engine is tests/test_diagnose_twins.py (slow), the full
+twins are benchmarks/diagnose_twins.py.
 """
 
 from __future__ import annotations
