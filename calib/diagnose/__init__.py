@@ -49,7 +49,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         per_set = k * loads
         ndim = len(study.parameters.dimensions)
         top = min(opts.top, len(d.candidates))
-        refit_runs = ((1 + top) * opts.budget * (k + h) * loads + top * ndim * per_set) if opts.budget else 0
+        refit_runs = ((1 + top) * opts.budget * (k + h) * loads + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
@@ -95,7 +95,8 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 rank = next((r for r in ranks if r.name == name), None)
                 strength = 0.0 if rank is None else analysis.refit_strength(rank)
                 J = scr.J
-                if name != "base":
+                # the candidate's own sensitivities where its refit can name it (a significant candidate)
+                if rank is not None and rank.profile.p_value < scr.threshold_p:
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")
