@@ -247,14 +247,6 @@ def test_a_twin_with_wall_friction_is_diagnosed_with_its_strength_and_the_gap_sh
     assert again["answer"]["effect"] is None and again["answer"]["confirmed"] is False
     assert again["answer"]["screened"] == "wall_friction" and again["ranking"][0]["significant"]
     assert again["answer"]["why"].startswith("no effect confirmed: the screening's best, wall_friction")
-    # a gap inside the noise names nothing, whatever the screening finds (the same runs, the gap's p raised)
-    monkeypatch.setattr(analysis, "CONFIRM_GAIN", float(sps.chi2.ppf(0.95, 1)))
-    monkeypatch.setattr(analysis, "gap_p", lambda scr: 0.3)
-    noise = diagnose_study(study, Options(replicates=4, lab_samples=LAB_SAMPLES), tmp_path / "d3",
-                           executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
-    assert noise["answer"]["effect"] is None and noise["answer"]["gap_beyond_noise"] is False
-    assert noise["answer"]["screened"] == "wall_friction"
-    assert noise["answer"]["why"].startswith("no gap beyond noise")
 
 
 @pytest.mark.usefixtures("analytic_backend")

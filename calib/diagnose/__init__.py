@@ -95,9 +95,8 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 rank = next((r for r in ranks if r.name == name), None)
                 strength = 0.0 if rank is None else analysis.refit_strength(rank)
                 J = scr.J
-                # the candidate's own sensitivities where its refit can name it (a significant candidate, a gap
-                # beyond noise)
-                if rank is not None and rank.profile.p_value < scr.threshold_p and analysis.gap_beyond_noise(scr, opts):
+                # the candidate's own sensitivities where its refit can name it (a significant candidate)
+                if rank is not None and rank.profile.p_value < scr.threshold_p:
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")

@@ -196,16 +196,6 @@ def screen(d, planned, center: str, center_params) -> Screening:
     return Screening(data, J, center, center_params, base, x2, dof, rankings, 0.05 / max(len(d.candidates), 1))
 
 
-def gap_p(scr: Screening) -> float | None:
-    """p of the overall gap: X2 of the re-tuned model's residual, projected off J, against chi2 with its dof."""
-    return float(sps.chi2.sf(scr.chi2, scr.dof)) if scr.dof > 0 else None
-
-
-def gap_beyond_noise(scr: Screening, opts) -> bool:
-    p = gap_p(scr)
-    return p is not None and p < opts.alpha
-
-
 def refit_strength(rank: st.Ranking) -> float:
     """The strength a refit runs a candidate at: on for a switch, the profile's best for a strength."""
     return 1.0 if rank.kind == "switch" else rank.profile.best
@@ -448,7 +438,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
     slope, sse, p = st.weighted_trend(lay.load_kpa[tau], base.residual[tau] / lay.lab[tau] * 100,
                                       base.se[tau] / lay.lab[tau] * 100)
     trends["tau_error_pct_per_kpa"] = {"slope": _num(slope), "se": _num(sse), "p": _num(p)}
-    p_gap = gap_p(scr)
+    p_gap = float(sps.chi2.sf(scr.chi2, scr.dof)) if scr.dof > 0 else None
 
     ranking = []
     for r in scr.rankings:
@@ -477,15 +467,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
                 # the gap that is not noise: X2 beyond its expectation (one per point), before and after
                 f["common_chi2"] = {"base": both[0], "effect": both[1], "points": both[2]}
                 f["chi2_gain"] = both[0] - both[1]
-    gap = gap_beyond_noise(scr, d.opts)
-    if top is not None and top["significant"] and not gap:
-        # the gap is noise: nothing to explain (a significant score there is the screening's selection among
-        # candidates fitting the scatter: a null twin of the real engine named wall friction so, at X2 = 33.7 on 39)
-        confirmed = False
-        why = (f"no gap beyond noise (X2 {scr.chi2:.1f} on {scr.dof} degrees of freedom, p = {p_gap:.2g}; needs p < "
-               f"{d.opts.alpha:.2g}), so no effect is named: the screening's best, {top['effect']} (p = {top['p']:.2g}), "
-               f"would explain a gap the scatter already explains")
-    elif top is not None and top["significant"]:
+    if top is not None and top["significant"]:
         significant = {r["effect"] for r in ranking if r["significant"]}
         gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in significant and f.get("chi2_gain") is not None}
         passed = {k: v for k, v in gains.items() if v > CONFIRM_GAIN}
@@ -522,6 +504,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
     elif top is not None:
         why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, explains X2 "
                f"{top['score_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
+    gap = p_gap is not None and p_gap < 0.05
     return {
         "study": d.study.name,
         "backend": d.study.backend.name,
@@ -569,5 +552,5 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     }
 
 
-__all__ = ["Screening", "candidate_jacobian", "center_step", "collect", "deviance_of", "gap_beyond_noise", "gap_p", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
+__all__ = ["Screening", "candidate_jacobian", "center_step", "collect", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
            "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]
