@@ -193,8 +193,8 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
-             + f" --budget {getattr(args, 'budget', 1)}" + (f" --only {' '.join(map(str, args.only))}" if getattr(args, "only", None) else "")
-             + (" --stored-only" if getattr(args, "stored_only", False) else "")
+             + f" --budget {args.budget}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
+             + (" --stored-only" if args.stored_only else "")
              + (" --mean-curve" if args.mean_curve else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "

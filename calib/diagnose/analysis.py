@@ -138,13 +138,36 @@ def sensitivities(d, planned) -> tuple[Data, np.ndarray]:
     lay = layout(d, study.fidelity.shear_distance_mm)
     data = collect(d, planned, lay)
     Y0 = data.values.get("base", np.full((lay.size, len(data.seeds)), np.nan))
-    steps = {c.moisture_pct: d.steps(c) for c in d.cases}
     names = [d_.name for d_ in study.parameters.dimensions]
     # per point, the derivative of its own moisture's stepped parameter
+    h = _step_sizes(d)[lay.block]
     J = st.sensitivities(Y0, [data.values.get(f"d:{n}", np.full_like(Y0, np.nan)) for n in names],
-                         [np.array([dict((s[0], s[2]) for s in steps[d.cases[b].moisture_pct])[n] for b in lay.block])
-                          for n in names])
+                         [h[:, k] for k in range(len(names))])
     return data, np.where(np.isfinite(J), J, 0.0)
+
+
+def _step_sizes(d, origin: dict[float, dict[str, float]] | None = None) -> np.ndarray:
+    """The finite-difference step (moistures x searched parameters, the search scale, signed) of
+    :meth:`Diagnoser.steps` from ``origin`` (default: the calibrated parameters)."""
+    return np.array([[h for _, _, h in d.steps(c, None if origin is None else origin[c.moisture_pct])] for c in d.cases])
+
+
+def _gauss_newton(d, Y: np.ndarray, lay: st.Layout, J: np.ndarray, origin) -> dict[float, dict[str, float]]:
+    """Every moisture's parameters one bounded Gauss-Newton step from ``origin``, cancelling the residual of the
+    runs ``Y`` (made at ``origin``) with sensitivities ``J``."""
+    res = st.residuals(Y, lay)
+    lo, hi = _room(d, origin)
+    return _moved(d, st.linear_step(res.residual, res.se, J, lay, lo, hi), origin=origin)
+
+
+def _linear_model(scr: Screening, name: str, strength: float) -> np.ndarray | None:
+    """The screening's linear model of the runs at the re-tuned point with ``name`` at ``strength``: the re-tuned
+    runs mixed with the probe's in proportion strength / probe (the base model: the re-tuned runs)."""
+    Y0 = scr.data.values.get(scr.center)
+    if name == "base" or Y0 is None:
+        return Y0
+    c = candidate(name)
+    return st._mix(Y0, scr.data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
 
 
 def deviance_of(data: Data, label: str) -> float:
@@ -158,9 +181,7 @@ def deviance_of(data: Data, label: str) -> float:
 
 def center_step(d, data: Data, J: np.ndarray, label: str, params) -> dict[float, dict[str, float]]:
     """The next re-tuning point of the base model from the runs of ``label`` at ``params`` (a chord step)."""
-    res = st.residuals(data.values[label], data.lay)
-    lo, hi = _room(d, params)
-    return _moved(d, st.linear_step(res.residual, res.se, J, data.lay, lo, hi), origin=params)
+    return _gauss_newton(d, data.values[label], data.lay, J, params)
 
 
 def with_correlation(data: Data) -> Data:
@@ -206,8 +227,6 @@ def candidate_jacobian(d, scr: Screening, name: str, strength: float, planned) -
     sensitivities ("dc:<name>:<parameter>" against "probe:<name>", both at its probe strength) mixed with the
     base model's as the observables are, linearly in strength / probe (a switch, at 1: its own). A point
     without the candidate's runs keeps the base model's derivative."""
-    if name == "base":
-        return scr.J
     c = candidate(name)
     lay = scr.data.lay
     data = collect(d, planned, lay)
@@ -215,10 +234,9 @@ def candidate_jacobian(d, scr: Screening, name: str, strength: float, planned) -
     if Yp is None:
         return scr.J
     names = [dim.name for dim in d.study.parameters.dimensions]
-    h = {case.moisture_pct: {n: step for n, _, step in d.steps(case, scr.center_params[case.moisture_pct])}
-         for case in d.cases}
+    h = _step_sizes(d, scr.center_params)[lay.block]
     Jc = st.sensitivities(Yp, [data.values.get(f"dc:{name}:{n}", np.full_like(Yp, np.nan)) for n in names],
-                          [np.array([h[d.cases[b].moisture_pct][n] for b in lay.block]) for n in names])
+                          [h[:, k] for k in range(len(names))])
     Jc = np.where(np.isfinite(Jc), Jc, scr.J)
     t = strength / c.probe
     return (1.0 - t) * scr.J + t * Jc
@@ -228,16 +246,15 @@ def refit_point(d, scr: Screening, name: str, strength: float, J: np.ndarray | N
     """Every moisture's parameters after one Gauss-Newton step of the linear model at ``strength``, from the
     re-tuned base model, with sensitivities ``J`` (default: the base model's; the base model's own refit is
     the re-tuned point itself)."""
-    lay, data = scr.data.lay, scr.data
     if name == "base":
         return scr.center_params
-    c = candidate(name)
-    Y0 = data.values.get(scr.center)
-    Y = st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
-    res = st.residuals(Y, lay)
-    lo, hi = _room(d, scr.center_params)
-    return _moved(d, st.linear_step(res.residual, res.se, scr.J if J is None else J, lay, lo, hi),
-                  origin=scr.center_params)
+    return _gauss_newton(d, _linear_model(scr, name, strength), scr.data.lay, scr.J if J is None else J,
+                         scr.center_params)
+
+
+def _to_search(dim, v: float) -> float:
+    """A parameter's value in its search scale (log or linear)."""
+    return math.log(v) if dim.scale == "log" else v
 
 
 def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = None) -> dict[float, dict[str, float]]:
@@ -245,8 +262,7 @@ def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = N
     for b, case in enumerate(d.cases):
         p = dict(origin[case.moisture_pct]) if origin else d.params(case)
         for k, dim in enumerate(d.study.parameters.dimensions):
-            u = math.log(p[dim.name]) if dim.scale == "log" else p[dim.name]
-            u += float(step[b, k])
+            u = _to_search(dim, p[dim.name]) + float(step[b, k])
             v = math.exp(u) if dim.scale == "log" else u
             p[dim.name] = float(min(max(v, dim.low), dim.high))
         out[case.moisture_pct] = p
@@ -255,9 +271,8 @@ def _moved(d, step: np.ndarray, origin: dict[float, dict[str, float]] | None = N
 
 def _search_scale(d, params) -> np.ndarray:
     """Every moisture's parameters (moistures x searched parameters) in the search scale (log or linear)."""
-    dims = d.study.parameters.dimensions
-    return np.array([[math.log(params[c.moisture_pct][dim.name]) if dim.scale == "log" else params[c.moisture_pct][dim.name]
-                      for dim in dims] for c in d.cases])
+    return np.array([[_to_search(dim, params[c.moisture_pct][dim.name]) for dim in d.study.parameters.dimensions]
+                     for c in d.cases])
 
 
 def secant_update(J: np.ndarray, dx: np.ndarray, dy: np.ndarray, lay: st.Layout,
@@ -292,21 +307,14 @@ def next_point(d, scr: Screening, name: str, step_no: int, params, strength: flo
     Y = data.values.get(f"refit:{name}:{step_no}")
     if Y is None:
         return params, J
-    if step_no == 1:
-        Y0 = data.values.get(scr.center)
-        c = None if name == "base" else candidate(name)
-        Yp = Y0 if c is None else st._mix(Y0, data.values.get(f"probe:{name}", np.full_like(Y0, np.nan)), strength / c.probe)
-    else:
-        Yp = data.values.get(f"refit:{name}:{step_no - 1}")
+    # where the step began: the linear model at the re-tuned point (step 1), else the previous step's runs
+    Yp = _linear_model(scr, name, strength) if step_no == 1 else data.values.get(f"refit:{name}:{step_no - 1}")
     if Yp is not None:
         both = np.isfinite(Y) & np.isfinite(Yp)
         dy = st._nanmean(np.where(both, Y - Yp, np.nan))
         dx = _search_scale(d, params) - _search_scale(d, scr.center_params if previous is None else previous)
-        h = np.array([[step for _, _, step in d.steps(c)] for c in d.cases])
-        J = secant_update(J, dx, dy, lay, h)
-    res = st.residuals(Y, lay)
-    lo, hi = _room(d, params)
-    return _moved(d, st.linear_step(res.residual, res.se, J, lay, lo, hi), origin=params), J
+        J = secant_update(J, dx, dy, lay, _step_sizes(d))
+    return _gauss_newton(d, Y, lay, J, params), J
 
 
 def _room(d, origin: dict[float, dict[str, float]] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -317,8 +325,8 @@ def _room(d, origin: dict[float, dict[str, float]] | None = None) -> tuple[np.nd
     for b, case in enumerate(d.cases):
         p = origin[case.moisture_pct] if origin else d.params(case)
         for k, dim in enumerate(dims):
-            u = (lambda v: math.log(v)) if dim.scale == "log" else (lambda v: v)
-            lo[b, k], hi[b, k] = u(dim.low) - u(p[dim.name]), u(dim.high) - u(p[dim.name])
+            u = _to_search(dim, p[dim.name])
+            lo[b, k], hi[b, k] = _to_search(dim, dim.low) - u, _to_search(dim, dim.high) - u
     return lo, hi
 
 
