@@ -185,7 +185,8 @@ def diagnosis_view(result: dict[str, Any]) -> dict[str, Any]:
     verdict = ("a gap beyond noise" if answer.get("gap_beyond_noise") else "no gap beyond noise overall") + "; " + (
         f"effect {answer['effect']}: " if answer.get("effect") else "no effect named: ") + str(answer.get("why", ""))
     effects = [{"name": r["effect"], "explained_pct": None if r.get("explained_share") is None else 100 * r["explained_share"],
-                "p_value": r.get("p"), "strength": r.get("strength"), "strength_interval": r.get("interval")}
+                "p_value": r.get("p"), "strength": r.get("strength"), "strength_interval": r.get("interval"),
+                "detectable": r.get("detectable_strength"), "unit": r.get("unit")}
                for r in result.get("ranking", [])]
     residuals = [{"moisture_pct": p["moisture_pct"], "normal_stress_kpa": p["normal_stress_kpa"],
                   "residual_kpa": p.get("residual"), "scatter_kpa": None if p.get("se") is None else 1.96 * p["se"]}

@@ -229,8 +229,9 @@ def render_diagnosis(result: dict[str, Any]) -> str:
     Expected keys (all but ``verdict`` optional):
 
     - ``verdict``: one sentence;
-    - ``effects``: ranked list of ``{"name", "explained_pct", "p_value", "strength", "strength_interval"}``
-      (``explained_pct``: the share of the gap the effect explains beyond re-tuning σcoh and η);
+    - ``effects``: ranked list of ``{"name", "explained_pct", "p_value", "strength", "strength_interval",
+      "detectable", "unit"}`` (``explained_pct``: the share of the gap the effect explains beyond re-tuning σcoh
+      and η; ``detectable``: the smallest |strength| the screening finds with 80 % probability);
     - ``residuals``: list of ``{"moisture_pct", "normal_stress_kpa", "residual_kpa", "scatter_kpa"}``
       (τsim − τlab at the calibrated parameters, and the half-width of the simulation's scatter band);
     - ``envelopes``: list of ``{"moisture_pct", "effect", "before": {"friction_angle_deg", "cohesion_kpa"},
@@ -240,14 +241,16 @@ def render_diagnosis(result: dict[str, Any]) -> str:
     effects = result.get("effects") or []
     if effects:
         out += ['<table class="diagnosis effects"><thead><tr><th>rank</th><th>effect</th><th>gap explained [%]</th>'
-                "<th>p</th><th>strength</th><th>interval</th></tr></thead><tbody>"]
+                "<th>p</th><th>strength</th><th>interval</th><th>detectable from |strength|</th><th>unit</th>"
+                "</tr></thead><tbody>"]
         for rank, eff in enumerate(effects, 1):
             interval = eff.get("strength_interval")
             shown = "–" if not interval else f"{format_value(interval[0])} – {format_value(interval[1])}"
             out.append(f"<tr><td>{rank}</td><td>{_e(eff.get('name', '?'))}</td>"
                        f"<td class=\"num\">{_e(format_value(eff.get('explained_pct')))}</td>"
                        f"<td class=\"num\">{_e(format_value(eff.get('p_value')))}</td>"
-                       f"<td class=\"num\">{_e(format_value(eff.get('strength')))}</td><td>{_e(shown)}</td></tr>")
+                       f"<td class=\"num\">{_e(format_value(eff.get('strength')))}</td><td>{_e(shown)}</td>"
+                       f"<td class=\"num\">{_e(format_value(eff.get('detectable')))}</td><td>{_e(eff.get('unit') or '')}</td></tr>")
         out.append("</tbody></table>")
     residuals = result.get("residuals") or []
     if residuals:

@@ -87,6 +87,78 @@ def test_screening_finds_the_effect_and_its_strength(own, power):
     assert np.mean([f[2] for f in found]) >= 0.85  # the 95 % interval covers the truth
 
 
+def test_the_detectable_strength_is_found_with_the_power_it_states():
+    # one probe moves the projected, whitened residual by L standard errors: at strength s the score is normal
+    # with mean (s / probe) L, so the strength detectable with 80 % power at level alpha is
+    # probe (z_alpha/2 + z_0.8) / L; an effect at that strength must be found about 80 % of the time
+    rng = np.random.default_rng(5)
+    alpha, probe = 0.05 / 8, 2.0
+    lengths = []
+    for _ in range(40):
+        lay, Y0, Ye, J, _ = synthetic(rng, np.zeros(18), probe=probe)
+        lengths.append(float(np.linalg.norm(st.signature_beyond_retuning(Y0, Ye, J, lay))))
+    s = st.detectable_strength(float(np.mean(lengths)), probe, alpha, one_sided=False, power=0.8)
+    assert s == pytest.approx(probe * (sps.norm.isf(alpha / 2) + sps.norm.ppf(0.8)) / np.mean(lengths))
+    found, scores = [], []
+    for _ in range(300):
+        lay, Y0, Ye, J, g = synthetic(rng, np.zeros(18), probe=probe)
+        lay = st.Layout(lay.block, lay.moisture_pct, lay.load_kpa, lay.feature, lay.lab + s * g, lay.lab_var)
+        prof = st.profile(Y0, Ye, probe, J, lay, -2 * probe, 2 * probe, grid=5)
+        found.append(prof.p_value < alpha)
+        scores.append(-prof.score_at_zero)
+    assert 0.72 <= np.mean(found) <= 0.88, np.mean(found)  # binomial sd 2.3 %
+    assert np.mean(scores) == pytest.approx(s / probe * np.mean(lengths), rel=0.1)
+
+
+def test_an_effect_that_retuning_absorbs_cannot_be_detected():
+    rng = np.random.default_rng(6)
+    lay, Y0, _, J, _ = synthetic(rng, np.zeros(18))
+    absorbed = Y0 + 2.0 + 0.1 * lay.load_kpa[:, None]  # a shift of the envelope: in J's span
+    v = st.signature_beyond_retuning(Y0, absorbed, J, lay)
+    assert np.all(v == 0.0)
+    assert st.detectable_strength(float(np.linalg.norm(v)), 1.0, 0.05, one_sided=True) == np.inf
+    # two effects the screening sees alike: one the other's double plus what re-tuning absorbs
+    g = synthetic(rng, np.zeros(18))[4]
+    a = st.signature_beyond_retuning(Y0, Y0 + g[:, None], J, lay)
+    b = st.signature_beyond_retuning(Y0, Y0 + 2.0 * g[:, None] + 1.0 + 0.05 * lay.load_kpa[:, None], J, lay)
+    assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) == pytest.approx(1.0, abs=1e-9)
+    assert np.linalg.norm(b) == pytest.approx(2.0 * np.linalg.norm(a), rel=1e-9)
+
+
+def test_fresh_samples_are_read_with_the_scatter_of_the_diagnosis_samples():
+    # one fresh sample cannot estimate its own scatter: its standard error comes from the K diagnosis samples'
+    # coefficient of variation, applied to its own mean
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.ones(3), np.zeros(3))
+    Y = np.array([[9.0, 11.0], [18.0, 22.0], [27.0, 33.0]])  # cv 0.1414 at every load
+    F = np.array([[12.0], [20.0], [35.0]])
+    assert np.all(np.isnan(st.residuals(F, lay).se))
+    assert st.residuals(F, lay, scatter_of=Y).se == pytest.approx(0.1 * np.sqrt(2) * F[:, 0])
+
+
+def _refit(model: str, in_chi2: float, fresh_chi2: float | None) -> dict:
+    def fit(x2):
+        return {"tau_kpa": [10.0 + np.sqrt(x2 / 3.0)] * 3, "se": [1.0] * 3, "deviance": x2, "mean_error_pct": 1.0}
+    return {"model": model, "in_sample": fit(in_chi2), "fresh": None if fresh_chi2 is None else fit(fresh_chi2)}
+
+
+@pytest.mark.parametrize("fresh,named", [(None, "a"), (30.0, "a"), (45.0, None), (60.0, None)])
+def test_a_refit_gain_that_the_fresh_samples_do_not_repeat_names_nothing(fresh, named):
+    from calib.diagnose import analysis
+
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.full(3, 10.0), np.zeros(3))
+    ranking = [{"effect": "a", "significant": True, "score_stat": 12.0, "p": 0.0005, "strength": 1.0, "unit": "on",
+                "interval": [0.5, 1.5]}]
+    # the base model's refit: X2 50 in sample and on the fresh samples; the effect's: 30 in sample (a gain of 20)
+    refits = [_refit("base", 50.0, None if fresh is None else 45.0), _refit("a", 30.0, fresh)]
+    effect, confirmed, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
+    assert effect == named and confirmed is (named is not None)
+    assert refits[1]["chi2_gain"] == pytest.approx(20.0)
+    if fresh is not None:
+        assert refits[1]["fresh_chi2_gain"] == pytest.approx(45.0 - fresh)
+    if named is None:
+        assert why.startswith("no effect confirmed")
+
+
 def test_a_switch_is_not_significant_for_a_gap_that_asks_for_it_with_the_wrong_sign():
     # a switch's strength runs from 0 (off) up: the test is one-sided; a gap of the opposite sign is not explained
     rng = np.random.default_rng(4)

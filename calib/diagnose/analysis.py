@@ -212,9 +212,41 @@ def screen(d, planned, center: str, center_params) -> Screening:
         notes = []
         if np.sum(np.isfinite(sig)) < lay.size:
             notes.append(f"{lay.size - int(np.sum(np.isfinite(sig)))} of {lay.size} points without probe runs")
-        rankings.append(st.Ranking(c.name, c.kind, c.unit, prof, sig, se, notes))
+        rankings.append(st.Ranking(c.name, c.kind, c.unit, prof, sig, se, notes,
+                                   st.signature_beyond_retuning(Y0, Ye, J, lay)))
     rankings.sort(key=lambda r: (r.profile.p_value, -r.profile.delta))
     return Screening(data, J, center, center_params, base, x2, dof, rankings, 0.05 / max(len(d.candidates), 1))
+
+
+#: the power at which :func:`detectability` states the smallest detectable strength
+DETECT_POWER = 0.8
+
+
+def detectability(scr: Screening) -> dict[str, Any]:
+    """What this diagnosis could have seen: per effect, how many standard errors one probe moves the residual
+    beyond re-tuning, the smallest strength the screening finds with probability DETECT_POWER at its own level
+    (Bonferroni), and the effect it is most alike (the cosine of their signatures beyond re-tuning: near 1, the
+    screening cannot tell the two apart); the whole matrix of cosines. The linear model of the screening: a
+    strength beyond MAX_PROBES probes is extrapolated."""
+    names = [r.name for r in scr.rankings]
+    V = np.array([r.beyond if r.beyond is not None else np.zeros(scr.data.lay.size) for r in scr.rankings])
+    length = np.sqrt(np.sum(V ** 2, axis=1)) if V.size else np.zeros(0)
+    unit = V / np.where(length > 0, length, 1.0)[:, None] if V.size else V
+    cos = unit @ unit.T if V.size else np.zeros((0, 0))
+    by_effect = {}
+    for i, r in enumerate(scr.rankings):
+        c = candidate(r.name)
+        mds = st.detectable_strength(float(length[i]), c.probe, scr.threshold_p, r.profile.side != 0, DETECT_POWER)
+        others = [j for j in range(len(names)) if j != i and length[j] > 0]
+        alike = max(others, key=lambda j: abs(cos[i, j])) if length[i] > 0 and others else None
+        by_effect[r.name] = {
+            "per_probe_se": float(length[i]),
+            "detectable_strength": _num(mds),
+            "detectable_probes": _num(mds / abs(c.probe)),
+            "most_alike": None if alike is None else {"effect": names[alike], "cosine": float(cos[i, alike])},
+        }
+    return {"power": DETECT_POWER, "alpha": scr.threshold_p, "effects": names,
+            "cosine": [[float(v) for v in row] for row in cos], "by_effect": by_effect}
 
 
 def refit_strength(rank: st.Ranking) -> float:
@@ -337,10 +369,11 @@ def _errors(mean: np.ndarray, lay: st.Layout) -> np.ndarray:
     return np.where(tau, 100.0 * np.abs(mean - lay.lab) / lab, np.nan)
 
 
-def _fit_stats(Y: np.ndarray | None, lay: st.Layout) -> dict[str, Any] | None:
+def _fit_stats(Y: np.ndarray | None, lay: st.Layout, scatter_of: np.ndarray | None = None) -> dict[str, Any] | None:
+    """The fit of runs ``Y`` (points x samples) to the lab; one sample's scatter from ``Y`` or ``scatter_of``."""
     if Y is None or not np.isfinite(Y).any():
         return None
-    res = st.residuals(Y, lay)
+    res = st.residuals(Y, lay, scatter_of)
     ok = np.isfinite(res.residual) & (res.se > 0)
     err = _errors(res.mean, lay)
     tau = lay.rows(st.TAU) & np.isfinite(err)
@@ -449,6 +482,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
     p_gap = float(sps.chi2.sf(scr.chi2, scr.dof)) if scr.dof > 0 else None
 
     ranking = []
+    sensitivity = detectability(scr)
     for r in scr.rankings:
         lo, hi, lo_edge, hi_edge = r.profile.interval()
         ranking.append({
@@ -459,59 +493,10 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
             "explained_share": max(scr.chi2 - r.profile.chi2_min, 0.0) / scr.chi2 if scr.chi2 > 0 else None,
             "signature": [_num(v) for v in r.signature], "signature_se": [_num(v) for v in r.signature_se],
             "notes": r.notes,
+            **sensitivity["by_effect"][r.name],
         })
-    # the answer: screening first (the score test, calibrated against the scatter, its own runs' too), then the
-    # refit confirms on real runs: a candidate is named when its refit lowers X2 (one yardstick for both, see
-    # common_chi2) against the re-tuned base model's refit by more than its strength costs (CONFIRM_GAIN); the
-    # screening's linear model only ranks them
-    base_refit = next((f for f in refits if f["model"] == "base"), None)
-    effect, why, confirmed = None, "", None
+    effect, confirmed, why = answer(ranking, refits, lay, scr.threshold_p)
     top = ranking[0] if ranking else None
-    for f in refits:
-        if f["model"] != "base" and base_refit is not None and f["in_sample"] and base_refit["in_sample"]:
-            f["deviance_gain"] = base_refit["in_sample"]["deviance"] - f["in_sample"]["deviance"]
-            both = common_chi2(base_refit["in_sample"], f["in_sample"], scr.data.lay)
-            if both is not None:
-                # the gap that is not noise: X2 beyond its expectation (one per point), before and after
-                f["common_chi2"] = {"base": both[0], "effect": both[1], "points": both[2]}
-                f["chi2_gain"] = both[0] - both[1]
-    if top is not None and top["significant"]:
-        significant = {r["effect"] for r in ranking if r["significant"]}
-        gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in significant and f.get("chi2_gain") is not None}
-        passed = {k: v for k, v in gains.items() if v > CONFIRM_GAIN}
-
-        def screened(r: dict) -> str:
-            return (f"{r['effect']} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
-                    f"{scr.threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
-                    f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
-
-        def shrink(name: str) -> str:
-            fit = next(f for f in refits if f["model"] == name)
-            b, a = base_refit["in_sample"]["mean_error_pct"], fit["in_sample"]["mean_error_pct"]
-            return f"tau error {b:.2f} -> {a:.2f} % in sample"
-
-        if passed:
-            effect, confirmed = max(passed, key=passed.get), True
-            why = (f"{screened(next(r for r in ranking if r['effect'] == effect))}; its refit on real runs lowers "
-                   f"X2 by {passed[effect]:.1f} (more than {CONFIRM_GAIN:.2f}, the price of its strength): "
-                   f"{shrink(effect)}")
-            if len(gains) > 1:
-                why += "; of the significant candidates refitted (X2 lower by " + ", ".join(
-                    f"{k}: {v:+.1f}" for k, v in gains.items()) + ") its refit fits best"
-        elif gains:
-            confirmed = False
-            best = max(gains, key=gains.get)
-            why = (f"no effect confirmed: the screening's best, {screened(top)}, but no significant candidate's refit "
-                   f"on real runs lowers X2 by more than {CONFIRM_GAIN:.2f} ("
-                   + ", ".join(f"{k}: {v:+.1f}" for k, v in gains.items())
-                   + f"; {best}: {shrink(best)}): the screening's linear model or the runs' scatter; more samples "
-                     f"(--replicates) or refit steps (--budget) would tell")
-        else:
-            effect, confirmed = top["effect"], False
-            why = f"{screened(top)}; screening only, not confirmed by a refit (--budget 0, or its refit runs failed)"
-    elif top is not None:
-        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, explains X2 "
-               f"{top['score_stat']:.1f} (p = {top['p']:.2g}; needs p < {scr.threshold_p:.2g})")
     gap = p_gap is not None and p_gap < 0.05
     return {
         "study": d.study.name,
@@ -531,10 +516,97 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
                 "envelope": env, "trends": trends,
                 "base_fit": _fit_stats(Y0, lay)},
         "ranking": ranking,
+        "detectability": {k: v for k, v in sensitivity.items() if k != "by_effect"},
         "refits": refits,
         "answer": {"gap_beyond_noise": gap, "effect": effect, "confirmed": confirmed,
                    "screened": top["effect"] if top is not None and top["significant"] else None, "why": why},
     }
+
+
+def refit_gains(refits: list[dict[str, Any]], lay: st.Layout) -> None:
+    """Each effect's refit against the base model's, on one yardstick (:func:`common_chi2`): in sample
+    ("chi2_gain", "common_chi2") and on the fresh samples ("fresh_chi2_gain", "fresh_common_chi2"), in place."""
+    base_refit = next((f for f in refits if f["model"] == "base"), None)
+    for f in refits:
+        if f["model"] == "base" or base_refit is None:
+            continue
+        for where, key in (("in_sample", "chi2_gain"), ("fresh", "fresh_chi2_gain")):
+            if not (f.get(where) and base_refit.get(where)):
+                continue
+            if where == "in_sample":
+                f["deviance_gain"] = base_refit[where]["deviance"] - f[where]["deviance"]
+            both = common_chi2(base_refit[where], f[where], lay)
+            if both is not None:
+                # the gap that is not noise: X2 beyond its expectation (one per point), before and after
+                f["common_chi2" if where == "in_sample" else "fresh_common_chi2"] = {
+                    "base": both[0], "effect": both[1], "points": both[2]}
+                f[key] = both[0] - both[1]
+
+
+def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.Layout,
+           threshold_p: float) -> tuple[str | None, bool | None, str]:
+    """(the effect named or None, whether a refit confirmed it, why), from the ranked screening (summarise's
+    entries) and the refits (:func:`refit_summary`'s, their gains added by :func:`refit_gains`).
+
+    Screening first (the score test, calibrated against the scatter, its own runs' too), then the refit confirms
+    on real runs: a significant candidate is named when its refit lowers X2 (one yardstick for both, see
+    common_chi2) against the re-tuned base model's refit by more than its strength costs (CONFIRM_GAIN) on the K
+    samples, and does not raise it on the H fresh ones (held out: the screening chose the candidate on the K
+    samples' residual, so their gain is biased upwards, the fresh samples' is not; it is also far noisier, so it
+    vetoes, it does not rank); of those, the one whose refit lowers X2 most is named. The screening's linear
+    model only ranks them."""
+    refit_gains(refits, lay)
+    base_refit = next((f for f in refits if f["model"] == "base"), None)
+    top = ranking[0] if ranking else None
+    if top is None:
+        return None, None, ""
+    if not top["significant"]:
+        why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, explains X2 "
+               f"{top['score_stat']:.1f} (p = {top['p']:.2g}; needs p < {threshold_p:.2g})")
+        seen = [r for r in ranking if r.get("detectable_strength") is not None]
+        if seen:
+            why += (f"; this diagnosis would have found (with probability {DETECT_POWER:.0%}) "
+                    + ", ".join(f"{r['effect']} from |strength| {r['detectable_strength']:.3g} {r['unit']}"
+                                for r in seen))
+        return None, None, why
+    significant = {r["effect"] for r in ranking if r["significant"]}
+    gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in significant and f.get("chi2_gain") is not None}
+    held = {f["model"]: f.get("fresh_chi2_gain") for f in refits if f["model"] in gains}
+    passed = {k: v for k, v in gains.items() if v > CONFIRM_GAIN and (held[k] is None or held[k] > 0)}
+
+    def screened(r: dict) -> str:
+        return (f"{r['effect']} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
+                f"{threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
+                f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
+
+    def shrink(name: str) -> str:
+        fit = next(f for f in refits if f["model"] == name)
+        b, a = base_refit["in_sample"]["mean_error_pct"], fit["in_sample"]["mean_error_pct"]
+        return f"tau error {b:.2f} -> {a:.2f} % in sample"
+
+    def table() -> str:
+        return ", ".join(f"{k}: {v:+.1f}" + ("" if held[k] is None else f" ({held[k]:+.1f} fresh)")
+                         for k, v in gains.items())
+
+    if passed:
+        effect = max(passed, key=passed.get)
+        why = (f"{screened(next(r for r in ranking if r['effect'] == effect))}; its refit on real runs lowers "
+               f"X2 by {passed[effect]:.1f} (more than {CONFIRM_GAIN:.2f}, the price of its strength)"
+               + ("" if held[effect] is None else f" and by {held[effect]:.1f} on the fresh samples (held out)")
+               + f": {shrink(effect)}")
+        if len(gains) > 1:
+            why += f"; of the significant candidates refitted (X2 lower by {table()}) its refit fits best"
+        return effect, True, why
+    if gains:
+        best = max(gains, key=gains.get)
+        return None, False, (
+            f"no effect confirmed: the screening's best, {screened(top)}, but no significant candidate's refit on "
+            f"real runs lowers X2 by more than {CONFIRM_GAIN:.2f} on the diagnosis samples without raising it on "
+            f"the fresh ones (X2 lower by {table()}; {best}: {shrink(best)}): the screening's linear model, the "
+            f"runs' scatter or a gain the fresh samples do not repeat; more samples (--replicates, --fresh) or "
+            f"refit steps (--budget) would tell")
+    return top["effect"], False, (f"{screened(top)}; screening only, not confirmed by a refit (--budget 0, or its "
+                                  f"refit runs failed)")
 
 
 def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no: int, planned) -> dict[str, Any]:
@@ -554,11 +626,12 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
         "model": name, "strength": strength, "step": step_no,
         "params": {str(k): v for k, v in params.items()},
         "in_sample": _fit_stats(Y, lay),
-        "fresh": _fit_stats(F, lay),
+        # the fresh samples are too few to estimate their own scatter (H may be 1): the K samples' scatter
+        "fresh": _fit_stats(F, lay, scatter_of=Y if Y is not None and np.isfinite(Y).any() else None),
         "leave_one_load_out": {"error_pct": [_num(v) for v in lolo],
                                "mean_abs_error_pct": float(np.mean(np.abs(lolo[tau]))) if tau.any() else None},
     }
 
 
-__all__ = ["Screening", "candidate_jacobian", "center_step", "collect", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
-           "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]
+__all__ = ["Screening", "answer", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
+           "refit_gains", "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]

@@ -37,17 +37,30 @@ def table(result: dict[str, Any]) -> list[str]:
             lines.append(f"  trend {k}: {t['slope']:+.3g} +- {t['se']:.2g} (p = {t['p']:.2g})")
     lines.append("ranking (score statistic beyond re-tuning sigma_coh and eta, chi-square 1 without the effect; "
                  "* significant: p below the Bonferroni threshold):")
-    lines.append(f"  {'effect':28s} {'score':>7s} {'p':>9s} {'strength':>9s} {'95 % interval':>20s}")
+    det = result.get("detectability") or {}
+    lines.append(f"  {'effect':28s} {'score':>7s} {'p':>9s} {'strength':>9s} {'95 % interval':>20s} "
+                 f"{'detectable':>10s}  most alike (cosine)")
     for r in result["ranking"]:
         lo, hi = r["interval"]
-        mark = " *" if r["significant"] else ""
+        mark = " *" if r["significant"] else " "
+        alike = r.get("most_alike")
         lines.append(f"  {r['effect']:28s} {r['score_stat']:7.2f} {r['p']:9.2g} {r['strength']:9.3g} "
-                     f"{'[' + format(lo, '.3g') + ', ' + format(hi, '.3g') + ']':>20s} {r['unit']}{mark}")
+                     f"{'[' + format(lo, '.3g') + ', ' + format(hi, '.3g') + ']':>20s} "
+                     f"{_f(r.get('detectable_strength'), '.3g'):>10s} {r['unit']:6s}{mark} "
+                     + ("" if alike is None else f"{alike['effect']} ({alike['cosine']:+.2f})"))
+    if det:
+        lines.append(f"  detectable: the smallest |strength| the screening finds with probability {det['power']:.0%} at "
+                     f"p < {det['alpha']:.2g} (from one probe's signature beyond re-tuning against the scatter); "
+                     f"most alike: the effect whose signature beyond re-tuning is closest (cosine near +-1: the "
+                     f"screening cannot tell them apart)")
     for f in result["refits"]:
         ins, fr, lo = f["in_sample"] or {}, f["fresh"] or {}, f["leave_one_load_out"]
         lines.append(f"refit {f['model']} (strength {f['strength']:.3g}): in sample {_f(ins.get('mean_error_pct'))} % "
                      f"(X2 {_f(ins.get('chi2'), '.1f')}), fresh samples {_f(fr.get('mean_error_pct'))} % "
-                     f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %")
+                     f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %"
+                     + ("" if f.get("chi2_gain") is None else
+                        f"; X2 lower than the base model's refit by {f['chi2_gain']:.1f} in sample, "
+                        f"{_f(f.get('fresh_chi2_gain'), '.1f')} on the fresh samples"))
     a = result["answer"]
     named = "no effect named" if not a["effect"] else (
         f"effect {a['effect']}" + ("" if a.get("confirmed") else " (screening only, not confirmed by a refit)"))

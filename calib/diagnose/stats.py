@@ -42,6 +42,7 @@ the linear model is trusted.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,7 +78,7 @@ class Layout:
         return np.array([f == feature for f in self.feature])
 
 
-def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
+def pooled_variance(Y: np.ndarray, lay: Layout, at: np.ndarray | None = None) -> np.ndarray:
     """Variance of one sample's value at each point, pooled over every point of its feature.
 
     tau: a common coefficient of variation (sd proportional to the mean);
@@ -85,7 +86,9 @@ def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
     gives the estimate (points x (samples - 1)) degrees of freedom: with 4
     samples a point's own variance has 3, and a test whitened by it has tails
     far heavier than the chi-square it is read against. A feature without
-    two samples anywhere: NaN.
+    two samples anywhere: NaN. ``at``: the means that tau's coefficient of
+    variation applies to (default: Y's own), for values of other samples
+    (fresh ones) that Y's samples estimate the scatter of.
     """
     n = np.sum(np.isfinite(Y), axis=1)
     mean = _nanmean(Y)
@@ -102,7 +105,7 @@ def pooled_variance(Y: np.ndarray, lay: Layout) -> np.ndarray:
         w = n[use] - 1.0
         if f == TAU:
             cv2 = np.sum(w * var[use] / np.maximum(mean[use] ** 2, 1e-300)) / np.sum(w)
-            out[g] = cv2 * mean[g] ** 2
+            out[g] = cv2 * (mean if at is None else at)[g] ** 2
         else:
             out[g] = np.sum(w * var[use]) / np.sum(w)
     return out
@@ -128,10 +131,12 @@ class Residuals:
         return self.residual / self.se
 
 
-def residuals(Y: np.ndarray, lay: Layout) -> Residuals:
+def residuals(Y: np.ndarray, lay: Layout, scatter_of: np.ndarray | None = None) -> Residuals:
+    """The gap of ``Y``'s mean; one sample's variance pooled from ``Y``, or from ``scatter_of`` (other runs of the
+    same model on other samples: K samples estimate it for H fresh ones, which may be too few, even one)."""
     mean = _nanmean(Y)
     n = np.sum(np.isfinite(Y), axis=1)
-    var1 = pooled_variance(Y, lay)
+    var1 = pooled_variance(Y, lay) if scatter_of is None else pooled_variance(scatter_of, lay, at=mean)
     n_lab = np.asarray(lay.lab_samples, float)
     like_sim = np.where(n_lab > 0, var1 / np.where(n_lab > 0, n_lab, 1.0), 0.0)
     se = np.sqrt(var1 / np.maximum(n, 1) + lay.lab_var + like_sim)
@@ -305,8 +310,11 @@ def _regression_on_mixture(M: np.ndarray, D: np.ndarray, var1: np.ndarray, lay: 
     return out
 
 
-def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, keep: np.ndarray | None):
-    """(numerator, denominator, X2, degrees of freedom) of the decorrelated score at t probes (see :func:`profile`)."""
+def _projected(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout,
+               keep: np.ndarray | None) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], float, int]:
+    """Per moisture (the points used, the signature, the residual), the signature's squared whitened length
+    before projection, and the degrees of freedom, at t probes (see :func:`profile`): the decorrelated signature
+    and the residual of M = A + t (B - A), whitened and projected off J per moisture."""
     D = B - A
     M = A + t * D
     res = residuals(M, lay)
@@ -318,8 +326,8 @@ def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, k
     ok = np.isfinite(res.residual) & np.isfinite(res.se) & (res.se > 0) & np.isfinite(d) & np.all(np.isfinite(J), axis=1)
     if keep is not None:
         ok &= keep
-    num = den = raw = x2 = 0.0
-    dof = 0
+    out = []
+    raw, dof = 0.0, 0
     for rows in lay.blocks:
         rows = rows[ok[rows]]
         if rows.size == 0:
@@ -329,12 +337,49 @@ def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, k
         raw += float(delta @ delta)
         (rho, delta), rank = _off_span(w(J[rows]), w(res.residual[rows]), delta)
         dof += rows.size - rank
+        out.append((rows, delta, rho))
+    return out, raw, dof
+
+
+def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, keep: np.ndarray | None):
+    """(numerator, denominator, X2, degrees of freedom) of the decorrelated score at t probes (see :func:`profile`)."""
+    blocks, raw, dof = _projected(A, B, t, J, lay, keep)
+    num = den = x2 = 0.0
+    for _, delta, rho in blocks:
         num += float(delta @ rho)
         den += float(delta @ delta)
         x2 += float(rho @ rho)
     if den <= 1e-9 * raw:  # the signature lies in J's span (to rounding): re-tuning absorbs it, the score is undefined
         num = den = 0.0
     return num, den, x2, dof
+
+
+def signature_beyond_retuning(Y0: np.ndarray, Ye: np.ndarray, J: np.ndarray, lay: Layout,
+                              keep: np.ndarray | None = None) -> np.ndarray:
+    """What one probe of an effect (runs ``Ye`` on the samples of ``Y0``) changes beyond what re-tuning absorbs:
+    its decorrelated signature, whitened (in standard errors of the residual) and projected off J per moisture,
+    at every point (0 where either has no run, so that two effects' vectors line up). Its length is the mean of
+    the score at one probe; the cosine of two effects' vectors, how alike the screening sees them."""
+    both = np.isfinite(Y0) & np.isfinite(Ye)
+    blocks, raw, _ = _projected(np.where(both, Y0, np.nan), np.where(both, Ye, np.nan), 0.0, J, lay, keep)
+    out = np.zeros(lay.size)
+    for rows, delta, _ in blocks:
+        out[rows] = delta
+    if float(out @ out) <= 1e-9 * raw:  # it lies in J's span (to rounding): re-tuning absorbs it
+        out[:] = 0.0
+    return out
+
+
+def detectable_strength(length_per_probe: float, probe: float, alpha: float, one_sided: bool,
+                        power: float = 0.8) -> float:
+    """The smallest strength the score test finds with probability ``power`` at level ``alpha``, when one probe
+    moves the projected, whitened residual by ``length_per_probe`` standard errors: the score is then normal
+    with mean (strength / probe) x length and sd 1, so the strength is |probe| (z_crit + z_power) / length
+    (z_crit: of alpha, or of alpha / 2 two-sided). Infinite where re-tuning absorbs the effect (length 0)."""
+    if not length_per_probe > 0:
+        return math.inf
+    z_crit = float(sps.norm.isf(alpha if one_sided else alpha / 2.0))
+    return abs(probe) * (z_crit + float(sps.norm.ppf(power))) / length_per_probe
 
 
 def profile(Y0: np.ndarray, Ye: np.ndarray, probe: float, J: np.ndarray, lay: Layout, low: float, high: float,
@@ -490,6 +535,8 @@ class Ranking:
     signature: np.ndarray  # d mean / d strength at each point
     signature_se: np.ndarray
     notes: list[str] = field(default_factory=list)
+    #: one probe's signature beyond re-tuning, in standard errors (:func:`signature_beyond_retuning`)
+    beyond: np.ndarray | None = None
 
 
 __all__ = [
@@ -500,6 +547,7 @@ __all__ = [
     "Residuals",
     "TAU",
     "chi2",
+    "detectable_strength",
     "envelope_per_sample",
     "leave_one_load_out",
     "linear_step",
@@ -508,5 +556,6 @@ __all__ = [
     "profile",
     "residuals",
     "sensitivities",
+    "signature_beyond_retuning",
     "weighted_trend",
 ]
