@@ -22,6 +22,40 @@ from calib.diagnose.library import candidate
 from calib.shear import Packing, ShearResult
 
 
+#: three of the paper's moisture contents [%]: particle density [kg/m3], particle friction angle [deg], time step [us]
+PAPER_MOISTURES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410, 37.5, 5.0)}
+
+
+def study_doc(name: str, moistures: Mapping[float, tuple[float, float, float]], lab: Mapping[str, Any], storage: str,
+              *, fidelity: str = "smoke", budget: int = 8, replicates: int | None = None) -> dict[str, Any]:
+    """A twin's study (as a study file's dict): the paper's hulled millet and shear box on the in-house engine,
+    ``moistures`` (moisture -> density, friction angle, time step, as :data:`PAPER_MOISTURES`) whose entries
+    ``lab`` completes (``points``, or ``curves`` beside them), searched over sigma_coh 2-200 kPa (log) and eta
+    0-0.15 with ``budget`` trials (4 of them a Latin hypercube), on two local workers."""
+    rows = [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi, "timestep_us": dt}
+            for m, (rho, phi, dt) in moistures.items()]
+    points = lab.get("points")
+    backend = {"name": "dem", "fidelity": {"preset": fidelity, "deposit_unbalanced": 1e-2}, "timestep": "fidelity",
+               "timeout_s": 900, "seed": 0}
+    if replicates is not None:
+        backend["replicates"] = replicates
+    return {
+        "name": name,
+        "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2,
+                     "alpha_kr": 2.0, "alpha_ktw": 2.0},
+        "wall": {"density_kg_m3": 7750, "young_pa": 200e9, "stiffness_ratio": 0.3, "friction_deg": 40.1},
+        "apparatus": {"length_mm": 60, "width_mm": 60, "lower_height_mm": 15, "upper_height_mm": 15, "damping": 0.5},
+        "lab": ({"moistures": [dict(r, points=[dict(p) for p in points]) for r in rows]} if points is not None
+                else {"moistures": rows, **{k: v for k, v in lab.items()}}),
+        "parameters": {"cohesion_pa": {"low": 2e3, "high": 2e5, "scale": "log"}, "eta": {"low": 0.0, "high": 0.15}},
+        "objective": "mean",
+        "optimizer": {"initial_points": 4, "budget": budget, "seed": 0, "batch_size": 2},
+        "backend": backend,
+        "executor": {"kind": "local", "workers": 2},
+        "storage": storage,
+    }
+
+
 def lab_curves(base, params: Mapping[float, Mapping[str, float]], effect: str | None, strength: float, seed: int,
                executor, *, engine: str = "dem", cache: Path | None = None, timeout_s: float = 1800) -> list[dict[str, Any]]:
     """Run one lab test per moisture and load of ``base`` (a Study) at ``params`` with ``effect`` at ``strength``,
@@ -120,4 +154,4 @@ def write_curves(path: Path, curves: list[dict[str, Any]] | list[list[dict[str, 
                                + [f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
 
 
-__all__ = ["lab_curves", "mean_curves", "write_curves"]
+__all__ = ["PAPER_MOISTURES", "lab_curves", "mean_curves", "study_doc", "write_curves"]
