@@ -214,7 +214,7 @@ def cmd_diagnose(args) -> int:
     if args.effects is not None:
         effects = tuple(e.strip() for e in args.effects.split(",") if e.strip())
     opts = Options(effects=effects, replicates=args.replicates, fresh=args.fresh, budget=args.refit_budget,
-                   lab_cv_pct=args.lab_cv, lab_samples=args.lab_samples)
+                   lab_cv_pct=args.lab_cv, lab_samples=args.lab_samples, refit=args.refit)
     check_options(study, opts)  # bad options are refused before the store is opened
     probe, _ = open_results(study)  # read-only: no store, a changed spec or no study is refused before any work
     probe.close()
@@ -390,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--fresh", type=int, default=2, help="further fresh samples for the refits' held-out check (default 2)")
     sp.add_argument("--budget", type=int, default=1, dest="refit_budget",
                     help="refit steps per refitted model (default 1; 0: screening only)")
+    sp.add_argument("--refit", default="significant", metavar="WHICH",
+                    help="significant (default): refit the screening's top candidate and the next significant ones; "
+                         "all: refit every candidate with its own sensitivities and name by the refits alone "
+                         "(a likelihood-ratio test at the screening's Bonferroni level; about twice the runs)")
     sp.add_argument("--lab-cv", type=float, default=0.0, metavar="PCT",
                     help="the lab's relative standard error of tau_max [%%] (default 0: the lab values taken as exact)")
     sp.add_argument("--lab-samples", type=float, default=0.0, metavar="N",

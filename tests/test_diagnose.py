@@ -159,6 +159,21 @@ def test_a_refit_gain_that_the_fresh_samples_do_not_repeat_names_nothing(fresh, 
         assert why.startswith("no effect confirmed")
 
 
+@pytest.mark.parametrize("in_chi2,every,named", [(30.0, False, None), (30.0, True, "a"), (44.0, True, None)])
+def test_with_every_candidate_refitted_the_refit_alone_names_at_the_bonferroni_price(in_chi2, every, named):
+    # a candidate the screening did not find significant: named only where every candidate is refitted, and then
+    # only for an X2 gain beyond chi-square 1's point at the screening's level (0.05 / 8: 7.48), not 3.84
+    from calib.diagnose import analysis
+
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.full(3, 10.0), np.zeros(3))
+    ranking = [{"effect": "a", "significant": False, "score_stat": 2.0, "p": 0.08, "strength": 1.0, "unit": "on",
+                "interval": [0.0, 1.5]}]
+    refits = [_refit("base", 50.0, 45.0), _refit("a", in_chi2, 40.0)]
+    effect, confirmed, why = analysis.answer(ranking, refits, lay, 0.05 / 8, every=every)
+    assert effect == named, why
+    assert confirmed is (True if named else (False if every else None))
+
+
 def test_a_switch_is_not_significant_for_a_gap_that_asks_for_it_with_the_wrong_sign():
     # a switch's strength runs from 0 (off) up: the test is one-sided; a gap of the opposite sign is not explained
     rng = np.random.default_rng(4)
@@ -445,6 +460,7 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path):
         (("--effects", "wall_frict"), ["unknown effect 'wall_frict'", "did you mean 'wall_friction'?"]),
         (("--effects", "consolidation_cohesion"), ["backend 'analytic' cannot model 'consolidation_cohesion'"]),
         (("--budget", "-1"), ["--budget -1"]),
+        (("--refit", "everything"), ["--refit everything", "significant, all"]),
         (("--lab-cv", "nan"), ["--lab-cv"]),
         (("-o", str(tmp_path / "no" / "such")), ["-o", "does not exist"]),
     ):

@@ -48,7 +48,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         loads = sum(len(c.points) for c in d.cases)
         per_set = k * loads
         ndim = len(study.parameters.dimensions)
-        top = min(opts.top, len(d.candidates))
+        top = len(d.candidates) if opts.refit == "all" else min(opts.top, len(d.candidates))
         refit_runs = ((1 + top) * opts.budget * (k + h) * loads + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
@@ -86,7 +86,10 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         scr = analysis.screen(d, planned, center, center_params)
         models = ["base"]
         ranks = scr.rankings
-        if ranks and opts.budget > 0:  # the top candidate, and the next significant ones up to opts.top in all
+        every = opts.refit == "all"
+        if ranks and opts.budget > 0 and every:  # every candidate, in the screening's order
+            models += [r.name for r in ranks]
+        elif ranks and opts.budget > 0:  # the top candidate, and the next significant ones up to opts.top in all
             models.append(ranks[0].name)
             models += [r.name for r in ranks[1:opts.top] if r.profile.p_value < scr.threshold_p]
         refits = []
@@ -96,7 +99,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 strength = 0.0 if rank is None else analysis.refit_strength(rank)
                 J = scr.J
                 # the candidate's own sensitivities where its refit can name it (a significant candidate)
-                if rank is not None and rank.profile.p_value < scr.threshold_p:
+                if rank is not None and (every or rank.profile.p_value < scr.threshold_p):
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")

@@ -495,14 +495,14 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
             "notes": r.notes,
             **sensitivity["by_effect"][r.name],
         })
-    effect, confirmed, why = answer(ranking, refits, lay, scr.threshold_p)
+    effect, confirmed, why = answer(ranking, refits, lay, scr.threshold_p, every=d.opts.refit == "all")
     top = ranking[0] if ranking else None
     gap = p_gap is not None and p_gap < 0.05
     return {
         "study": d.study.name,
         "backend": d.study.backend.name,
         "fidelity": d.study.fidelity.name,
-        "options": {"replicates": d.opts.replicates, "fresh": d.opts.fresh, "budget": d.opts.budget,
+        "options": {"replicates": d.opts.replicates, "fresh": d.opts.fresh, "budget": d.opts.budget, "refit": d.opts.refit,
                     "lab_cv_pct": d.opts.lab_cv_pct, "lab_samples": d.opts.lab_samples,
                     "lab_repeats": sorted({len(p.curves) for c in data.cases for p in c.points}), "alpha": d.opts.alpha,
                     "effects": [c.name for c in d.candidates]},
@@ -544,7 +544,7 @@ def refit_gains(refits: list[dict[str, Any]], lay: st.Layout) -> None:
 
 
 def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.Layout,
-           threshold_p: float) -> tuple[str | None, bool | None, str]:
+           threshold_p: float, every: bool = False) -> tuple[str | None, bool | None, str]:
     """(the effect named or None, whether a refit confirmed it, why), from the ranked screening (summarise's
     entries) and the refits (:func:`refit_summary`'s, their gains added by :func:`refit_gains`).
 
@@ -554,13 +554,22 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
     samples, and does not raise it on the H fresh ones (held out: the screening chose the candidate on the K
     samples' residual, so their gain is biased upwards, the fresh samples' is not; it is also far noisier, so it
     vetoes, it does not rank); of those, the one whose refit lowers X2 most is named. The screening's linear
-    model only ranks them."""
+    model only ranks them.
+
+    ``every`` (every candidate refitted, `--refit all`): the screening's significance is not asked for; a
+    candidate's refit must lower X2 by more than chi-square 1's point at the screening's Bonferroni level
+    (``threshold_p``: the likelihood-ratio test of its strength, paid for every candidate tried), and not raise it
+    on the fresh samples. The score test is a local test: where the calibration has absorbed an effect far from
+    the truth (a switch), the effect's signature at the re-tuned point need not be what separates the data from
+    the model, and only a refit tells."""
     refit_gains(refits, lay)
     base_refit = next((f for f in refits if f["model"] == "base"), None)
     top = ranking[0] if ranking else None
     if top is None:
         return None, None, ""
-    if not top["significant"]:
+    price = float(sps.chi2.isf(threshold_p, 1)) if every else CONFIRM_GAIN
+    tried = {f["model"] for f in refits if f["model"] != "base" and f.get("chi2_gain") is not None}
+    if not top["significant"] and not (every and tried):
         why = (f"no effect in the library explains the gap beyond noise: the best, {top['effect']}, explains X2 "
                f"{top['score_stat']:.1f} (p = {top['p']:.2g}; needs p < {threshold_p:.2g})")
         seen = [r for r in ranking if r.get("detectable_strength") is not None]
@@ -569,15 +578,15 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
                     + ", ".join(f"{r['effect']} from |strength| {r['detectable_strength']:.3g} {r['unit']}"
                                 for r in seen))
         return None, None, why
-    significant = {r["effect"] for r in ranking if r["significant"]}
-    gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in significant and f.get("chi2_gain") is not None}
+    eligible = tried if every else {r["effect"] for r in ranking if r["significant"]}
+    gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in eligible and f.get("chi2_gain") is not None}
     held = {f["model"]: f.get("fresh_chi2_gain") for f in refits if f["model"] in gains}
-    passed = {k: v for k, v in gains.items() if v > CONFIRM_GAIN and (held[k] is None or held[k] > 0)}
+    passed = {k: v for k, v in gains.items() if v > price and (held[k] is None or held[k] > 0)}
 
     def screened(r: dict) -> str:
-        return (f"{r['effect']} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, below "
-                f"{threshold_p:.2g}), at strength {r['strength']:.3g} {r['unit']} "
-                f"[{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
+        return (f"{r['effect']} explains X2 {r['score_stat']:.1f} beyond re-tuning (p = {r['p']:.2g}, "
+                f"{'below' if r['significant'] else 'not below'} {threshold_p:.2g}), at strength {r['strength']:.3g} "
+                f"{r['unit']} [{r['interval'][0]:.3g}, {r['interval'][1]:.3g}]")
 
     def shrink(name: str) -> str:
         fit = next(f for f in refits if f["model"] == name)
@@ -591,17 +600,20 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
     if passed:
         effect = max(passed, key=passed.get)
         why = (f"{screened(next(r for r in ranking if r['effect'] == effect))}; its refit on real runs lowers "
-               f"X2 by {passed[effect]:.1f} (more than {CONFIRM_GAIN:.2f}, the price of its strength)"
+               f"X2 by {passed[effect]:.1f} (more than {price:.2f}, the price of its strength"
+               + (f" at p < {threshold_p:.2g}, every candidate refitted)" if every else ")")
                + ("" if held[effect] is None else f" and by {held[effect]:.1f} on the fresh samples (held out)")
                + f": {shrink(effect)}")
         if len(gains) > 1:
-            why += f"; of the significant candidates refitted (X2 lower by {table()}) its refit fits best"
+            why += (f"; of the {'candidates' if every else 'significant candidates'} refitted (X2 lower by {table()}) "
+                    f"its refit fits best")
         return effect, True, why
     if gains:
         best = max(gains, key=gains.get)
         return None, False, (
-            f"no effect confirmed: the screening's best, {screened(top)}, but no significant candidate's refit on "
-            f"real runs lowers X2 by more than {CONFIRM_GAIN:.2f} on the diagnosis samples without raising it on "
+            f"no effect confirmed: the screening's best, {screened(top)}, but no "
+            f"{'' if every else 'significant '}candidate's refit on "
+            f"real runs lowers X2 by more than {price:.2f} on the diagnosis samples without raising it on "
             f"the fresh ones (X2 lower by {table()}; {best}: {shrink(best)}): the screening's linear model, the "
             f"runs' scatter or a gain the fresh samples do not repeat; more samples (--replicates, --fresh) or "
             f"refit steps (--budget) would tell")

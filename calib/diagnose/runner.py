@@ -55,6 +55,9 @@ FD_LOG_STEP = math.log(1.5)  # sensitivity step of a log-scaled parameter: x 1.5
 FD_LINEAR_STEP = 0.15  # of the range, for a linear one
 
 
+REFIT_MODES = ("significant", "all")
+
+
 @dataclass(frozen=True)
 class Options:
     """What `calib diagnose` is asked to do."""
@@ -64,6 +67,9 @@ class Options:
     fresh: int = 2  # further fresh samples for the refit's held-out check (H)
     budget: int = 1  # refit steps per refitted model
     top: int = 3  # refit at most this many candidates (the top one, and the next ones where significant too)
+    #: "significant": refit the screening's top candidates (``top``); "all": refit every candidate with its own
+    #: sensitivities and name by the refits' likelihood-ratio test alone (the screening only orders them)
+    refit: str = "significant"
     lab_cv_pct: float = 0.0  # the lab's relative standard error of tau [%]; 0: exact
     lab_samples: float = 0.0  # > 0: the lab also scatters like the mean of this many simulated samples
     alpha: float = 0.05  # family-wise level of the screening (Bonferroni over the candidates)
@@ -91,6 +97,8 @@ def check_options(study: Study, opts: Options) -> list[Candidate]:
         raise StudyError(f"--replicates {opts.replicates}: the scatter needs at least 2 samples; give --replicates 2 or more")
     if opts.fresh < 0:
         raise StudyError(f"--fresh {opts.fresh}: must be >= 0")
+    if opts.refit not in REFIT_MODES:
+        raise StudyError(f"--refit {opts.refit}: must be one of {', '.join(REFIT_MODES)}")
     if opts.budget < 0:
         raise StudyError(f"--budget {opts.budget}: must be >= 0 (0: screening only)")
     if not (0 <= opts.lab_cv_pct < 100 and math.isfinite(opts.lab_cv_pct)):
