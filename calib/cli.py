@@ -393,7 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--refit", default="significant", metavar="WHICH",
                     help="significant (default): refit the screening's top candidate and the next significant ones; "
                          "all: refit every candidate with its own sensitivities and name by the refits alone "
-                         "(a likelihood-ratio test at the screening's Bonferroni level; about twice the runs)")
+                         "(a likelihood-ratio test at the screening's Bonferroni level; on the quick study about 1 900 more runs "
+                         "and 36 more depositions, about 1 h 15 min more on 2 cores)")
     sp.add_argument("--lab-cv", type=float, default=0.0, metavar="PCT",
                     help="the lab's relative standard error of tau_max [%%] (default 0: the lab values taken as exact)")
     sp.add_argument("--lab-samples", type=float, default=0.0, metavar="N",
