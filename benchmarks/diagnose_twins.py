@@ -53,11 +53,12 @@ sys.path.insert(0, str(HERE.parent))
 
 from calib.calibrator import run_study  # noqa: E402
 from calib.diagnose import Options, diagnose_study  # noqa: E402
-from calib.diagnose.twins import lab_curves, mean_curves, write_curves  # noqa: E402
+from calib.diagnose.library import candidate  # noqa: E402
+from calib.diagnose.twins import PAPER_MOISTURES, lab_curves, mean_curves, study_doc, write_curves  # noqa: E402
 from calib.executors import make_executor  # noqa: E402
 from calib.study import load_study  # noqa: E402
 
-MOISTURES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410, 37.5, 5.0)}
+MOISTURES = PAPER_MOISTURES
 LOADS = (11.96, 19.61, 29.42)
 LAB_SEED = 5_000_000
 #: effect -> true strength of its twins (switches: on)
@@ -73,26 +74,6 @@ ORDER = [None, "wall_friction", "consolidation_cohesion", "rolling_resistance_un
          "bond_reformation"]
 #: twins made by Yade (the diagnosis runs on the in-house engine)
 YADE_EFFECTS = ("bond_reformation", "wall_friction")
-
-
-def study_doc(name: str, fidelity: str, storage: str) -> dict:
-    return {
-        "name": name,
-        "material": {"diameter_mm": 1.8, "diameter_std_mm": 0.1, "young_pa": 20e6, "stiffness_ratio": 0.2,
-                     "alpha_kr": 2.0, "alpha_ktw": 2.0},
-        "wall": {"density_kg_m3": 7750, "young_pa": 200e9, "stiffness_ratio": 0.3, "friction_deg": 40.1},
-        "apparatus": {"length_mm": 60, "width_mm": 60, "lower_height_mm": 15, "upper_height_mm": 15, "damping": 0.5},
-        "lab": {"moistures": [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi,
-                               "timestep_us": dt} for m, (rho, phi, dt) in MOISTURES.items()],
-                "curves": "curves.csv"},
-        "parameters": {"cohesion_pa": {"low": 2e3, "high": 2e5, "scale": "log"}, "eta": {"low": 0.0, "high": 0.15}},
-        "objective": "mean",
-        "optimizer": {"initial_points": 4, "budget": 8, "seed": 0, "batch_size": 2},
-        "backend": {"name": "dem", "fidelity": {"preset": fidelity, "deposit_unbalanced": 1e-2}, "timestep": "fidelity",
-                    "timeout_s": 900, "seed": 0, "replicates": 2},
-        "executor": {"kind": "local", "workers": 2},
-        "storage": storage,
-    }
 
 
 def twins(n: int, yade: int) -> list[dict]:
@@ -137,11 +118,10 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'twins.db').resolve()}"
     lab = f"lab{args.lab_samples}" + ("" if args.mean_curve else "x")  # x: the repeats' curves one by one
-    doc = study_doc(f"twin-{twin['index']:02d}-{twin['engine']}-{lab}", args.fidelity, storage)
-    base_doc = dict(doc)
-    base_doc["lab"] = {"moistures": [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi,
-                                      "timestep_us": dt, "points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]}
-                                     for m, (rho, phi, dt) in MOISTURES.items()]}
+    name = f"twin-{twin['index']:02d}-{twin['engine']}-{lab}"
+    doc = study_doc(name, MOISTURES, {"curves": "curves.csv"}, storage, fidelity=args.fidelity, budget=8, replicates=2)
+    base_doc = study_doc(name, MOISTURES, {"points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]},
+                         storage, fidelity=args.fidelity, budget=8, replicates=2)
     (folder / "base.yaml").write_text(yaml.safe_dump(base_doc))
     base = load_study(folder / "base.yaml")
     if not (folder / "curves.csv").exists():
@@ -154,9 +134,9 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     run_study(study, executor=ex)
     t1 = time.monotonic()
     # with the repeats' curves the diagnosis counts the lab's samples itself (one per repeat)
-    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, budget=args.budget,
+    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, budget=args.budget, refit=args.refit,
                                         lab_samples=args.lab_samples if args.mean_curve else 0.0),
-                         folder / "diagnosis",
+                         folder / ("diagnosis" if args.refit == "significant" else f"diagnosis-{args.refit}"),
                          executor=ex, say=lambda m: None)
     t2 = time.monotonic()
     fits = {f["model"]: f for f in res["refits"]}
@@ -168,7 +148,20 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
            "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]],
            # every refitted model: its X2 gain over the base model's refit and its tau error in sample / fresh [%]
            "refits": [(f["model"], f.get("chi2_gain"), (f["in_sample"] or {}).get("mean_error_pct"),
-                       (f["fresh"] or {}).get("mean_error_pct")) for f in res["refits"]]}
+                       (f["fresh"] or {}).get("mean_error_pct"), f.get("fresh_chi2_gain")) for f in res["refits"]],
+           # where the base model stands against the twin's truth (the effect's signature depends on it)
+           "params": {str(m): {"true": twin["params"][m], "calibrated": res["calibrated"][str(m)],
+                               "retuned": res["retuned"]["params"][str(m)]} for m in MOISTURES}}
+    if twin["effect"] is not None:
+        # what the screening expected of the true effect at its true strength, against what it saw: the score's
+        # mean would be (strength / probe) x (one probe's signature beyond re-tuning, in standard errors)
+        r = next(r for r in res["ranking"] if r["effect"] == twin["effect"])
+        probe = candidate(twin["effect"]).probe
+        row["true_effect"] = {"p": r["p"], "score": r["score_stat"] ** 0.5, "strength": r["strength"],
+                              "per_probe_se": r.get("per_probe_se"),
+                              "expected_score": None if r.get("per_probe_se") is None
+                              else abs(twin["strength"] / probe) * r["per_probe_se"],
+                              "detectable_strength": r.get("detectable_strength"), "most_alike": r.get("most_alike")}
     if named is not None:
         r = next(r for r in res["ranking"] if r["effect"] == named)
         row["strength"], row["interval"] = r["strength"], r["interval"]
@@ -193,7 +186,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
-             + f" --budget {args.budget}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
+             + f" --budget {args.budget} --refit {args.refit}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
              + (" --stored-only" if args.stored_only else "")
              + (" --mean-curve" if args.mean_curve else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
@@ -233,9 +226,40 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
               f"of {n}, null twins with an effect screened {sum(r.get('screened') is not None for r in nulls)} of {len(nulls)}",
               f"fitted strength within +-50 % of the true one: {sum(strength_ok)} of {len(strength_ok)} "
               f"(switches: the fraction of the switch's signature, true 1)",
-              f"by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "
+              "by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "
                                         f"{sum(r['engine'] == e for r in rows)} correct" for e in ("dem", "yade"))]
+    lines += expected_against_seen(rows)
     return "\n".join(lines) + "\n"
+
+
+def expected_against_seen(rows: list[dict]) -> list[str]:
+    """What the screening expected of each twin's true effect against what it saw, and where the calibration put
+    the base model against the twin's truth."""
+    with_effect = [r for r in rows if r.get("true_effect")]
+    if not with_effect:
+        return []
+    lines = ["", "the true effect as the screening saw it: expected score = (true strength / probe) x one probe's "
+                 "signature beyond re-tuning [se] (the score's mean if the data were the re-tuned model plus the "
+                 "effect), against the score seen; detectable: the smallest |strength| found with 80 % probability; "
+                 "sigma_coh calibrated / true (per moisture)",
+             f"{'twin':>4s} {'true effect':28s} {'named':28s} {'expected':>8s} {'seen':>6s} {'p':>8s} {'detectable':>10s} "
+             f"{'(true)':>7s}  {'most alike (cosine)':36s} sigma_coh calibrated / true"]
+    for r in with_effect:
+        t = r["true_effect"]
+        alike = t.get("most_alike") or {}
+        ratio = " ".join(f"{v['calibrated']['cohesion_pa'] / v['true']['cohesion_pa']:.1f}" for v in r["params"].values()) \
+            if r.get("params") else "-"
+        lines.append(f"{r['index']:4d} {str(r['effect']):28s} {str(r['named']):28s} "
+                     f"{t['expected_score'] if t.get('expected_score') is not None else float('nan'):8.1f} {t['score']:6.1f} "
+                     f"{t['p']:8.2g} {t['detectable_strength'] if t.get('detectable_strength') is not None else float('nan'):10.3g} "
+                     f"{abs(r['true_strength']):7.3g}  {str(alike.get('effect')) + ' (' + format(alike.get('cosine', float('nan')), '+.2f') + ')':36s} {ratio}")
+    exp = np.array([r["true_effect"].get("expected_score") or np.nan for r in with_effect], float)
+    seen = np.array([r["true_effect"]["score"] for r in with_effect], float)
+    detectable = [r for r in with_effect if (r["true_effect"].get("detectable_strength") or np.inf) <= abs(r["true_strength"])]
+    lines.append(f"median expected score {np.nanmedian(exp):.1f}, median seen {np.median(seen):.1f} (seen / expected: "
+                 f"median {np.nanmedian(seen / exp):.2f}); true strength at or above the detectable one: "
+                 f"{len(detectable)} of {len(with_effect)} twins, named right {sum(r['named'] == r['effect'] for r in detectable)} of them")
+    return lines
 
 
 def main() -> None:
@@ -245,13 +269,14 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--yade", type=int, default=2, help="twins made by Yade (bond re-formation, wall friction)")
     ap.add_argument("--replicates", type=int, default=4)
-    ap.add_argument("--fresh", type=int, default=1)
+    ap.add_argument("--fresh", type=int, default=2, help="fresh samples for the refits' held-out check")
     ap.add_argument("--lab-samples", type=int, default=3, help="lab tests averaged per load (the lab's repeats)")
     ap.add_argument("--mean-curve", action="store_true",
                     help="give the study the mean curve of the lab tests per load (the first design) instead of each "
                          "test's curve (a replicate column)")
     ap.add_argument("--budget", type=int, default=Options().budget,
                     help="refit steps per refitted model (calib diagnose --budget)")
+    ap.add_argument("--refit", default=Options().refit, help="calib diagnose --refit: significant or all")
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices, in this order")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
     ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")
