@@ -48,7 +48,8 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         loads = sum(len(c.points) for c in d.cases)
         per_set = k * loads
         ndim = len(study.parameters.dimensions)
-        top = len(d.candidates) if opts.refit == "all" else min(opts.top, len(d.candidates))
+        every = opts.refit == "all"  # every candidate refitted with its own sensitivities
+        top = len(d.candidates) if every else min(opts.top, len(d.candidates))
         refit_runs = ((1 + top) * opts.budget * (k + h) * loads + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
@@ -86,12 +87,10 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         scr = analysis.screen(d, planned, center, center_params)
         models = ["base"]
         ranks = scr.rankings
-        every = opts.refit == "all"
-        if ranks and opts.budget > 0 and every:  # every candidate, in the screening's order
-            models += [r.name for r in ranks]
-        elif ranks and opts.budget > 0:  # the top candidate, and the next significant ones up to opts.top in all
-            models.append(ranks[0].name)
-            models += [r.name for r in ranks[1:opts.top] if r.profile.p_value < scr.threshold_p]
+        if ranks and opts.budget > 0:
+            # every candidate in the screening's order, or the top one and the next significant ones up to opts.top
+            models += [r.name for r in ranks] if every else (
+                [ranks[0].name] + [r.name for r in ranks[1:opts.top] if r.profile.p_value < scr.threshold_p])
         refits = []
         if opts.budget > 0:
             for name in models:

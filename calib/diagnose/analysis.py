@@ -229,10 +229,11 @@ def detectability(scr: Screening) -> dict[str, Any]:
     screening cannot tell the two apart); the whole matrix of cosines. The linear model of the screening: a
     strength beyond MAX_PROBES probes is extrapolated."""
     names = [r.name for r in scr.rankings]
-    V = np.array([r.beyond if r.beyond is not None else np.zeros(scr.data.lay.size) for r in scr.rankings])
-    length = np.sqrt(np.sum(V ** 2, axis=1)) if V.size else np.zeros(0)
-    unit = V / np.where(length > 0, length, 1.0)[:, None] if V.size else V
-    cos = unit @ unit.T if V.size else np.zeros((0, 0))
+    size = scr.data.lay.size
+    V = np.array([r.beyond if r.beyond is not None else np.zeros(size) for r in scr.rankings]).reshape(len(names), size)
+    length = np.linalg.norm(V, axis=1)
+    unit = V / np.where(length > 0, length, 1.0)[:, None]
+    cos = unit @ unit.T
     by_effect = {}
     for i, r in enumerate(scr.rankings):
         c = candidate(r.name)

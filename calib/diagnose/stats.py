@@ -341,6 +341,12 @@ def _projected(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layou
     return out, raw, dof
 
 
+def _absorbed(length2: float, raw: float) -> bool:
+    """Whether a signature whose squared whitened length is ``raw`` before the projection off J and ``length2``
+    after it lies in J's span (to rounding): re-tuning absorbs it."""
+    return length2 <= 1e-9 * raw
+
+
 def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, keep: np.ndarray | None):
     """(numerator, denominator, X2, degrees of freedom) of the decorrelated score at t probes (see :func:`profile`)."""
     blocks, raw, dof = _projected(A, B, t, J, lay, keep)
@@ -349,7 +355,7 @@ def _score(A: np.ndarray, B: np.ndarray, t: float, J: np.ndarray, lay: Layout, k
         num += float(delta @ rho)
         den += float(delta @ delta)
         x2 += float(rho @ rho)
-    if den <= 1e-9 * raw:  # the signature lies in J's span (to rounding): re-tuning absorbs it, the score is undefined
+    if _absorbed(den, raw):  # re-tuning absorbs the signature: the score is undefined
         num = den = 0.0
     return num, den, x2, dof
 
@@ -365,7 +371,7 @@ def signature_beyond_retuning(Y0: np.ndarray, Ye: np.ndarray, J: np.ndarray, lay
     out = np.zeros(lay.size)
     for rows, delta, _ in blocks:
         out[rows] = delta
-    if float(out @ out) <= 1e-9 * raw:  # it lies in J's span (to rounding): re-tuning absorbs it
+    if _absorbed(float(out @ out), raw):
         out[:] = 0.0
     return out
 

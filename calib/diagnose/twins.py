@@ -46,7 +46,7 @@ def study_doc(name: str, moistures: Mapping[float, tuple[float, float, float]], 
         "wall": {"density_kg_m3": 7750, "young_pa": 200e9, "stiffness_ratio": 0.3, "friction_deg": 40.1},
         "apparatus": {"length_mm": 60, "width_mm": 60, "lower_height_mm": 15, "upper_height_mm": 15, "damping": 0.5},
         "lab": ({"moistures": [dict(r, points=[dict(p) for p in points]) for r in rows]} if points is not None
-                else {"moistures": rows, **{k: v for k, v in lab.items()}}),
+                else {"moistures": rows, **lab}),
         "parameters": {"cohesion_pa": {"low": 2e3, "high": 2e5, "scale": "log"}, "eta": {"low": 0.0, "high": 0.15}},
         "objective": "mean",
         "optimizer": {"initial_points": 4, "budget": budget, "seed": 0, "batch_size": 2},
