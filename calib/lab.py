@@ -15,9 +15,11 @@ Two CSV formats (see ``calib/data/``):
   Other columns (the paper's simulated values, say) are ignored.
 
 Blank lines before the header are skipped. Columns are separated by commas
-or, where the header is written with semicolons, by semicolons; only then may
-numbers carry a decimal comma (``11,96``), which a comma-separated file
-cannot hold without ambiguity. A column named twice is refused.
+or, where the header is written with semicolons (or tabs), by semicolons (or
+tabs); only then may numbers carry a decimal comma (``11,96``), which a
+comma-separated file cannot hold without ambiguity. A column named twice is
+refused. The file may be UTF-8 (with or without a byte-order mark), UTF-16
+or Windows-1252, as spreadsheets save it (:mod:`calib.textfile`).
 
 Moistures and loads are compared by their canonical keys
 (:mod:`calib.shear.keys`): two rows whose values share a key but differ are
@@ -44,6 +46,7 @@ import numpy as np
 
 from calib.errors import StudyError
 from calib.shear.keys import LOAD_DECIMALS, MOISTURE_DECIMALS, load_key, moisture_key
+from calib.textfile import read_text
 
 if TYPE_CHECKING:
     from calib.lab_curves import LabCurve
@@ -191,9 +194,9 @@ def read_table(
 ) -> CsvTable:
     """A CSV file's header and (line number, row) pairs, columns checked.
 
-    Leading blank lines are skipped; the delimiter is ``;`` where the header
-    holds the required columns only when split at semicolons (then decimal
-    commas are turned into points), else ``,``.
+    Leading blank lines are skipped; the delimiter is ``;`` (or a tab) where
+    the header holds the required columns when split at semicolons (or tabs;
+    then decimal commas are turned into points), else ``,``.
 
     Args:
         required: the columns the file must hold, as named in messages.
@@ -205,16 +208,14 @@ def read_table(
         missing = lambda header: [c for c in required if c not in header]
     if not path.is_file():
         raise StudyError(f"{where}: CSV file {path} not found")
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as fh:
-            lines = fh.read().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise StudyError(f"{where}: cannot read CSV file {path}: {exc}") from exc
+    lines = read_text(path, "CSV file", where).splitlines()
     start = next((i for i, line in enumerate(lines) if line.strip()), len(lines))
     head = lines[start] if start < len(lines) else ""
     delimiter = ","
-    if ";" in head and not missing([h.strip() for h in head.split(";")]):
-        delimiter = ";"
+    for other in (";", "\t"):
+        if other in head and not missing([h.strip() for h in head.split(other)]):
+            delimiter = other
+            break
     try:
         reader = csv.reader(lines[start:], delimiter=delimiter)
         records = [(start + reader.line_num, cells) for cells in reader]
@@ -230,7 +231,7 @@ def read_table(
         seen[name] = i
     lacking = missing(header)
     if lacking:
-        hint = "; columns are separated by ',' (or all by ';')" if ";" in head or "\t" in head else ""
+        hint = "; columns are separated by ',' (or all by ';', or all by tabs)" if ";" in head or "\t" in head else ""
         raise StudyError(
             f"{where}: CSV file {path} lacks column(s) {', '.join(lacking)} (header, line {start + 1}); "
             f"expected columns {', '.join(required)}, found {', '.join(h for h in header if h) or 'none'}{hint}"
@@ -244,7 +245,7 @@ def read_table(
                 f"{where}: CSV file {path} line {offset} has {len(cells)} values but the header has {len(header)} "
                 f"columns; decimal commas need ';' between columns"
             )
-        if delimiter == ";":
+        if delimiter != ",":
             cells = [c.replace(",", ".") if _DECIMAL_COMMA.match(c) else c for c in cells]
         rows.append((offset, {h: (cells[i] if i < len(cells) else None) for i, h in enumerate(header)}))
     if not rows:

@@ -7,6 +7,7 @@ Runs use the closed-form backend double (tests/fakes.py) through the
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 from typing import Callable
 
@@ -160,3 +161,24 @@ def test_semicolon_csv_with_blank_lines_runs(tmp_path: Path) -> None:
     proc = calib("run", str(path), "-q", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "x =  18.7 %  trials 2 done / 0 failed / 2 budget" in proc.stdout, proc.stdout
+
+
+def test_a_study_named_in_any_script_runs_reports_and_exports(tmp_path: Path) -> None:
+    name = "Hirse – Feuchte µ 小米"
+    doc = dict(study_doc(), name=name)
+    folder = tmp_path / "Ünïcode folder"
+    folder.mkdir()
+    path = folder / "Hirse.yaml"
+    path.write_text(yaml.safe_dump(doc, allow_unicode=True), encoding="utf-8")
+    run = calib("run", str(path), "-q", cwd=tmp_path)
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
+    assert run.stdout.splitlines()[0].startswith(f"study '{name}' ("), run.stdout
+    status = calib("status", str(path), cwd=tmp_path)
+    assert status.returncode == 0 and status.stdout.count("2 done / 0 failed / 2 budget") == 2, status.stdout + status.stderr
+    export = calib("export", str(path), "--format", "json", cwd=tmp_path)
+    assert export.returncode == 0, export.stderr
+    assert json.loads(export.stdout)["study"] == name
+    report = calib("report", str(path), "-o", str(folder / "rep"), cwd=tmp_path)
+    assert report.returncode == 0, report.stderr
+    page = (folder / "rep" / "index.html").read_text(encoding="utf-8")
+    assert f"<title>Calibration report: {name}</title>" in page

@@ -405,7 +405,7 @@ MALFORMED = [
     ("executor-kind", _set("executor.kind", "slurm"), ["executor.kind must be one of local, dask, got 'slurm'"]),
     ("address-local", _set("executor.address", "tcp://h:8786"), ["executor.address applies to kind 'dask' only", "remove address or set kind: dask"]),
     ("storage-url", _set("storage", "not a url"), ["storage must be an SQLAlchemy URL"]),
-    ("name-chars", _set("name", "my study/1"), ["name must hold only letters"]),
+    ("name-chars", _set("name", "my study/1"), ["name must not hold control characters, '/'"]),
     ("damping-1", _set("apparatus.damping", 1.0), ["apparatus.damping must be in [0, 1)"]),
     ("std-too-big", _set("material.diameter_std_mm", 1.0), ["material.diameter_std_mm must be < diameter_mm / 2"]),
     ("effects-basis", _set("effects", {"rolling_stiffness_basis": "kt"}), ["effects.rolling_stiffness_basis must be one of ks, kn"]),

@@ -180,6 +180,77 @@ def test_semicolon_csv_with_decimal_commas_reads_the_same(tmp_path: Path, doc: d
     assert study.spec_hash() == plain.spec_hash()
 
 
+def _bytes_study(folder: Path, doc: dict, materials: bytes, shear: bytes) -> Path:
+    (folder / "data").mkdir(parents=True, exist_ok=True)
+    (folder / "data" / "m.csv").write_bytes(materials)
+    (folder / "data" / "s.csv").write_bytes(shear)
+    d = copy.deepcopy(doc)
+    d["lab"] = {"materials": "data/m.csv", "shear_strength": "data/s.csv"}
+    return write(folder, d)
+
+
+# an extra column whose header is not ASCII: ignored, but it must decode
+SHEAR_NOTE = SHEAR.replace("tau_measured_kpa\n", "tau_measured_kpa,Bemerkung µ/°\n", 1)
+
+
+@pytest.mark.parametrize("encoding, delimiter, decimal", [
+    ("utf-8-sig", ",", "."),   # Excel's "CSV UTF-8": a byte-order mark
+    ("cp1252", ",", "."),      # Excel's plain "CSV" on Windows
+    ("cp1252", ";", ","),      # the same in a German locale
+    ("utf-16", "\t", "."),     # Excel's "Unicode text": UTF-16 with its mark, tab-separated
+    ("utf-8", "\t", ","),      # tab-separated with decimal commas
+], ids=["utf8-bom", "cp1252", "cp1252-semicolon", "utf16-tab", "tab-decimal-comma"])
+def test_csv_as_spreadsheets_save_it_reads_the_same(tmp_path: Path, doc: dict, encoding: str, delimiter: str,
+                                                    decimal: str) -> None:
+    plain = load_study(write(tmp_path, _csv_study(tmp_path, doc, MATERIALS, SHEAR_NOTE)))
+
+    def saved(text: str) -> bytes:  # as the spreadsheet writes it: its delimiter, decimal mark, CRLF, encoding
+        rows = [[cell.replace(".", decimal) if i else cell for cell in line.split(",")] for i, line in enumerate(text.splitlines())]
+        return "".join(delimiter.join(row) + "\r\n" for row in rows).encode(encoding)
+
+    study = load_study(_bytes_study(tmp_path / "saved", doc, saved(MATERIALS), saved(SHEAR_NOTE)))
+    assert study.moistures == plain.moistures
+    assert study.spec_hash() == plain.spec_hash()
+
+
+def test_a_study_file_saved_as_utf16_or_cp1252_loads(tmp_path: Path, doc: dict) -> None:
+    d = dict(doc, description="Hirse, Feuchte 18,7 % (µ, °)")
+    text = yaml.safe_dump(d, sort_keys=False, allow_unicode=True)
+    plain = load_study(write(tmp_path, d))
+    for encoding in ("utf-16", "cp1252", "utf-8-sig"):
+        path = tmp_path / f"{encoding}.yaml"
+        path.write_bytes(text.encode(encoding))
+        study = load_study(path)
+        assert study.description == d["description"]
+        assert study.spec_hash() == plain.spec_hash()
+
+
+def test_a_binary_file_given_as_csv_is_refused_in_one_line(tmp_path: Path, doc: dict) -> None:
+    path = _bytes_study(tmp_path, doc, b"PK\x03\x04\x00\x00 not a csv", SHEAR.encode())
+    before = tree(tmp_path)
+    with pytest.raises(StudyError) as err:
+        load_study(path)
+    msg = str(err.value)
+    assert "\n" not in msg and "is not a text file (it holds NUL bytes); save it as CSV or text" in msg, msg
+    assert "m.csv" in msg and tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("name", ["Hirse – Feuchte 11 %", "小米 (hulled millet)", "a.b_c-d e"])
+def test_a_name_in_any_script_with_spaces_is_accepted(tmp_path: Path, doc: dict, name: str) -> None:
+    assert load_study(write(tmp_path, dict(doc, name=name))).name == name
+
+
+@pytest.mark.parametrize("name, needle", [
+    ("a/b", "must not hold control characters, '/' or '\\'"),
+    ("a\\b", "must not hold control characters, '/' or '\\'"),
+    ("tab\there", "must not hold control characters"),
+    ("x" * 256, "must be at most 255 characters long, got 256"),
+])
+def test_a_name_that_cannot_key_the_study_is_refused(tmp_path: Path, doc: dict, name: str, needle: str) -> None:
+    msg = refused(tmp_path, dict(doc, name=name))
+    assert "name must" in msg and needle in msg, msg
+
+
 def test_decimal_commas_in_a_comma_csv_are_refused_in_one_line(tmp_path: Path, doc: dict) -> None:
     shear = "moisture_pct,normal_stress_kpa,tau_measured_kpa\n18,7,11,96,12,58\n"
     msg = refused(tmp_path, _csv_study(tmp_path, doc, MATERIALS, shear))

@@ -86,7 +86,8 @@ def make_engine(url: str, *, readonly: bool = False) -> Engine:
     try:
         engine = create_engine(u, **kwargs)
     except (ArgumentError, ImportError) as exc:
-        raise StoreError(f"cannot open storage {safe_url(url)}: {type(exc).__name__}: {exc}") from exc
+        raise StoreError(f"cannot open storage {safe_url(url)}: {type(exc).__name__}: {exc}; "
+                         f"use sqlite:///FILE.db or postgresql://USER@HOST/DB (with its driver installed)") from exc
     if is_sqlite:
         _configure_sqlite(engine, readonly)
     return engine

@@ -16,6 +16,7 @@ from calib.study import physics, sections
 from calib.study.lab_section import parse_lab
 from calib.study.model import Study
 from calib.study.toolkit import Ctx, mapping
+from calib.textfile import read_text
 
 
 def load_study(
@@ -37,10 +38,7 @@ def load_study(
     p = Path(path)
     if not p.is_file():
         raise StudyError(f"{label}: study file not found")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise StudyError(f"{label}: cannot read the study file: {exc}") from exc
+    text = read_text(p, "study file", label)
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:

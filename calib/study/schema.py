@@ -215,7 +215,8 @@ def json_schema() -> dict[str, Any]:
         "additionalProperties": False,
         "required": list(sections.TOP_REQUIRED),
         "properties": {
-            "name": {"type": "string", "pattern": sections.NAME_RE.pattern, "description": "letters, digits, '.', '_', '-'"},
+            "name": {"type": "string", "pattern": sections.NAME_RE.pattern, "maxLength": sections.NAME_MAX,
+                     "description": "the study's name: any text (unicode, spaces) without control characters, '/' or '\\'"},
             "description": {"type": ["string", "null"]},
             "material": section_schema(sections.MATERIAL_FIELDS, description="the particles"),
             "wall": section_schema(sections.WALL_FIELDS, description="the box walls (default: the paper's steel)", nullable=True),

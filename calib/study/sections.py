@@ -63,7 +63,10 @@ TOP_KEYS = (
     "objective", "optimizer", "backend", "executor", "storage", "effects", "peak", "validation",
 )  # fmt: skip
 TOP_REQUIRED = ("name", "material", "lab", "parameters", "backend")
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+#: a study's name: any text of 1-255 characters (unicode, spaces, punctuation) without control
+#: characters, path separators or surrounding spaces; it keys the study in the store and may name a folder
+NAME_MAX = 255
+NAME_RE = re.compile(r"^[^\x00-\x1f\x7f-\x9f/\\\u2028\u2029]+$")
 
 MATERIAL_FIELDS = (
     Field("diameter_mm", "number", "mean particle diameter d [mm] (sieve analysis)", required=True, positive=True),
@@ -486,7 +489,11 @@ def resolve_storage(ctx: Ctx, value: Any, base_dir: Path, path: str) -> str:
 def parse_name(ctx: Ctx, node: Any) -> str:
     name = string(ctx, node, "name")
     if not NAME_RE.match(name):
-        raise ctx.fail("name", f"must hold only letters, digits, '.', '_' and '-', got '{name}'")
+        raise ctx.fail("name", f"must not hold control characters, '/' or '\\' (it may name a folder), got {name!r}")
+    if name != name.strip():
+        raise ctx.fail("name", f"must not start or end with a space, got {name!r}")
+    if len(name) > NAME_MAX:
+        raise ctx.fail("name", f"must be at most {NAME_MAX} characters long, got {len(name)}")
     return name
 
 
