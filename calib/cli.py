@@ -231,9 +231,35 @@ def cmd_diagnose(args) -> int:
     return 0
 
 
+#: the format each extension of ``export -o FILE`` stands for
+EXPORT_EXTENSIONS = {".csv": "csv", ".json": "json", ".yaml": "yaml", ".yml": "yaml"}
+
+
+def _export_format(given: str | None, output: str | None) -> str:
+    """The export's format: --format, else the extension of -o (csv, json, yaml), else csv.
+
+    Raises:
+        CalibError: an -o FILE whose extension is another format's than --format's, or none of them without --format.
+    """
+    if output is None:
+        return given or "csv"
+    ext = Path(output).suffix.lower()
+    implied = EXPORT_EXTENSIONS.get(ext)
+    if given is None:
+        if implied is None:
+            known = ", ".join(EXPORT_EXTENSIONS)
+            raise CalibError(f"-o {output}: the extension {ext or '(none)'} names no export format; name a file ending "
+                             f"in {known}, or give --format csv|json|yaml")
+        return implied
+    if implied is not None and implied != given:
+        raise CalibError(f"-o {output}: the extension says {implied}, --format says {given}; make them agree")
+    return given
+
+
 def cmd_export(args) -> int:
     from calib.export import export, fits_path
 
+    args.format = _export_format(args.format, args.output)
     study = _load(args)
     if args.output is not None:
         _output_file(args.output, "-o")
@@ -405,8 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_diagnose)
 
     sp = study_cmd("export", "the calibrated parameter table with fits against moisture")
-    sp.add_argument("--format", choices=FORMATS, default="csv",
-                    help="csv: the table alone (its fits go to FILE.fits.csv beside -o FILE); json, yaml: table and fits")
+    sp.add_argument("--format", choices=FORMATS, default=None,
+                    help="csv: the table alone (its fits go to FILE.fits.csv beside -o FILE); json, yaml: table and fits "
+                         "(default: the extension of -o FILE, else csv)")
     sp.add_argument("-o", "--output", help="file to write (default: standard output)")
     sp.set_defaults(func=cmd_export)
 

@@ -8,6 +8,7 @@ with real local worker processes.
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import signal
@@ -20,6 +21,7 @@ from pathlib import Path
 import pandas as pd
 import psutil
 import pytest
+import yaml
 
 from calib.shear import load_label
 from calib.store import TrialState, TrialStore
@@ -332,6 +334,28 @@ def test_export_to_a_bad_path_is_one_line(finished_study, tmp_path, where):
     target = tmp_path / "nowhere" / "t.csv" if where == "missing-folder" else tmp_path
     one_line_error(calib("export", str(finished_study), "-o", str(target), cwd=tmp_path), "-o")
     assert not (tmp_path / "nowhere").exists()
+
+
+@pytest.mark.parametrize("name, args, needle", [
+    ("t.xlsx", (), "the extension .xlsx names no export format; name a file ending in .csv, .json, .yaml, .yml"),
+    ("table", (), "the extension (none) names no export format"),
+    ("t.csv", ("--format", "json"), "the extension says csv, --format says json; make them agree"),
+])
+def test_export_to_a_file_of_another_format_is_one_line(finished_study, tmp_path, name, args, needle):
+    one_line_error(calib("export", str(finished_study), "-o", str(tmp_path / name), *args, cwd=tmp_path), needle)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_export_format_follows_the_file_extension(tmp_path):
+    path = write_study(tmp_path, study_doc(budget=2))
+    assert calib("run", str(path), "-q", cwd=tmp_path).returncode == 0
+    for name, parse in (("t.json", json.loads), ("t.YAML", yaml.safe_load)):
+        proc = calib("export", str(path), "-o", str(tmp_path / name), cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        doc = parse((tmp_path / name).read_text())
+        assert doc["study"] == "cli" and doc["fits"], doc.keys()
+    proc = calib("export", str(path), "-o", str(tmp_path / "t.csv"), cwd=tmp_path)
+    assert proc.returncode == 0 and (tmp_path / "t.fits.csv").is_file(), proc.stderr
 
 
 def test_report_to_a_bad_path_is_one_line(finished_study, tmp_path):

@@ -458,6 +458,7 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path):
     for args, words in (
         (("--replicates", "1"), ["--replicates 1", "at least 2"]),
         (("--effects", "wall_frict"), ["unknown effect 'wall_frict'", "did you mean 'wall_friction'?"]),
+        (("--effects", "wall_friction,wall_friction"), ["wall_friction named more than once"]),
         (("--effects", "consolidation_cohesion"), ["backend 'analytic' cannot model 'consolidation_cohesion'"]),
         (("--budget", "-1"), ["--budget -1"]),
         (("--refit", "everything"), ["--refit everything", "significant, all"]),
@@ -476,6 +477,23 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path):
     # printed before any run: 3 moistures x 2 samples x 3 loads x (base, 2 parameter steps); 2 effects x 18
     assert "runs: sensitivities 54 (0 stored" in ok.stdout and "screening 36" in ok.stdout
     assert (out / "diagnosis.json").exists()
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_samples_without_scatter_are_refused_in_one_line_unless_the_lab_has_its_own(tmp_path):
+    doc = twin_doc(-15.0, budget=4)
+    doc["backend"]["options"] = {}  # the double without a sample's own offset: every sample gives the same tau
+    study = study_from_dict(doc, base_dir=tmp_path, source="twin.yaml")
+    run_study(study, executor=fakes.InlineExecutor(slots=2))
+    with pytest.raises(CalibError, match=r"the 2 samples gave the same tau_max at every load .* --lab-cv PCT$"):
+        diagnose_study(study, Options(replicates=2, fresh=1, effects=("wall_friction",)), tmp_path / "d",
+                       executor=fakes.InlineExecutor(), say=lambda m: None)
+    assert not (tmp_path / "d").exists()
+    # with the lab's own scatter the gap has a yardstick: it runs to the end, and the stored runs are reused
+    res = diagnose_study(study, Options(replicates=2, fresh=1, effects=("wall_friction",), lab_cv_pct=5.0), tmp_path / "d",
+                         executor=fakes.InlineExecutor(), say=lambda m: None)
+    assert res["gap"]["points"] and all(p["se"] > 0 for p in res["gap"]["points"] if p["feature"] == "tau_kpa")
+    assert (tmp_path / "d" / "diagnosis.json").exists()
 
 
 @pytest.mark.usefixtures("analytic_backend")

@@ -29,8 +29,8 @@ def default_out_dir(study) -> Path:
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
                    say: Callable[[str], None] = print) -> dict[str, Any]:
     """Run what the diagnosis still needs, analyse it, write diagnosis.json and the plots; return the result."""
-    from calib.diagnose import analysis, output
-    from calib.errors import StudyError
+    from calib.diagnose import analysis, output, stats
+    from calib.errors import CalibError, StudyError
     from calib.store import TrialStore
 
     out = Path(out_dir) if out_dir is not None else default_out_dir(study)
@@ -68,6 +68,10 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         d.execute(plan, "sensitivities")
         planned = list(plan)
         data, J = analysis.sensitivities(d, planned)
+        if "base" in data.values and stats.without_scatter(data.values["base"], data.lay):
+            raise CalibError(f"diagnosis: the {k} samples gave the same tau_max at every load (no scatter between "
+                             f"samples), so a gap cannot be told from noise; the backend's samples must differ by seed, "
+                             f"or give the lab's own scatter with --lab-cv PCT")
         center, center_params = "base", {c.moisture_pct: d.params(c) for c in d.cases}
         current = analysis.deviance_of(data, center)
         for i in range(1, MAX_CENTER_STEPS + 1):

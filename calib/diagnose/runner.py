@@ -110,6 +110,9 @@ def check_options(study: Study, opts: Options) -> list[Candidate]:
     modelled = backend_class(study.backend.name).supported_effects
     if opts.effects is not None:
         chosen = [candidate(n) for n in opts.effects]
+        twice = sorted({c.name for c in chosen if sum(o.name == c.name for o in chosen) > 1})
+        if twice:
+            raise StudyError(f"--effects: {', '.join(twice)} named more than once; name each effect once")
         for c in chosen:
             if not supported(c, modelled):
                 raise StudyError(f"--effects: backend '{study.backend.name}' cannot model '{c.name}' ({c.description}); "

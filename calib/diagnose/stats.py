@@ -143,6 +143,14 @@ def residuals(Y: np.ndarray, lay: Layout, scatter_of: np.ndarray | None = None) 
     return Residuals(mean, mean - lay.lab, se, n)
 
 
+def without_scatter(Y: np.ndarray, lay: Layout) -> bool:
+    """True when no tau point of ``Y`` has a standard error (its samples all agree and the lab is exact): a gap
+    then cannot be told from noise and every statistic here would divide by zero."""
+    res = residuals(Y, lay)
+    tau = lay.rows(TAU) & np.isfinite(res.residual)
+    return bool(tau.any()) and not bool(np.any(res.se[tau] > 0))
+
+
 def chi2(Y: np.ndarray, J: np.ndarray, lay: Layout, keep: np.ndarray | None = None) -> tuple[float, int]:
     """X2 of the projected whitened residual of ``Y``, and its degrees of freedom."""
     return _fit(Y, J, lay, keep)
@@ -488,7 +496,7 @@ def leave_one_load_out(Y0: np.ndarray, Ye: np.ndarray | None, probe: float, J: n
         Y = Y0 if Ye is None else _mix(Y0, Ye, t)
         res = residuals(Y, lay)
         rows = lay.blocks[int(np.searchsorted(np.unique(lay.block), lay.block[p]))]
-        fit = rows[(rows != p) & np.isfinite(res.residual[rows])]
+        fit = rows[(rows != p) & np.isfinite(res.residual[rows]) & (res.se[rows] > 0)]
         if fit.size == 0:
             continue
         A = J[fit] / res.se[fit][:, None]
