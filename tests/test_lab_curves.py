@@ -378,7 +378,7 @@ def test_a_table_value_is_checked_against_the_mean_of_the_repeats(tmp_path: Path
                                       "moisture_pct": 18.7}),
                  {"m.csv": materials_csv(), "s.csv": shear_csv(rows), "c.csv": csv_text(REPEAT_HEADER, repeat_rows())})
     msg = refused(path)
-    assert f"kPa as the mean of its 3 repeats' peaks (lab.curves (c.csv) lines 2-42, lab.curves (c.csv) lines 43-83, " in msg
+    assert "kPa as the mean of its 3 repeats' peaks (lab.curves (c.csv) lines 2-42, lab.curves (c.csv) lines 43-83, " in msg
     assert msg.endswith("2.0% apart (more than 1%); correct one, or leave the table's value out to take the curve's"), msg
 
 

@@ -29,7 +29,6 @@ results, so an interrupted diagnosis continues where it stopped.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time

@@ -161,7 +161,7 @@ def whitener(lay: Layout, rows: np.ndarray, se: np.ndarray):
     their covariance (corr x se se^T; diagonal when the layout has no correlation)."""
     if lay.corr is None:
         return (lambda x: x / (se[rows][:, None] if np.ndim(x) == 2 else se[rows])), float(np.sum(np.log(se[rows] ** 2)))
-    from scipy.linalg import cho_factor, solve_triangular
+    from scipy.linalg import solve_triangular
 
     C = lay.corr[np.ix_(rows, rows)] * np.outer(se[rows], se[rows])
     L = np.linalg.cholesky(C + 1e-12 * np.diag(np.diag(C)))
