@@ -100,10 +100,11 @@ def test_a_load_with_six_decimals_is_accepted_as_given(tmp_path: Path, doc: dict
     assert study.moisture(18.7004) is case
 
 
-def _csv_study(folder: Path, doc: dict, materials: str, shear: str) -> dict:
+def _csv_study(folder: Path, doc: dict, materials: str | bytes, shear: str | bytes) -> dict:
     (folder / "data").mkdir(parents=True, exist_ok=True)
-    (folder / "data" / "m.csv").write_text(materials)
-    (folder / "data" / "s.csv").write_text(shear)
+    for name, content in (("m.csv", materials), ("s.csv", shear)):
+        path = folder / "data" / name
+        path.write_bytes(content) if isinstance(content, bytes) else path.write_text(content)
     d = copy.deepcopy(doc)
     d["lab"] = {"materials": "data/m.csv", "shear_strength": "data/s.csv"}
     return d
@@ -181,12 +182,7 @@ def test_semicolon_csv_with_decimal_commas_reads_the_same(tmp_path: Path, doc: d
 
 
 def _bytes_study(folder: Path, doc: dict, materials: bytes, shear: bytes) -> Path:
-    (folder / "data").mkdir(parents=True, exist_ok=True)
-    (folder / "data" / "m.csv").write_bytes(materials)
-    (folder / "data" / "s.csv").write_bytes(shear)
-    d = copy.deepcopy(doc)
-    d["lab"] = {"materials": "data/m.csv", "shear_strength": "data/s.csv"}
-    return write(folder, d)
+    return write(folder, _csv_study(folder, doc, materials, shear))
 
 
 # an extra column whose header is not ASCII: ignored, but it must decode
