@@ -12,7 +12,7 @@ starts with a byte-order mark, its "Unicode text" is UTF-16, and its plain
 
 Digits, signs, points, commas and semicolons are the same bytes in every
 one of these, so numbers never depend on the choice; only the text of names
-and headers does. The encoding used is returned, for messages.
+and headers does. :func:`decode` also says which rule applied.
 """
 
 from __future__ import annotations
@@ -31,15 +31,20 @@ _BOMS = (
 )
 
 
+def _marked(raw: bytes) -> str | None:
+    """The encoding ``raw``'s byte-order mark names, or None without one."""
+    return next((encoding for bom, encoding in _BOMS if raw.startswith(bom)), None)
+
+
 def decode(raw: bytes) -> tuple[str, str]:
     """(text, encoding) of ``raw`` by the rules of the module docstring.
 
     Raises:
         UnicodeDecodeError: a byte-order mark whose encoding the bytes then break.
     """
-    for bom, encoding in _BOMS:
-        if raw.startswith(bom):
-            return raw.decode(encoding), encoding
+    marked = _marked(raw)
+    if marked is not None:
+        return raw.decode(marked), marked
     try:
         return raw.decode("utf-8"), "utf-8"
     except UnicodeDecodeError:
@@ -62,7 +67,7 @@ def read_text(path: Path, what: str, where: str) -> str:
         raw = path.read_bytes()
     except OSError as exc:
         raise StudyError(f"{where}: cannot read {what} {path}: {exc.strerror or exc}") from exc
-    if b"\x00" in raw and not any(raw.startswith(bom) for bom, _ in _BOMS):
+    if b"\x00" in raw and _marked(raw) is None:
         raise StudyError(f"{where}: {what} {path} is not a text file (it holds NUL bytes); save it as CSV or text")
     try:
         text, _ = decode(raw)

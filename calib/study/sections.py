@@ -64,7 +64,8 @@ TOP_KEYS = (
 )  # fmt: skip
 TOP_REQUIRED = ("name", "material", "lab", "parameters", "backend")
 #: a study's name: any text of 1-255 characters (unicode, spaces, punctuation) without control
-#: characters, path separators or surrounding spaces; it keys the study in the store and may name a folder
+#: characters or path separators (surrounding spaces are stripped, as in every string field); it keys the
+#: study in the store and may name a folder
 NAME_MAX = 255
 NAME_RE = re.compile(r"^[^\x00-\x1f\x7f-\x9f/\\\u2028\u2029]+$")
 
@@ -490,8 +491,6 @@ def parse_name(ctx: Ctx, node: Any) -> str:
     name = string(ctx, node, "name")
     if not NAME_RE.match(name):
         raise ctx.fail("name", f"must not hold control characters, '/' or '\\' (it may name a folder), got {name!r}")
-    if name != name.strip():
-        raise ctx.fail("name", f"must not start or end with a space, got {name!r}")
     if len(name) > NAME_MAX:
         raise ctx.fail("name", f"must be at most {NAME_MAX} characters long, got {len(name)}")
     return name
