@@ -32,6 +32,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
@@ -109,7 +110,7 @@ def check_options(study: Study, opts: Options) -> list[Candidate]:
     modelled = backend_class(study.backend.name).supported_effects
     if opts.effects is not None:
         chosen = [candidate(n) for n in opts.effects]
-        twice = sorted({c.name for c in chosen if sum(o.name == c.name for o in chosen) > 1})
+        twice = sorted(n for n, times in Counter(c.name for c in chosen).items() if times > 1)
         if twice:
             raise StudyError(f"--effects: {', '.join(twice)} named more than once; name each effect once")
         for c in chosen:
