@@ -19,10 +19,15 @@ sign of the velocity):
 
 * stage A, fall: Cundall damping FALL_DAMPING until every sphere touches
   something and the unbalanced force is below DEPOSIT_SWITCH;
-* stage B, relaxation: damping DEPOSIT_DAMPING plus kinetic-energy quenching: each
-  time the total kinetic energy passes a maximum every velocity is set to
-  zero (a path to rest, not a change of the contact law), until the
-  unbalanced force is below ``fidelity.deposit_unbalanced``.
+* stage B, relaxation: Cundall damping DEPOSIT_DAMPING plus kinetic-energy
+  quenching: each time the total kinetic energy passes a maximum every
+  velocity is set to zero (a path to rest, not a change of the contact law),
+  until the unbalanced force is below ``fidelity.deposit_unbalanced``.
+
+The path to rest is not neutral: ``benchmarks/deposition.py`` deposits the
+same seeds with other relaxation dampings and finds the end state (its
+coordination) and tau_max moved by it beyond the seed scatter, so the
+damping is part of the sample's definition, not a speed setting.
 
 The end state is checked with the real contact law and gravity: the ratio
 reported in ``Packing.meta['unbalanced_force']`` is Yade's definition.
@@ -48,7 +53,7 @@ from calib.backends.dem.contact import P_DAMP
 from calib.backends.dem.engine import Simulation
 from calib.errors import BackendError
 
-DEPOSIT_DAMPING = 0.1  # Cundall lambda while relaxing (the quench removes the energy; measured fastest, see README)
+DEPOSIT_DAMPING = 0.1  # Cundall lambda while relaxing (with the quench; a path choice that moves tau_max, see README)
 DEPOSIT_SWITCH = 0.3  # unbalanced force that ends the fall stage
 FALL_DAMPING = 0.3  # Cundall lambda while the cloud falls
 CLOUD_FRACTION = 0.3  # solid fraction of the generated cloud
@@ -70,7 +75,7 @@ def deposit_friction_deg(test: ShearTest) -> float:
     return test.particle.friction_deg if e is None else float(e)
 
 
-def deposit_key(test: ShearTest) -> str:
+def deposit_key(test: ShearTest, relax_damping: float = DEPOSIT_DAMPING) -> str:
     """Content key of the deposition: everything that shapes the packing."""
     p = test.particle
     f = test.fidelity
@@ -85,6 +90,7 @@ def deposit_key(test: ShearTest) -> str:
         "timestep_s": test.timestep_s,
         "gravity": test.gravity_m_s2,
         "seed": test.seed,
+        "relax_damping": relax_damping,
     }
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=float).encode()).hexdigest()[:24]
 
@@ -186,10 +192,10 @@ def _fall(sim: Simulation, max_steps: int) -> float:
     return unb
 
 
-def _relax(sim: Simulation, target: float, max_steps: int) -> float:
-    """Stage B: DEPOSIT_DAMPING plus kinetic-energy quenching until the unbalanced force
+def _relax(sim: Simulation, target: float, max_steps: int, damping: float) -> float:
+    """Stage B: kinetic-energy quenching with Cundall ``damping`` until the unbalanced force
     is below ``target`` (or max_steps); returns the unbalanced force."""
-    sim.P[P_DAMP] = DEPOSIT_DAMPING
+    sim.P[P_DAMP] = damping
     unb = float("inf")
     while sim.steps < max_steps:
         sim.step(proc.DEPOSIT_CHECK_STEPS, quench=True)
@@ -203,9 +209,13 @@ def _packing_from_sim(sim: Simulation, meta: dict) -> Packing:
     return Packing(sim.pos * 1e3, sim.rad * 1e3, meta)
 
 
-def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
-    """Steps 1-2: generate and deposit; optionally cached on disk by content."""
-    key = deposit_key(test)
+def deposit(test: ShearTest, cache_dir: str | Path | None = None, relax_damping: float = DEPOSIT_DAMPING) -> Packing:
+    """Steps 1-2: generate and deposit; optionally cached on disk by content.
+
+    ``relax_damping``: the Cundall damping of the relaxation stage (the default
+    DEPOSIT_DAMPING; another value only to compare paths to rest, as
+    ``benchmarks/deposition.py`` does)."""
+    key = deposit_key(test, relax_damping)
     path = None if cache_dir is None else Path(cache_dir) / f"packing-{key}.json"
     if key in _MEMORY:
         if path is not None and not path.exists():
@@ -227,9 +237,8 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
                         extra=proc.top_extra_m(float(rad.mean())))
     dt = timestep(test, rad, mass_scale=1.0)  # real inertia: the fall is the physical one
     phi_deposit = deposit_friction_deg(test)
-    P = make_params(test, dt, eta_r=0.0, eta_tw=0.0, cohesion=False, effects=False, damping=DEPOSIT_DAMPING,
+    P = make_params(test, dt, eta_r=0.0, eta_tw=0.0, cohesion=False, effects=False, damping=FALL_DAMPING,
                     friction_deg=phi_deposit)
-    P[P_DAMP] = FALL_DAMPING
     sim = Simulation(pos, rad, P, walls, test.particle.density_kg_m3, 1.0)
     sim.walls.on[sim.walls.names.index("plate")] = 0
     sim.rebuild()
@@ -247,7 +256,7 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
     sim.walls.on[sim.walls.names.index("plate")] = 0
     sim.walls.on[[k for k, nm in enumerate(sim.walls.names) if nm.startswith("frame.")]] = 0
     sim.rebuild()
-    unb = _relax(sim, target, max_steps - steps_fall)
+    unb = _relax(sim, target, max_steps - steps_fall, relax_damping)
     steps_total = steps_fall + sim.steps
     quenches = int(sim.ke_prev[1])
     if not unb < target:
@@ -270,7 +279,7 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None) -> Packing:
         "wall_s": time.perf_counter() - t0,
         "spheres": int(sim.n),
         "seed": int(test.seed),
-        "deposit_damping": DEPOSIT_DAMPING,
+        "deposit_damping": relax_damping,
         "top_mm": top_m * 1e3,
         "solid_fraction": solid,
         "max_speed_m_s": float(np.sqrt((sim.vel**2).sum(axis=1)).max()),

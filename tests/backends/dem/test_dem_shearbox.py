@@ -40,6 +40,21 @@ def test_deposit_reaches_a_static_packing(packing):
     assert (packing.positions_mm[:, 2] - packing.radii_mm).min() > -1e-3
 
 
+def test_relaxation_damping_changes_the_path_to_rest_not_the_criterion(packing):
+    """Another relaxation damping than the default shares the fall, so it keeps the same
+    spheres; it ends at rest too, at another packing, under its own key."""
+    from calib.backends.dem import sample
+
+    assert packing.meta["deposit_damping"] == sample.DEPOSIT_DAMPING == 0.1
+    damped = sample.deposit(smoke_test(), relax_damping=0.0)
+    assert damped.meta["deposit_damping"] == 0.0
+    assert damped.meta["key"] != packing.meta["key"]
+    assert damped.meta["unbalanced_force"] < SMOKE.deposit_unbalanced
+    assert damped.meta["steps_fall"] == packing.meta["steps_fall"]
+    assert damped.count == packing.count
+    assert not np.array_equal(damped.positions_mm, packing.positions_mm)
+
+
 def test_run_returns_a_complete_result_and_reuses_the_packing(packing):
     backend = DemBackend()
     test = smoke_test()
