@@ -243,7 +243,7 @@ def read_table(
         if len(cells) > len(header):
             raise StudyError(
                 f"{where}: CSV file {path} line {offset} has {len(cells)} values but the header has {len(header)} "
-                f"columns; decimal commas need ';' between columns"
+                f"columns; decimal commas need ';' or tabs between columns"
             )
         if delimiter != ",":
             cells = [c.replace(",", ".") if _DECIMAL_COMMA.match(c) else c for c in cells]

@@ -250,7 +250,7 @@ def test_a_name_that_cannot_key_the_study_is_refused(tmp_path: Path, doc: dict, 
 def test_decimal_commas_in_a_comma_csv_are_refused_in_one_line(tmp_path: Path, doc: dict) -> None:
     shear = "moisture_pct,normal_stress_kpa,tau_measured_kpa\n18,7,11,96,12,58\n"
     msg = refused(tmp_path, _csv_study(tmp_path, doc, MATERIALS, shear))
-    assert "line 2 has 6 values but the header has 3 columns; decimal commas need ';' between columns" in msg, msg
+    assert "line 2 has 6 values but the header has 3 columns; decimal commas need ';' or tabs between columns" in msg, msg
 
 
 # --------------------------------------------------------------------------- storage
