@@ -5,7 +5,8 @@ Mohr–Coulomb envelope of its simulated points, the lab envelope, the Eq. 25
 relative error at each normal load, mean and max error, the objective's
 standard error over replicate samples (empty: unknown, one sample), an
 interval on each searched parameter (``interval_low_<name>`` /
-``interval_high_<name>``, :mod:`calib.intervals`), the out-of-sample error
+``interval_high_<name>``, :mod:`calib.intervals`; for a row calibrated by a
+refine trial, :func:`calib.refine.corrected_intervals`), the out-of-sample error
 of `calib validate` with its standard error (``oos_error_pct``,
 ``oos_error_se_pct``, ``oos_samples``; empty before validation) and how
 many trials were used. With ``optimizer.refine`` (:mod:`calib.refine`)
@@ -77,6 +78,7 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
     import pandas as pd
 
     from calib.intervals import parameter_intervals
+    from calib.refine import corrected_intervals
     from calib.results import best_trial, refine_index, search_best, split_trials, trial_fidelity
     from calib.shear import moisture_key
     from calib.store import TrialState
@@ -130,8 +132,12 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
         if study.optimizer.refine is not None:
             before = next((t for t in refined if refine_index(t) == 0 and t.objective is not None), None)
             row["refine_before_error_pct"] = np.nan if before is None else before.objective
-        # the surrogate's interval is of the search's box: refine trials (another box) are left out
-        intervals = parameter_intervals(study.parameters, search, seed=study.optimizer.seed) or {}
+        # the surrogate's interval is of the search's box: refine trials (another box) are left out; a row
+        # calibrated by a refine trial gets the interval of that surrogate corrected to the large box
+        if trial_fidelity(best) is not None:
+            intervals = corrected_intervals(study, case, search, best) or {}
+        else:
+            intervals = parameter_intervals(study.parameters, search, seed=study.optimizer.seed) or {}
         for name in study.parameters.names:
             low, high = intervals.get(name, (np.nan, np.nan))
             row[f"interval_low_{name}"] = low

@@ -143,6 +143,13 @@ class CheapSurrogate:
     def predict(self, values: dict[str, float]) -> np.ndarray:
         return self.predict_unit(_to_unit(self.space, values)[None, :])[0]
 
+    def predict_unit_std(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and predictive standard deviation of tau [kPa] (points x loads) on the unit cube."""
+        u = np.atleast_2d(np.asarray(u, dtype=float))
+        with threadpool_limits(limits=1, user_api="blas"):
+            got = [gp.predict(u, return_std=True) for gp in self.models]
+        return np.column_stack([m for m, _ in got]), np.column_stack([sd for _, sd in got])
+
 
 @dataclass(frozen=True)
 class Proposal:
@@ -181,6 +188,60 @@ def ratio(surrogate: CheapSurrogate, trial: TrialRecord, loads: int) -> np.ndarr
         return None
     cheap = surrogate.predict(trial.params)
     return np.where((cheap > 0) & np.isfinite(cheap), large / np.where(cheap > 0, cheap, 1.0), 1.0)
+
+
+def corrected_intervals(study: Study, case: MoistureCase, search: Sequence[TrialRecord], best: TrialRecord,
+                        points: int = 20_000) -> dict[str, tuple[float, float]] | None:
+    """``{name: (low, high)}`` for a moisture calibrated by a refine trial ``best`` (None: no surrogate).
+
+    The interval of :mod:`calib.intervals` carried over to the large box: the
+    region where the cheap surrogate corrected at ``best`` (tau_i(x) = r_i
+    tau_cheap,i(x), r_i = tau_large,i / tau_cheap,i at ``best``) cannot be told
+    from ``best`` at the 95 % level,
+
+        f(x) - f(x_best) <= 1.96 * sqrt(s(x)^2 + s(x_best)^2),
+
+    with f the study's objective of the corrected taus against the lab and s
+    its standard deviation by first-order propagation of, per load
+    (independent), the GP's predictive sd of tau_cheap,i times r_i and the
+    standard error of r_i (from the large box's replicate se of tau at
+    ``best``, unknown with one replicate and then left out, and the GP's sd at
+    ``best``). Same assumptions as the search's interval (covariances
+    ignored, which widens it; as coarse as ``points`` random points plus the
+    trials); the region always holds ``best``.
+    """
+    from calib.scoring import objective_gradient
+
+    loads = len(case.points)
+    large = _taus(best, loads)
+    if large is None:
+        return None
+    try:
+        surrogate = CheapSurrogate(study.parameters, search, loads, _seed(study, case, 0))
+    except ValueError:
+        return None
+    lab = np.array([p.tau_kpa for p in case.points], dtype=float)
+    ub = _to_unit(study.parameters, best.params)
+    cb, sb = (a[0] for a in surrogate.predict_unit_std(ub[None, :]))
+    cb = np.where(cb > 0, cb, np.nan)
+    r = np.where(np.isfinite(cb), large / cb, 1.0)
+    se_large = np.asarray((best.details or {}).get("tau_se_kpa") or [np.nan] * loads, dtype=float)
+    rel = np.where(np.isfinite(se_large), se_large / large, 0.0) ** 2 + np.where(np.isfinite(cb), sb / cb, 0.0) ** 2
+    se_r = r * np.sqrt(rel)
+    rng = np.random.default_rng(_seed(study, case, 0))
+    n = len(study.parameters.dimensions)
+    known = np.array([_to_unit(study.parameters, t.params) for t in search])
+    cand = np.vstack([rng.uniform(0.0, 1.0, (points, n)), known, ub[None, :]])
+    mu, sd = surrogate.predict_unit_std(cand)
+    tau = mu * r[None, :]
+    kind = study.objective
+    f = np.array([objective(relative_errors_pct(row, lab), kind) for row in tau])
+    g = np.array([objective_gradient(row, lab, kind) for row in tau])
+    s = np.sqrt((g**2 * ((r[None, :] * sd) ** 2 + (mu * se_r[None, :]) ** 2)).sum(axis=1))
+    inside = f - f[-1] <= 1.96 * np.sqrt(s**2 + s[-1] ** 2)
+    inside[-1] = True
+    region = [_from_unit(study.parameters, u) for u in cand[inside]]
+    return {d.name: (min(v[d.name] for v in region), max(v[d.name] for v in region)) for d in study.parameters.dimensions}
 
 
 def propose(study: Study, case: MoistureCase, search: Sequence[TrialRecord], refine: Sequence[TrialRecord]) -> Proposal:
@@ -246,4 +307,4 @@ def details(study: Study, proposal: Proposal) -> dict[str, object]:
     return out
 
 
-__all__ = ["CheapSurrogate", "Proposal", "details", "propose", "ratio"]
+__all__ = ["CheapSurrogate", "Proposal", "corrected_intervals", "details", "propose", "ratio"]

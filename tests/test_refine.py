@@ -245,3 +245,29 @@ def test_the_trust_region_replays_the_refine_trials():
     assert trust_region([t0, t1], 3) == (t1, 2 * RADIUS)  # improved: centred there, doubled
     assert trust_region([t0, t1, t2], 3) == (t1, RADIUS)  # worse: back to the best, halved
     assert trust_region([t0, t1, t2, t3], 3) == (t1, RADIUS / 2)  # a failed step halves too
+
+
+def test_a_refined_row_gets_the_interval_of_the_corrected_surrogate(tmp_path):
+    """The exported interval of a row calibrated on the large box is the corrected surrogate's, and holds the answer."""
+    from calib.refine import corrected_intervals
+
+    study = refine_study(tmp_path)
+    run_study(study, executor=fakes.InlineExecutor(slots=2))
+    trials, _ = stored(study)
+    search, _ = split_trials(trials)
+    best = best_trial(trials)
+    assert refine_index(best) is not None
+    case = study.moistures[0]
+    with TrialStore(study.storage_url, create=False) as store:
+        row = calibration(study, store, store.find_study(study.name).id).table.iloc[0]
+    got = corrected_intervals(study, case, search, best)
+    names = study.parameters.names
+    for name in names:
+        low, high = row[f"interval_low_{name}"], row[f"interval_high_{name}"]
+        assert (low, high) == pytest.approx(got[name])
+        assert low <= best.params[name] <= high
+    # an uncertain large-box tau (its replicate se) makes the ratio uncertain and widens the region
+    noisy = dataclasses.replace(best, details={**best.details, "tau_se_kpa": [0.2 * t for t in best.details["tau_sim_kpa"]]})
+    wide = corrected_intervals(study, case, search, noisy)
+    assert all(wide[n][0] <= got[n][0] and wide[n][1] >= got[n][1] for n in names)
+    assert any(wide[n][1] - wide[n][0] > got[n][1] - got[n][0] for n in names)
