@@ -42,6 +42,14 @@ MIN_TRIALS = 5
 Z = 1.96
 
 
+def indifferent(mean: np.ndarray, sd: np.ndarray, best: int) -> np.ndarray:
+    """Mask of the points the surrogate cannot rank below point ``best`` at the 95 % level (``best`` included):
+    ``mean - mean[best] <= Z * sqrt(sd**2 + sd[best]**2)``."""
+    inside = mean - mean[best] <= Z * np.sqrt(sd**2 + sd[best] ** 2)
+    inside[best] = True
+    return inside
+
+
 def parameter_intervals(space: ParameterSpace, trials: Sequence[TrialRecord], seed: int = 0
                         ) -> dict[str, tuple[float, float]] | None:
     """``{name: (low, high)}`` of every searched parameter, or None with too few COMPLETE trials."""
@@ -70,7 +78,6 @@ def parameter_intervals(space: ParameterSpace, trials: Sequence[TrialRecord], se
         cand = np.vstack([np.asarray(sp.transform(sp.rvs(POINTS, random_state=seed)), dtype=float), x])
         mu, sd = gp.predict(cand, return_std=True)
     b = len(cand) - len(done) + best  # the best trial's row
-    inside = mu - mu[b] <= Z * np.sqrt(sd**2 + sd[b] ** 2)
-    inside[b] = True
+    inside = indifferent(mu, sd, b)
     region = np.array(sp.inverse_transform(np.clip(cand[inside], 0.0, 1.0)), dtype=float).reshape(-1, len(names))
     return {n: (float(region[:, i].min()), float(region[:, i].max())) for i, n in enumerate(names)}

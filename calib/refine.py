@@ -191,7 +191,7 @@ def ratio(surrogate: CheapSurrogate, trial: TrialRecord, loads: int) -> np.ndarr
 
 
 def corrected_intervals(study: Study, case: MoistureCase, search: Sequence[TrialRecord], best: TrialRecord,
-                        points: int = 20_000) -> dict[str, tuple[float, float]] | None:
+                        points: int | None = None) -> dict[str, tuple[float, float]] | None:
     """``{name: (low, high)}`` for a moisture calibrated by a refine trial ``best`` (None: no surrogate).
 
     The interval of :mod:`calib.intervals` carried over to the large box: the
@@ -207,9 +207,11 @@ def corrected_intervals(study: Study, case: MoistureCase, search: Sequence[Trial
     standard error of r_i (from the large box's replicate se of tau at
     ``best``, unknown with one replicate and then left out, and the GP's sd at
     ``best``). Same assumptions as the search's interval (covariances
-    ignored, which widens it; as coarse as ``points`` random points plus the
-    trials); the region always holds ``best``.
+    ignored, which widens it; as coarse as ``points`` random points, by
+    default :data:`calib.intervals.POINTS`, plus the trials); the region always
+    holds ``best``.
     """
+    from calib.intervals import POINTS, indifferent
     from calib.scoring import objective_gradient
 
     loads = len(case.points)
@@ -220,28 +222,27 @@ def corrected_intervals(study: Study, case: MoistureCase, search: Sequence[Trial
         surrogate = CheapSurrogate(study.parameters, search, loads, _seed(study, case, 0))
     except ValueError:
         return None
+    r = ratio(surrogate, best, loads)
     lab = np.array([p.tau_kpa for p in case.points], dtype=float)
     ub = _to_unit(study.parameters, best.params)
     cb, sb = (a[0] for a in surrogate.predict_unit_std(ub[None, :]))
-    cb = np.where(cb > 0, cb, np.nan)
-    r = np.where(np.isfinite(cb), large / cb, 1.0)
     se_large = np.asarray((best.details or {}).get("tau_se_kpa") or [np.nan] * loads, dtype=float)
-    rel = np.where(np.isfinite(se_large), se_large / large, 0.0) ** 2 + np.where(np.isfinite(cb), sb / cb, 0.0) ** 2
+    rel = np.where(np.isfinite(se_large), se_large / large, 0.0) ** 2 + np.where(cb > 0, sb / np.where(cb > 0, cb, 1.0), 0.0) ** 2
     se_r = r * np.sqrt(rel)
     rng = np.random.default_rng(_seed(study, case, 0))
     n = len(study.parameters.dimensions)
     known = np.array([_to_unit(study.parameters, t.params) for t in search])
-    cand = np.vstack([rng.uniform(0.0, 1.0, (points, n)), known, ub[None, :]])
+    cand = np.vstack([rng.uniform(0.0, 1.0, (POINTS if points is None else points, n)), known, ub[None, :]])
     mu, sd = surrogate.predict_unit_std(cand)
     tau = mu * r[None, :]
     kind = study.objective
     f = np.array([objective(relative_errors_pct(row, lab), kind) for row in tau])
     g = np.array([objective_gradient(row, lab, kind) for row in tau])
     s = np.sqrt((g**2 * ((r[None, :] * sd) ** 2 + (mu * se_r[None, :]) ** 2)).sum(axis=1))
-    inside = f - f[-1] <= 1.96 * np.sqrt(s**2 + s[-1] ** 2)
-    inside[-1] = True
-    region = [_from_unit(study.parameters, u) for u in cand[inside]]
-    return {d.name: (min(v[d.name] for v in region), max(v[d.name] for v in region)) for d in study.parameters.dimensions}
+    region = cand[indifferent(f, s, len(cand) - 1)]
+    # each parameter maps monotonically from the unit cube, so its span is that of its unit coordinate
+    low, high = _from_unit(study.parameters, region.min(axis=0)), _from_unit(study.parameters, region.max(axis=0))
+    return {d.name: (low[d.name], high[d.name]) for d in study.parameters.dimensions}
 
 
 def propose(study: Study, case: MoistureCase, search: Sequence[TrialRecord], refine: Sequence[TrialRecord]) -> Proposal:
