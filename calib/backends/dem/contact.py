@@ -71,7 +71,7 @@ P_MOMENT_ALWAYS = 20  # 1: moments on every contact (effect rolling_resistance_u
 P_COUNT = 21
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def sgn(x):
     """sign(x) with sign(0) = 0, as Yade's math::sign."""
     if x > 0.0:
@@ -81,7 +81,7 @@ def sgn(x):
     return 0.0
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def stiffness(Ri, Rj, E, nu, akr, aktw, roll_kn):
     """kn, ks, kr, ktw of a sphere-sphere contact (same material)."""
     kn = 2.0 * E * Ri * E * Rj / (E * Ri + E * Rj)  # Eq. 3: harmonic mean of E R
@@ -95,13 +95,13 @@ def stiffness(Ri, Rj, E, nu, akr, aktw, roll_kn):
     return kn, ks, kr, ktw
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def pair_stiffness(Ri, Rj, P):
     """kn, ks, kr, ktw from the parameter vector."""
     return stiffness(Ri, Rj, P[P_E], P[P_NU], P[P_AKR], P[P_AKTW], P[P_ROLL_KN])
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def adhesions(Ri, Rj, scoh, tcoh):
     """Adhesions of a new bond (Eqs. 10-11): (exists, normal, shear).
 
@@ -119,7 +119,7 @@ def adhesions(Ri, Rj, scoh, tcoh):
     return True, an, as_
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def consolidated(an, as_, Fn, consol):
     """Effect consolidation_cohesion: a bond's adhesions after consolidation.
 
@@ -132,7 +132,7 @@ def consolidated(an, as_, Fn, consol):
     return an + gain, as_ + gain
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def rotate(vx, vy, vz, ox, oy, oz, tx, ty, tz):
     """ScGeom::rotate: v -= v x orth; v -= v x twist (small-angle rotation)."""
     ax = vy * oz - vz * oy
@@ -147,7 +147,7 @@ def rotate(vx, vy, vz, ox, oy, oz, tx, ty, tz):
     return vx - ax, vy - ay, vz - az
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def limit(vx, vy, vz, vmax):
     """Scale (vx, vy, vz) down to length vmax if longer (Eqs. 8, 21, 22)."""
     v2 = vx * vx + vy * vy + vz * vz
@@ -157,7 +157,7 @@ def limit(vx, vy, vz, vmax):
     return vx, vy, vz
 
 
-@njit(cache=CACHE, parallel=PARALLEL)
+@njit(cache=CACHE, parallel=PARALLEL, error_model="numpy")
 def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform, fs, mb, mt, nprev, adh, fout, tiout, tjout, fmag):
     """One step of the CohFrictMat law on every candidate pair p = (i, j).
 
@@ -165,6 +165,13 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
     on i, tjout[p] torque on j, fmag[p] = |Fn n + Fs| (for the unbalanced
     force). The body calls only scalar helpers (no array arguments), so that
     no reference counting runs in the loop.
+
+    A candidate pair without a contact holds zeros in every slot (they are
+    allocated so, and zeroed when a contact is lost); a pair that neither had
+    a contact nor touches now is therefore skipped without writing, and
+    ``integrate`` skips it too. Moment increments are computed only where a
+    moment can act this step. Both are savings only: the numbers are those of
+    the full evaluation, bit for bit.
     """
     dt = P[P_DT]
     E = P[P_E]
@@ -191,6 +198,8 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
         Rj = rad[j]
         un = Ri + Rj - dist
         alive = active[p] == 1 or (un > 0.0 and dist > 0.0)
+        if not alive:  # no contact before or now: its slots hold zeros already (see the docstring)
+            continue
         nx = ny = nz = Fn = 0.0
         f0 = f1 = f2 = b0 = b1 = b2 = m0 = m1 = m2 = 0.0
         maxfs = maxroll = maxtwist = 0.0
@@ -252,12 +261,15 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
             f0 -= ks * (vx - vn * nx) * dt
             f1 -= ks * (vy - vn * ny) * dt
             f2 -= ks * (vz - vn * nz) * dt
-            # Eqs. 12-18: incremental bending and twisting moments
+            # Eqs. 12-18: incremental bending and twisting moments, computed only where
+            # they can act this step (a bond, or the always-on law): a bond can break
+            # below but not form, and an unbonded contact's stored moments stay frozen
             rx = wj0 - wi0  # Eq. 12
             ry = wj1 - wi1
             rz = wj2 - wi2
             rn = rx * nx + ry * ny + rz * nz  # Eq. 14
-            if kr > 0.0:
+            carry = bonded[p] == 1 or moment_always
+            if carry and kr > 0.0:
                 b0, b1, b2 = rotate(mb[p, 0], mb[p, 1], mb[p, 2], ox, oy, oz, tx, ty, tz)
                 b0 -= kr * (rx - rn * nx) * dt  # Eqs. 13, 17
                 b1 -= kr * (ry - rn * ny) * dt
@@ -266,7 +278,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
                 b0 = 0.0
                 b1 = 0.0
                 b2 = 0.0
-            if ktw > 0.0:
+            if carry and ktw > 0.0:
                 m0, m1, m2 = rotate(mt[p, 0], mt[p, 1], mt[p, 2], ox, oy, oz, tx, ty, tz)
                 m0 -= ktw * rn * nx * dt  # Eq. 18
                 m1 -= ktw * rn * ny * dt
@@ -355,7 +367,7 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
         tjout[p, 2] = lj * cz + q2
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def overlap(pos, rad, i, j):
     """Overlap of spheres i and j (> 0 when they touch) [m]."""
     dx = pos[j, 0] - pos[i, 0]
@@ -364,7 +376,7 @@ def overlap(pos, rad, i, j):
     return rad[i] + rad[j] - math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
     """setCohesionNow: bond every touching particle pair (Eqs. 10-11)."""
     made = 0
@@ -384,7 +396,7 @@ def bond_touching(npairs, pi, pj, pos, rad, P, active, bonded, nform, adh):
     return made
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def consolidate(npairs, pi, pj, pos, rad, P, active, bonded, adh):
     """Effect consolidation_cohesion: strengthen every intact bond by c times its
     present normal force (``consolidated``); called once, at the end of loading.

@@ -103,7 +103,7 @@ def advance(nmax, half_skin, quench, n, npairs, pos, vel, angvel, rad, inv_m, in
         fsum, nc = group_loads(nwl, wlist, cand, ncand, group, slot_f, slot_mag, slot_kn, gforce, gkn, gcount)
         wsum[0] = fsum
         wsum[1] = nc
-        integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, fpair, tpi, tpj, wf, wt, P, fnorm, ke, disp2, pos0)
+        integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, active, fpair, tpi, tpj, wf, wt, P, fnorm, ke, disp2, pos0)
         acc[A_UPPER_X] += gforce[G_UPPER, 0]
         acc[A_PLATE_Z] += gforce[G_PLATE, 2]
         acc[A_LOWER_X] += gforce[G_LOWER, 0]

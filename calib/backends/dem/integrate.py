@@ -34,14 +34,14 @@ def critical_timestep(radii_m: np.ndarray, density_kg_m3: float, young_pa: float
     return procedure.critical_timestep(float(np.min(radii_m)), density_kg_m3, young_pa)
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def cundall_damp(a, v, dt, lam):
     """Eq. 24 on one component: a (1 - lambda sgn(a (v + a dt / 2)))."""
     return a * (1.0 - lam * sgn(a * (v + 0.5 * dt * a)))
 
 
-@njit(cache=CACHE, parallel=PARALLEL)
-def integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, fpair, tpi, tpj, wf, wt, P, fnorm, ke, disp2, pos0):
+@njit(cache=CACHE, parallel=PARALLEL, error_model="numpy")
+def integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, active, fpair, tpi, tpj, wf, wt, P, fnorm, ke, disp2, pos0):
     """Sum forces per particle (fixed order), damp, and advance one leapfrog step."""
     dt = P[P_DT]
     lam = P[P_DAMP]
@@ -56,6 +56,8 @@ def integrate(n, pos, vel, angvel, inv_m, inv_i, m_grav, adj_ptr, adj_pair, pi, 
         t2 = wt[i, 2]
         for k in range(adj_ptr[i], adj_ptr[i + 1]):
             p = adj_pair[k]
+            if active[p] == 0:  # no contact: its force and torques are zero
+                continue
             if pi[p] == i:
                 f0 += fpair[p, 0]
                 f1 += fpair[p, 1]

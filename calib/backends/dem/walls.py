@@ -61,12 +61,12 @@ def wall_stiffness_py(R: float, Es: float, nus: float, Ew: float, nuw: float) ->
     return kn, ks
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def _clamp(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def closest(a, coord, lob, hib, loc, hic, o0, o1, o2, x0, x1, x2):
     """Closest point of a wall (axis a, shifted by (o0, o1, o2)) to (x0, x1, x2)."""
     if a == 0:  # b = y, c = z
@@ -76,13 +76,13 @@ def closest(a, coord, lob, hib, loc, hic, o0, o1, o2, x0, x1, x2):
     return _clamp(x0, lob + o0, hib + o0), _clamp(x1, loc + o1, hic + o1), coord + o2  # a == 2: b = x, c = y
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def closest_point(axis, geom, w, off, x0, x1, x2):
     """Closest point of wall w (shifted by its group offset) to (x0, x1, x2)."""
     return closest(axis[w], geom[w, 0], geom[w, 1], geom[w, 2], geom[w, 3], geom[w, 4], off[0], off[1], off[2], x0, x1, x2)
 
 
-@njit(cache=CACHE, parallel=PARALLEL)
+@njit(cache=CACHE, parallel=PARALLEL, error_model="numpy")
 def wall_forces(nwl, wlist, cand, ncand, pos, vel, angvel, rad, axis, geom, group, on, goff, gvel, P, wact, wfs, wnp, slot_f, slot_mag, slot_kn, wf, wt):
     """The sphere-wall law for every particle that has candidate walls.
 
@@ -191,7 +191,7 @@ def wall_forces(nwl, wlist, cand, ncand, pos, vel, angvel, rad, axis, geom, grou
         wt[i, 2] = T2
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def group_loads(nwl, wlist, cand, ncand, group, slot_f, slot_mag, slot_kn, gforce, gkn, gcount):
     """Force the particles exert on each wall group, in fixed particle order.
 

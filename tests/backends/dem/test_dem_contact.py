@@ -335,3 +335,28 @@ def test_simulation_density_sets_the_mass():
     sim = Simulation(np.zeros((1, 3)), np.array([R]), make_params(), None, RHO, mass_scale=10.0)
     assert 1.0 / sim.inv_m[0] == pytest.approx(10.0 * mass())
     assert sim.m_grav[0] == pytest.approx(mass())
+
+
+def test_a_candidate_pair_without_a_contact_holds_zeros_in_every_slot():
+    # the pair law skips a candidate that neither had a contact nor touches, and the force sum
+    # skips every pair without a contact: both rely on such a pair's slots being zero
+    rng = np.random.default_rng(7)
+    n = 60
+    pos = rng.uniform(0.0, 8 * R, (n, 3))
+    sim = Simulation(pos, np.full(n, R), make_params(scoh=2e3, tcoh=2e3, etar=0.2, etatw=0.2, reform=1.0), None, RHO, skin_m=R)
+    sim.vel[:] = rng.normal(0.0, 0.05, (n, 3))
+    sim.angvel[:] = rng.normal(0.0, 50.0, (n, 3))
+    lost = formed = 0
+    for _ in range(40):
+        before = sim.active.astype(bool)
+        sim.step(25)
+        after = sim.active.astype(bool)
+        if before.shape == after.shape:
+            lost += int((before & ~after).sum())
+            formed += int((~before & after).sum())
+        idle = ~after
+        assert idle.sum() > 0
+        for name in ("fs", "mb", "mt", "fpair", "tpi", "tpj"):
+            assert np.all(getattr(sim, name)[idle] == 0.0), name
+        assert np.all(sim.fmag[idle] == 0.0) and np.all(sim.bonded[idle] == 0)
+    assert lost > 0 and formed > 0  # contacts came and went while it was checked
