@@ -39,8 +39,8 @@ def parallel_copy(kernel, name: str, parallel: bool = True, **callees):
     their parallel twins; the loop itself, which has no parallel loop, is
     copied with ``parallel=False``). The twin has its own qualified name, so Numba's
     on-disk cache keeps it apart from the serial kernel (a cached caller embeds
-    its callees). It compiles on its first call only: a serial run never pays
-    for it.
+    its callees), and the serial kernel's error model. It compiles on its first
+    call only: a serial run never pays for it.
     """
     fn = kernel.py_func
     glb = dict(fn.__globals__)
@@ -48,7 +48,8 @@ def parallel_copy(kernel, name: str, parallel: bool = True, **callees):
     twin = types.FunctionType(fn.__code__, glb, name, fn.__defaults__, fn.__closure__)
     twin.__qualname__ = name
     twin.__doc__ = fn.__doc__
-    return njit(cache=CACHE, parallel=parallel)(twin)
+    options = {k: v for k, v in kernel.targetoptions.items() if k in ("error_model", "boundscheck")}  # as the serial kernel
+    return njit(cache=CACHE, parallel=parallel, **options)(twin)
 
 
 @njit(cache=CACHE)
