@@ -16,7 +16,7 @@ rewritten), so that both engines have their own compiled-code cache; each
 process is warmed (one short deposition step and one run of the kernels) so
 that no figure includes compilation.
 
-Run:  python benchmarks/engine_ab.py --baseline 1391943 [--seeds 4 5 6 7] [--moisture 18.7]
+Run:  python benchmarks/engine_ab.py --baseline 1391943 [--seeds 4 5 6 7] [--moisture 18.7] [--box-scale 0.5]
 Prints its table; ``--out FILE`` also writes it there.
 """
 
@@ -45,6 +45,7 @@ import hashlib, importlib, json, os, sys, time
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 sys.path.insert(0, sys.argv[1])
 pkg, study_path, moisture, seed, cohesion, eta = sys.argv[2], sys.argv[3], float(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6]), float(sys.argv[7])
+box_scale = float(sys.argv[8])  # 0: the study's fidelity as it is
 dem = importlib.import_module(pkg + ".backends.dem")
 S = importlib.import_module(pkg + ".backends.dem.sample")
 cal = importlib.import_module(pkg + ".calibrator")
@@ -60,14 +61,16 @@ warm = cal.deposit_test(study, case, seed=10**9).replace(fidelity=smoke)
 wp = S.deposit(warm)
 wt = study.shear_test(case, case.points[0].normal_stress_kpa, {"cohesion_pa": cohesion, "eta": eta}, packing=wp, seed=10**9)
 backend.run(wt.replace(fidelity=dataclasses.replace(smoke, shear_distance_mm=0.2)))
+def scaled(test):
+    return test if box_scale <= 0 else test.replace(fidelity=dataclasses.replace(test.fidelity, box_scale=box_scale))
 t0 = time.perf_counter()
-packing = S.deposit(cal.deposit_test(study, case, seed=seed))
+packing = S.deposit(scaled(cal.deposit_test(study, case, seed=seed)))
 deposit_s = time.perf_counter() - t0
 runs = []
 for point in case.points:
     test = study.shear_test(case, point.normal_stress_kpa, {"cohesion_pa": cohesion, "eta": eta}, packing=packing, seed=seed)
     t0 = time.perf_counter()
-    r = backend.run(test)
+    r = backend.run(scaled(test))
     runs.append({"run_s": time.perf_counter() - t0, "tau_max_kpa": r.tau_max_kpa,
                  "curve": hashlib.sha256(repr([list(map(float, r.displacement_mm)), list(map(float, r.shear_stress_kpa)),
                                                 list(map(float, r.plate_z_mm))]).encode()).hexdigest()[:16]})
@@ -102,7 +105,7 @@ def baseline_package(rev: str) -> Path:
 def one(path: Path, pkg: str, a: argparse.Namespace, seed: int) -> dict:
     load = os.getloadavg()[0]
     out = subprocess.run([sys.executable, "-c", CHILD, str(path), pkg, str(a.study), str(a.moisture), str(seed),
-                          str(a.cohesion_pa), str(a.eta)], cwd=ROOT, check=True, capture_output=True, text=True)
+                          str(a.cohesion_pa), str(a.eta), str(a.box_scale or 0.0)], cwd=ROOT, check=True, capture_output=True, text=True)
     d = json.loads(out.stdout.strip().splitlines()[-1])
     d["load"] = load
     return d
@@ -121,12 +124,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[4, 5, 6, 7])
     ap.add_argument("--cohesion-pa", type=float, default=1.0e4)
     ap.add_argument("--eta", type=float, default=0.05)
+    ap.add_argument("--box-scale", type=float, help="replaces the fidelity's box_scale (default: the study's)")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     base = baseline_package(a.baseline)
     head = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     lines = [f"# benchmarks/engine_ab.py --baseline {a.baseline} --seeds {' '.join(map(str, a.seeds))} --moisture {a.moisture:g} "
-             f"(study {a.study.name}, sigma_coh = tau_coh = {a.cohesion_pa:g} Pa, eta = {a.eta:g})",
+             f"{'' if a.box_scale is None else f'--box-scale {a.box_scale:g} '}(study {a.study.name}, sigma_coh = tau_coh = {a.cohesion_pa:g} Pa, eta = {a.eta:g})",
              f"# this tree: {head}; baseline: {a.baseline}; {os.cpu_count()} cores, shared; one process at a time, one thread; "
              f"started {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
              f"{'seed':>4s} {'load':>5s} {'spheres':>7s} {'steps':>7s} {'deposit s base':>14s} {'this':>6s} {'ratio':>6s} "
