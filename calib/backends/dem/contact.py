@@ -200,123 +200,118 @@ def pair_forces(npairs, pi, pj, pos, vel, angvel, rad, P, active, bonded, nform,
         alive = active[p] == 1 or (un > 0.0 and dist > 0.0)
         if not alive:  # no contact before or now: its slots hold zeros already (see the docstring)
             continue
-        nx = ny = nz = Fn = 0.0
-        f0 = f1 = f2 = b0 = b1 = b2 = m0 = m1 = m2 = 0.0
-        maxfs = maxroll = maxtwist = 0.0
-        moments = False
-        if alive:
-            nx = dx / dist
-            ny = dy / dist
-            nz = dz / dist
-            kn, ks, kr, ktw = stiffness(Ri, Rj, E, nu, akr, aktw, roll_kn)
-            if active[p] == 0:  # a fresh contact: springs start at zero
-                active[p] = 1
-                bonded[p] = 0
-                for k in range(3):
-                    fs[p, k] = 0.0
-                    mb[p, k] = 0.0
-                    mt[p, k] = 0.0
-                nprev[p, 0] = nx
-                nprev[p, 1] = ny
-                nprev[p, 2] = nz
-                if reform:  # setCohesionOnNewContacts
-                    made, an, as_ = adhesions(Ri, Rj, scoh, tcoh)
-                    if made:
-                        bonded[p] = 1
-                        nform[p] += 1
-                        adh[p, 0] = an
-                        adh[p, 1] = as_
-            # Eq. 6 (ScGeom): carry the stored shear force and moments into the
-            # new tangent plane and turn them with the mean spin about the normal
-            px = nprev[p, 0]
-            py = nprev[p, 1]
-            pz = nprev[p, 2]
-            ox = py * nz - pz * ny
-            oy = pz * nx - px * nz
-            oz = px * ny - py * nx
-            wi0 = angvel[i, 0]
-            wi1 = angvel[i, 1]
-            wi2 = angvel[i, 2]
-            wj0 = angvel[j, 0]
-            wj1 = angvel[j, 1]
-            wj2 = angvel[j, 2]
-            ang = 0.5 * dt * (px * (wi0 + wj0) + py * (wi1 + wj1) + pz * (wi2 + wj2))
-            tx = ang * px
-            ty = ang * py
-            tz = ang * pz
-            f0, f1, f2 = rotate(fs[p, 0], fs[p, 1], fs[p, 2], ox, oy, oz, tx, ty, tz)
+        nx = dx / dist
+        ny = dy / dist
+        nz = dz / dist
+        kn, ks, kr, ktw = stiffness(Ri, Rj, E, nu, akr, aktw, roll_kn)
+        if active[p] == 0:  # a fresh contact: springs start at zero
+            active[p] = 1
+            bonded[p] = 0
+            for k in range(3):
+                fs[p, k] = 0.0
+                mb[p, k] = 0.0
+                mt[p, k] = 0.0
             nprev[p, 0] = nx
             nprev[p, 1] = ny
             nprev[p, 2] = nz
-            # Eq. 6: relative velocity at the contact (Yade's avoidGranularRatcheting form):
-            # (vj - vi) alpha + wj x (-Rj n) - wi x (Ri n) = (vj - vi) alpha - (Ri wi + Rj wj) x n
-            alpha = (Ri + Rj) / (Ri + Rj - un)
-            sx = Ri * wi0 + Rj * wj0
-            sy = Ri * wi1 + Rj * wj1
-            sz = Ri * wi2 + Rj * wj2
-            vx = (vel[j, 0] - vel[i, 0]) * alpha - (sy * nz - sz * ny)
-            vy = (vel[j, 1] - vel[i, 1]) * alpha - (sz * nx - sx * nz)
-            vz = (vel[j, 2] - vel[i, 2]) * alpha - (sx * ny - sy * nx)
-            vn = vx * nx + vy * ny + vz * nz
-            f0 -= ks * (vx - vn * nx) * dt
-            f1 -= ks * (vy - vn * ny) * dt
-            f2 -= ks * (vz - vn * nz) * dt
-            # Eqs. 12-18: incremental bending and twisting moments, computed only where
-            # they can act this step (a bond, or the always-on law): a bond can break
-            # below but not form, and an unbonded contact's stored moments stay frozen
-            rx = wj0 - wi0  # Eq. 12
-            ry = wj1 - wi1
-            rz = wj2 - wi2
-            rn = rx * nx + ry * ny + rz * nz  # Eq. 14
-            carry = bonded[p] == 1 or moment_always
-            if carry and kr > 0.0:
-                b0, b1, b2 = rotate(mb[p, 0], mb[p, 1], mb[p, 2], ox, oy, oz, tx, ty, tz)
-                b0 -= kr * (rx - rn * nx) * dt  # Eqs. 13, 17
-                b1 -= kr * (ry - rn * ny) * dt
-                b2 -= kr * (rz - rn * nz) * dt
+            if reform:  # setCohesionOnNewContacts
+                made, an, as_ = adhesions(Ri, Rj, scoh, tcoh)
+                if made:
+                    bonded[p] = 1
+                    nform[p] += 1
+                    adh[p, 0] = an
+                    adh[p, 1] = as_
+        # Eq. 6 (ScGeom): carry the stored shear force and moments into the
+        # new tangent plane and turn them with the mean spin about the normal
+        px = nprev[p, 0]
+        py = nprev[p, 1]
+        pz = nprev[p, 2]
+        ox = py * nz - pz * ny
+        oy = pz * nx - px * nz
+        oz = px * ny - py * nx
+        wi0 = angvel[i, 0]
+        wi1 = angvel[i, 1]
+        wi2 = angvel[i, 2]
+        wj0 = angvel[j, 0]
+        wj1 = angvel[j, 1]
+        wj2 = angvel[j, 2]
+        ang = 0.5 * dt * (px * (wi0 + wj0) + py * (wi1 + wj1) + pz * (wi2 + wj2))
+        tx = ang * px
+        ty = ang * py
+        tz = ang * pz
+        f0, f1, f2 = rotate(fs[p, 0], fs[p, 1], fs[p, 2], ox, oy, oz, tx, ty, tz)
+        nprev[p, 0] = nx
+        nprev[p, 1] = ny
+        nprev[p, 2] = nz
+        # Eq. 6: relative velocity at the contact (Yade's avoidGranularRatcheting form):
+        # (vj - vi) alpha + wj x (-Rj n) - wi x (Ri n) = (vj - vi) alpha - (Ri wi + Rj wj) x n
+        alpha = (Ri + Rj) / (Ri + Rj - un)
+        sx = Ri * wi0 + Rj * wj0
+        sy = Ri * wi1 + Rj * wj1
+        sz = Ri * wi2 + Rj * wj2
+        vx = (vel[j, 0] - vel[i, 0]) * alpha - (sy * nz - sz * ny)
+        vy = (vel[j, 1] - vel[i, 1]) * alpha - (sz * nx - sx * nz)
+        vz = (vel[j, 2] - vel[i, 2]) * alpha - (sx * ny - sy * nx)
+        vn = vx * nx + vy * ny + vz * nz
+        f0 -= ks * (vx - vn * nx) * dt
+        f1 -= ks * (vy - vn * ny) * dt
+        f2 -= ks * (vz - vn * nz) * dt
+        # Eqs. 12-18: incremental bending and twisting moments, computed only where
+        # they can act this step (a bond, or the always-on law): a bond can break
+        # below but not form, and an unbonded contact's stored moments stay frozen
+        rx = wj0 - wi0  # Eq. 12
+        ry = wj1 - wi1
+        rz = wj2 - wi2
+        rn = rx * nx + ry * ny + rz * nz  # Eq. 14
+        carry = bonded[p] == 1 or moment_always
+        if carry and kr > 0.0:
+            b0, b1, b2 = rotate(mb[p, 0], mb[p, 1], mb[p, 2], ox, oy, oz, tx, ty, tz)
+            b0 -= kr * (rx - rn * nx) * dt  # Eqs. 13, 17
+            b1 -= kr * (ry - rn * ny) * dt
+            b2 -= kr * (rz - rn * nz) * dt
+        else:
+            b0 = 0.0
+            b1 = 0.0
+            b2 = 0.0
+        if carry and ktw > 0.0:
+            m0, m1, m2 = rotate(mt[p, 0], mt[p, 1], mt[p, 2], ox, oy, oz, tx, ty, tz)
+            m0 -= ktw * rn * nx * dt  # Eq. 18
+            m1 -= ktw * rn * ny * dt
+            m2 -= ktw * rn * nz * dt
+        else:
+            m0 = 0.0
+            m1 = 0.0
+            m2 = 0.0
+        Fn = kn * un  # Eq. 5
+        fs2 = f0 * f0 + f1 * f1 + f2 * f2
+        rmin = min(Ri, Rj)
+        rollpl = etar * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
+        twistpl = etatw * rmin  # Eq. 20
+        # failure (Yade 2023.02a's law): a broken bond re-evaluates the contact unbonded
+        for _attempt in range(2):
+            if bonded[p] == 0:
+                if Fn < 0.0:  # no tension without a bond: the contact is lost
+                    alive = False
+                    break
+                an = 0.0
+                as_ = 0.0
             else:
-                b0 = 0.0
-                b1 = 0.0
-                b2 = 0.0
-            if carry and ktw > 0.0:
-                m0, m1, m2 = rotate(mt[p, 0], mt[p, 1], mt[p, 2], ox, oy, oz, tx, ty, tz)
-                m0 -= ktw * rn * nx * dt  # Eq. 18
-                m1 -= ktw * rn * ny * dt
-                m2 -= ktw * rn * nz * dt
-            else:
-                m0 = 0.0
-                m1 = 0.0
-                m2 = 0.0
-            Fn = kn * un  # Eq. 5
-            fs2 = f0 * f0 + f1 * f1 + f2 * f2
-            rmin = min(Ri, Rj)
-            rollpl = etar * rmin  # Eq. 19: min(eta_r R1, eta_r R2)
-            twistpl = etatw * rmin  # Eq. 20
-            # failure (Yade 2023.02a's law): a broken bond re-evaluates the contact unbonded
-            for _attempt in range(2):
-                if bonded[p] == 0:
-                    if Fn < 0.0:  # no tension without a bond: the contact is lost
-                        alive = False
-                        break
-                    an = 0.0
-                    as_ = 0.0
-                else:
-                    an = adh[p, 0]
-                    as_ = adh[p, 1]
-                maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
-                if bonded[p] == 1 and (-Fn > an or fs2 > maxfs * maxfs):  # fragile bond: gone for good
-                    bonded[p] = 0
-                    continue
-                break
-            # Yade: the moment block runs only if (!cohesionBroken || always_use_moment_law)
-            moments = bonded[p] == 1 or moment_always
-            afn = abs(Fn)
-            maxroll = rollpl * afn  # Eq. 19: eta_r min(R) |Fn|
-            if twist_shear:
-                maxtwist = twistpl * min(math.sqrt(fs2), maxfs)  # ref. [12]: eta_tw min(R) |Fs|
-            else:
-                maxtwist = twistpl * afn  # Eq. 20: eta_tw min(R) |Fn|
-        if not alive:  # no contact (or one lost this step): nothing stored, no force
+                an = adh[p, 0]
+                as_ = adh[p, 1]
+            maxfs = max(0.0, as_ + Fn * tanphi)  # Eq. 7: Coulomb limit plus bond shear
+            if bonded[p] == 1 and (-Fn > an or fs2 > maxfs * maxfs):  # fragile bond: gone for good
+                bonded[p] = 0
+                continue
+            break
+        # Yade: the moment block runs only if (!cohesionBroken || always_use_moment_law)
+        moments = bonded[p] == 1 or moment_always
+        afn = abs(Fn)
+        maxroll = rollpl * afn  # Eq. 19: eta_r min(R) |Fn|
+        if twist_shear:
+            maxtwist = twistpl * min(math.sqrt(fs2), maxfs)  # ref. [12]: eta_tw min(R) |Fs|
+        else:
+            maxtwist = twistpl * afn  # Eq. 20: eta_tw min(R) |Fn|
+        if not alive:  # the contact was lost this step: nothing stored, no force
             active[p] = 0
             bonded[p] = 0
             for k in range(3):
