@@ -55,6 +55,14 @@ def decode(raw: bytes) -> tuple[str, str]:
         return raw.decode("latin-1"), "latin-1"
 
 
+def is_file(path: Path) -> bool:
+    """Whether ``path`` names a file; False, not OSError, for a name the system cannot look up (too long, say)."""
+    try:
+        return path.is_file()
+    except OSError:
+        return False
+
+
 def read_text(path: Path, what: str, where: str) -> str:
     """The text of ``path`` (``what``: "CSV file", "study file"), universal newlines.
 

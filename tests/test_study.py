@@ -498,6 +498,16 @@ def test_missing_study_file(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_name_too_long_for_the_system_is_not_found(workdir: Path, base: dict) -> None:
+    # os.stat raises ENAMETOOLONG for a path component over 255 bytes; Path.is_file lets it through
+    with pytest.raises(StudyError, match="study file not found"):
+        load_study(workdir / ("x" * 300 + ".yaml"))
+    base["lab"]["materials"] = "x" * 300 + ".csv"
+    with pytest.raises(StudyError, match="not found") as err:
+        load_study(write(workdir, base))
+    assert "lab.materials" in str(err.value) and "\n" not in str(err.value)
+
+
 # --------------------------------------------------------------------------- malformed CSV data
 
 
