@@ -482,6 +482,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"calib: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except OSError as exc:
+        # a path the system refuses (a name too long, a folder without permission, a full disk) that no
+        # check before it caught: one line naming the file, as for any other bad input
+        if args.debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"calib: error: {where}{exc.strerror or exc}; check the path or the disk", file=sys.stderr)
+        return EXIT_ERROR
     except KeyboardInterrupt:
         print("calib: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -182,3 +182,22 @@ def test_a_study_named_in_any_script_runs_reports_and_exports(tmp_path: Path) ->
     assert report.returncode == 0, report.stderr
     page = (folder / "rep" / "index.html").read_text(encoding="utf-8")
     assert f"<title>Calibration report: {name}</title>" in page
+
+
+@pytest.mark.parametrize("args", [
+    ("run", "{study}", "-q", "--storage", "sqlite:///{long}/a.db"),
+    ("export", "{study}", "-o", "{long}.csv"),
+    ("db", "upgrade", "--storage", "sqlite:///{long}.db"),
+])
+def test_a_path_the_system_refuses_is_one_line(tmp_path: Path, args) -> None:
+    # a file name over 255 bytes: os.stat raises ENAMETOOLONG wherever the path is first looked at
+    folder = tmp_path / "s"
+    folder.mkdir()
+    path = folder / "study.yaml"
+    path.write_text(yaml.safe_dump(study_doc()))
+    before = listing(folder)
+    proc = calib(*(a.format(study=path, long="n" * 300) for a in args), cwd=folder)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("calib: error: ") and "File name too long" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and listing(folder) == before
