@@ -16,6 +16,7 @@ import yaml
 from sqlalchemy.engine import make_url
 
 from tests.cli_driver import calib
+from tests.files import tree
 LOADS = (11.96, 19.61, 29.42)
 
 
@@ -37,9 +38,6 @@ def study_doc() -> dict:
         "executor": {"kind": "local", "workers": 1},
     }
 
-
-def listing(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def _set(path: str, value) -> Callable[[dict], None]:
@@ -106,13 +104,13 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, mutate, needle
         (folder / name).write_text(text)
     path = folder / "study.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    before = listing(folder)
+    before = tree(folder)
     proc = calib("run", str(path), "-q", cwd=folder)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode != 0
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith(f"calib: error: {path}: ") and needle in lines[0], lines[0]
-    assert listing(folder) == before, "bad input must not write anything"
+    assert tree(folder) == before, "bad input must not write anything"
     assert proc.stdout == ""
 
 
@@ -195,9 +193,9 @@ def test_a_path_the_system_refuses_is_one_line(tmp_path: Path, args) -> None:
     folder.mkdir()
     path = folder / "study.yaml"
     path.write_text(yaml.safe_dump(study_doc()))
-    before = listing(folder)
+    before = tree(folder)
     proc = calib(*(a.format(study=path, long="n" * 300) for a in args), cwd=folder)
     assert proc.returncode == 1, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("calib: error: ") and "File name too long" in lines[0], proc.stderr
-    assert "Traceback" not in proc.stderr and listing(folder) == before
+    assert "Traceback" not in proc.stderr and tree(folder) == before

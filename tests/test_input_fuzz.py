@@ -19,6 +19,7 @@ import yaml
 
 from calib.errors import StudyError
 from calib.study import load_study
+from tests.files import tree
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = ROOT / "studies"
@@ -29,9 +30,6 @@ CELLS = ["", " ", "abc", "-1", "0", "1e999", "nan", "inf", "1,5", "1.234567", "Ï
          "+5", "0x10", "1_000"]
 
 
-def listing(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
 
 def paths(node: Any, at: tuple = ()) -> Iterator[tuple]:
     if isinstance(node, dict):
@@ -41,14 +39,14 @@ def paths(node: Any, at: tuple = ()) -> Iterator[tuple]:
 
 
 def loads_or_refuses(path: Path, case: str) -> None:
-    before = listing(path.parent)
+    before = tree(path.parent)
     try:
         load_study(path)
     except StudyError as exc:
         assert "\n" not in str(exc), f"{case}: a message of several lines: {exc}"
     except Exception as exc:  # noqa: BLE001 - the point of the test
         pytest.fail(f"{case}: {type(exc).__name__}: {exc}")
-    assert listing(path.parent) == before, f"{case}: loading wrote a file"
+    assert tree(path.parent) == before, f"{case}: loading wrote a file"
 
 
 @pytest.fixture

@@ -30,6 +30,7 @@ from calib.lab_curves import (
 from calib.shear import BoxGeometry, load_key, moisture_key
 from calib.study import load_study
 from tests.cli_driver import calib
+from tests.files import tree
 
 LOADS = (11.96, 19.61, 29.42)
 TAUS = (12.58, 17.78, 25.06)  # the paper's Table 2 at 18.7 %
@@ -100,9 +101,6 @@ def write(folder: Path, doc: dict, files: dict[str, str], encoding: str = "utf-8
     path.write_text(yaml.safe_dump(doc, sort_keys=False, allow_unicode=True), encoding="utf-8")
     return path
 
-
-def tree(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def refused(path: Path) -> str:

@@ -24,6 +24,7 @@ from calib.study import (
     load_study,
     study_from_dict,
 )
+from tests.files import tree
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = ROOT / "studies"
@@ -47,9 +48,6 @@ TABLE2_MEASURED = {
     28.2: (10.31, 15.19, 21.97),
 }
 
-
-def tree(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture

@@ -22,14 +22,12 @@ from calib.errors import ExecutorError, StudyError
 from calib.executors import make_executor
 from calib.shear import load_key, moisture_key
 from calib.study import load_study
+from tests.files import tree
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDIES = ROOT / "studies"
 LOADS = (11.96, 19.61, 29.42)
 
-
-def tree(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def moisture(x: float, loads=LOADS, taus=(12.58, 17.78, 25.06), dt_us: float | None = 4.8, friction: float = 41.6) -> dict:
