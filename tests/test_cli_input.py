@@ -20,8 +20,6 @@ from tests.files import tree
 LOADS = (11.96, 19.61, 29.42)
 
 
-
-
 def moisture(x: float, taus=(12.58, 17.78, 25.06), loads=LOADS) -> dict:
     return {"moisture_pct": x, "particle_density_kg_m3": 1393, "particle_friction_angle_deg": 41.6, "timestep_us": 4.8,
             "points": [{"normal_stress_kpa": s, "tau_kpa": t} for s, t in zip(loads, taus)]}
@@ -37,7 +35,6 @@ def study_doc() -> dict:
         "backend": {"name": "analytic", "fidelity": "smoke"},
         "executor": {"kind": "local", "workers": 1},
     }
-
 
 
 def _set(path: str, value) -> Callable[[dict], None]:

@@ -30,7 +30,6 @@ CELLS = ["", " ", "abc", "-1", "0", "1e999", "nan", "inf", "1,5", "1.234567", "Ï
          "+5", "0x10", "1_000"]
 
 
-
 def paths(node: Any, at: tuple = ()) -> Iterator[tuple]:
     if isinstance(node, dict):
         for k, v in node.items():

@@ -102,7 +102,6 @@ def write(folder: Path, doc: dict, files: dict[str, str], encoding: str = "utf-8
     return path
 
 
-
 def refused(path: Path) -> str:
     before = tree(path.parent)
     with pytest.raises(StudyError) as info:

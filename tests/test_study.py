@@ -49,7 +49,6 @@ TABLE2_MEASURED = {
 }
 
 
-
 @pytest.fixture
 def base() -> dict[str, Any]:
     """The quick study as a dict (lab data as CSV paths relative to the file)."""

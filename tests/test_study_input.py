@@ -29,7 +29,6 @@ STUDIES = ROOT / "studies"
 LOADS = (11.96, 19.61, 29.42)
 
 
-
 def moisture(x: float, loads=LOADS, taus=(12.58, 17.78, 25.06), dt_us: float | None = 4.8, friction: float = 41.6) -> dict:
     m = {"moisture_pct": x, "particle_density_kg_m3": 1393, "particle_friction_angle_deg": friction,
          "points": [{"normal_stress_kpa": s, "tau_kpa": t} for s, t in zip(loads, taus)]}
