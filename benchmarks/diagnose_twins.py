@@ -95,9 +95,23 @@ def twins(n: int, yade: int) -> list[dict]:
     return out
 
 
-def lab_seeds(index: int, n: int) -> list[int]:
-    """The lab samples of twin ``index``: n of a pool of 2n seeds (5 000 000 on), a different choice per twin."""
+#: --own-samples: twin i's study seed (its search, diagnosis and fresh samples) and lab seeds are i's alone
+OWN_SEED_STEP = 10_000
+
+
+def lab_seeds(index: int, n: int, own: bool = False) -> list[int]:
+    """The lab samples of twin ``index``: n of a pool of 2n seeds (5 000 000 on), a different choice per twin, so
+    that twins share lab samples; with ``own``, n seeds of twin ``index`` alone."""
+    if own:
+        return [LAB_SEED + OWN_SEED_STEP * (index + 1) + j for j in range(n)]
     return [LAB_SEED + (index + j) % (2 * n) for j in range(n)]
+
+
+def study_seed(index: int, own: bool = False) -> int:
+    """The backend seed of twin ``index``'s study: 0 for every twin (they share their search, diagnosis and fresh
+    samples: the committed table's design), or with ``own`` one per twin, whose samples no other twin uses (search
+    seeds s, s+1; diagnosis and fresh samples s + 1 000 000..; below the lab seeds for fewer than 400 twins)."""
+    return OWN_SEED_STEP * (index + 1) if own else 0
 
 
 class StoredOnly:
@@ -114,19 +128,22 @@ class StoredOnly:
 
 
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
-    folder = work / f"twin-{twin['index']:02d}-{twin['engine']}" / ("mean-curve" if args.mean_curve else "repeats")
+    folder = (work / f"twin-{twin['index']:02d}-{twin['engine']}"
+              / (("mean-curve" if args.mean_curve else "repeats") + ("-own" if args.own_samples else "")))
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'twins.db').resolve()}"
     lab = f"lab{args.lab_samples}" + ("" if args.mean_curve else "x")  # x: the repeats' curves one by one
-    name = f"twin-{twin['index']:02d}-{twin['engine']}-{lab}"
-    doc = study_doc(name, MOISTURES, {"curves": "curves.csv"}, storage, fidelity=args.fidelity, budget=8, replicates=2)
+    name = f"twin-{twin['index']:02d}-{twin['engine']}-{lab}" + ("-own" if args.own_samples else "")
+    seed = study_seed(twin["index"], args.own_samples)
+    doc = study_doc(name, MOISTURES, {"curves": "curves.csv"}, storage, fidelity=args.fidelity, budget=8, replicates=2,
+                    seed=seed)
     base_doc = study_doc(name, MOISTURES, {"points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]},
-                         storage, fidelity=args.fidelity, budget=8, replicates=2)
+                         storage, fidelity=args.fidelity, budget=8, replicates=2, seed=seed)
     (folder / "base.yaml").write_text(yaml.safe_dump(base_doc))
     base = load_study(folder / "base.yaml")
     if not (folder / "curves.csv").exists():
         tests = [lab_curves(base, twin["params"], twin["effect"], twin["strength"], seed, ex, engine=twin["engine"],
-                            cache=work) for seed in lab_seeds(twin["index"], args.lab_samples)]
+                            cache=work) for seed in lab_seeds(twin["index"], args.lab_samples, args.own_samples)]
         write_curves(folder / "curves.csv", mean_curves(tests) if args.mean_curve else tests)
     (folder / "twin.yaml").write_text(yaml.safe_dump(doc))
     study = load_study(folder / "twin.yaml")
@@ -188,7 +205,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
              + f" --budget {args.budget} --refit {args.refit}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
              + (" --stored-only" if args.stored_only else "")
-             + (" --mean-curve" if args.mean_curve else ""),
+             + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
                  f"{'strength (true)':>18s} {'shrink in/fresh':>16s} {'time':>6s}")
@@ -229,7 +246,40 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
               "by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "
                                         f"{sum(r['engine'] == e for r in rows)} correct" for e in ("dem", "yade"))]
     lines += expected_against_seen(rows)
+    lines += calibration_against_truth(rows)
     return "\n".join(lines) + "\n"
+
+
+def calibration_against_truth(rows: list[dict]) -> list[str]:
+    """Where `calib run` put the base model against each twin's truth, per true effect (mean over twins and
+    moistures: the geometric mean of sigma_coh calibrated / true with the standard error of its log, the mean of
+    eta calibrated - true), and how often the named effect is the true one where the twin's data show a gap
+    beyond noise at the re-tuned base model (the diagnosis's overall test, p < 0.05) and where they do not."""
+    rows = [r for r in rows if r.get("params")]
+    if not rows:
+        return []
+    lines = ["", "the base calibration (the effect withheld) against the twin's truth, over twins x moistures: "
+                 "sigma_coh calibrated / true (geometric mean, x/ exp(se of the log)), how many below 1, "
+                 "eta calibrated - true (mean +- se)",
+             f"{'true effect':28s} {'n':>3s} {'sigma_coh cal/true':>22s} {'below 1':>8s} {'eta cal - true':>16s}"]
+    for label in [e for e in ORDER if any(r["effect"] == e for r in rows)]:
+        fits = [v for r in rows if r["effect"] == label for v in r["params"].values()]
+        lr = np.array([math.log(v["calibrated"]["cohesion_pa"] / v["true"]["cohesion_pa"]) for v in fits])
+        de = np.array([v["calibrated"]["eta"] - v["true"]["eta"] for v in fits])
+        n = len(fits)
+        se_lr = float(lr.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+        se_de = float(de.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+        lines.append(f"{str(label):28s} {n:3d} {math.exp(lr.mean()):10.2f} x/ {math.exp(se_lr):<8.2f} {int((lr < 0).sum()):4d}/{n:<3d}"
+                     f" {de.mean():+8.3f} +- {se_de:.3f}")
+    with_effect = [r for r in rows if r["effect"] is not None and r.get("gap_p") is not None]
+    gap = [r for r in with_effect if r["gap_p"] < 0.05]
+    quiet = [r for r in with_effect if r["gap_p"] >= 0.05]
+    nulls = [r for r in rows if r["effect"] is None and r.get("gap_p") is not None]
+    lines.append(f"twins with an effect whose data show a gap beyond noise (p < 0.05): {len(gap)} of {len(with_effect)}, "
+                 f"named right {sum(r['named'] == r['effect'] for r in gap)}; without one: {len(quiet)}, named right "
+                 f"{sum(r['named'] == r['effect'] for r in quiet)}; null twins with a gap: "
+                 f"{sum(r['gap_p'] < 0.05 for r in nulls)} of {len(nulls)}")
+    return lines
 
 
 def expected_against_seen(rows: list[dict]) -> list[str]:
@@ -274,6 +324,10 @@ def main() -> None:
     ap.add_argument("--mean-curve", action="store_true",
                     help="give the study the mean curve of the lab tests per load (the first design) instead of each "
                          "test's curve (a replicate column)")
+    ap.add_argument("--own-samples", action="store_true",
+                    help="give each twin samples of its own (search, diagnosis, fresh and lab samples); by default "
+                         "every twin uses the same search, diagnosis and fresh samples and lab tests from a pool of "
+                         "2 x --lab-samples seeds, so the twins are not independent draws of the sample noise")
     ap.add_argument("--budget", type=int, default=Options().budget,
                     help="refit steps per refitted model (calib diagnose --budget)")
     ap.add_argument("--refit", default=Options().refit, help="calib diagnose --refit: significant or all")

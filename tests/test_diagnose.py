@@ -505,3 +505,19 @@ def test_a_study_whose_calibration_has_not_finished_is_refused(tmp_path):
     assert not (tmp_path / "d").exists()
     with pytest.raises(StudyError, match="--replicates"):
         diagnose_study(study, Options(replicates=1), tmp_path / "d", executor=fakes.InlineExecutor())
+
+
+def test_twins_with_their_own_seed_share_no_sample(tmp_path):
+    from calib.diagnose.twins import PAPER_MOISTURES, study_doc
+
+    points = {"points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in (11.96, 19.61, 29.42)]}
+
+    def seeds(seed: int | None) -> set[int]:
+        kw = {} if seed is None else {"seed": seed}
+        doc = study_doc("twin", PAPER_MOISTURES, points, f"sqlite:///{tmp_path / 't.db'}", replicates=2, **kw)
+        b = study_from_dict(doc, base_dir=tmp_path, source="twin.yaml").backend
+        return {b.sample_seed(j) for j in range(b.replicates)} | {b.validation_seed(j) for j in range(6)}
+
+    assert seeds(None) == seeds(0) == {0, 1} | {1_000_000 + j for j in range(6)}  # the committed table's design
+    assert not seeds(10_000) & seeds(20_000)
+    assert not (seeds(10_000) | seeds(20_000)) & seeds(0)

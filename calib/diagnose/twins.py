@@ -27,16 +27,18 @@ PAPER_MOISTURES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410
 
 
 def study_doc(name: str, moistures: Mapping[float, tuple[float, float, float]], lab: Mapping[str, Any], storage: str,
-              *, fidelity: str = "smoke", budget: int = 8, replicates: int | None = None) -> dict[str, Any]:
+              *, fidelity: str = "smoke", budget: int = 8, replicates: int | None = None, seed: int = 0) -> dict[str, Any]:
     """A twin's study (as a study file's dict): the paper's hulled millet and shear box on the in-house engine,
     ``moistures`` (moisture -> density, friction angle, time step, as :data:`PAPER_MOISTURES`) whose entries
     ``lab`` completes (``points``, or ``curves`` beside them), searched over sigma_coh 2-200 kPa (log) and eta
-    0-0.15 with ``budget`` trials (4 of them a Latin hypercube), on two local workers."""
+    0-0.15 with ``budget`` trials (4 of them a Latin hypercube), on two local workers. ``seed`` is the study's
+    ``backend.seed``: its search samples are seeds ``seed``.., its validation and diagnosis samples ``seed`` +
+    1 000 000.., so twins with the same seed share every sample."""
     rows = [{"moisture_pct": m, "particle_density_kg_m3": rho, "particle_friction_angle_deg": phi, "timestep_us": dt}
             for m, (rho, phi, dt) in moistures.items()]
     points = lab.get("points")
     backend = {"name": "dem", "fidelity": {"preset": fidelity, "deposit_unbalanced": 1e-2}, "timestep": "fidelity",
-               "timeout_s": 900, "seed": 0}
+               "timeout_s": 900, "seed": int(seed)}
     if replicates is not None:
         backend["replicates"] = replicates
     return {
