@@ -48,7 +48,7 @@ parameters:
 objective: mean
 
 optimizer:
-  initial_points: 4
+  initial_points: 4         # 2 was tried: better in sample, worse out of sample (benchmarks/search_initial_points.txt)
   budget: 8
   acquisition: gp_hedge
   seed: 0
