@@ -128,12 +128,12 @@ class StoredOnly:
 
 
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
-    folder = (work / f"twin-{twin['index']:02d}-{twin['engine']}"
-              / (("mean-curve" if args.mean_curve else "repeats") + ("-own" if args.own_samples else "")))
+    own = "-own" if args.own_samples else ""  # a twin with samples of its own is a study of its own
+    folder = work / f"twin-{twin['index']:02d}-{twin['engine']}" / (("mean-curve" if args.mean_curve else "repeats") + own)
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'twins.db').resolve()}"
     lab = f"lab{args.lab_samples}" + ("" if args.mean_curve else "x")  # x: the repeats' curves one by one
-    name = f"twin-{twin['index']:02d}-{twin['engine']}-{lab}" + ("-own" if args.own_samples else "")
+    name = f"twin-{twin['index']:02d}-{twin['engine']}-{lab}{own}"
     seed = study_seed(twin["index"], args.own_samples)
     doc = study_doc(name, MOISTURES, {"curves": "curves.csv"}, storage, fidelity=args.fidelity, budget=8, replicates=2,
                     seed=seed)

@@ -6,8 +6,8 @@ Two readings, both checked from the twin store that `diagnose_twins.py` keeps (b
 
 * the samples: every twin searches on the same two samples (seeds 0, 1) and is diagnosed on the same four;
   if those were stronger than the lab's, weaker bonds would match the lab. This runs each null twin's TRUE
-  parameters on them (the engine, one process) and prints tau against the twin's lab (the mean of its lab
-  tests' peaks per moisture and load): the mean relative difference over the 9 points, with its standard
+  parameters on them (the engine, one process) and prints tau against the twin's lab (the study's tau_max
+  per moisture and load: the mean of its lab tests' peaks): the mean relative difference over the 9 points, with its standard
   error over the points;
 * the objective: how many of a moisture's 8 stored trials score within two standard errors of its best one
   (the larger of the two trials' standard errors), and the parameter range they span.
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import csv
 import json
 import os
 import sys
@@ -36,33 +35,18 @@ from calib.backends.dem import DemBackend  # noqa: E402
 from calib.calibrator import deposit_test  # noqa: E402
 from calib.store.store import TrialStore  # noqa: E402
 from calib.study import load_study  # noqa: E402
-from calib.study.specs import VALIDATION_SEED_OFFSET  # noqa: E402
-
-
-def lab_peaks(curves: Path) -> dict[tuple[float, float], list[float]]:
-    """(moisture, load) -> each lab test's tau_max (Eq. 2: the largest sampled shear stress of its curve)."""
-    peak: dict[tuple[float, float, str], float] = {}
-    with curves.open() as fh:
-        for r in csv.DictReader(fh):
-            k = (float(r["moisture_pct"]), float(r["normal_stress_kpa"]), r.get("replicate", "1"))
-            peak[k] = max(peak.get(k, -np.inf), float(r["shear_stress_kpa"]))
-    out: dict[tuple[float, float], list[float]] = collections.defaultdict(list)
-    for (m, s, _), v in sorted(peak.items()):
-        out[(m, s)].append(v)
-    return out
 
 
 def samples_against_lab(index: int, row: dict, folder: Path, store: TrialStore, backend: DemBackend) -> list[str]:
     study = load_study(folder / "twin.yaml")
-    lab = lab_peaks(folder / "curves.csv")
-    seed0 = study.backend.seed
-    groups = {"search samples": [study.backend.sample_seed(j) for j in range(study.backend.replicates)],
-              "diagnosis samples": [seed0 + VALIDATION_SEED_OFFSET + j for j in range(4)]}
+    b = study.backend
+    groups = {"search samples": [b.sample_seed(j) for j in range(b.replicates)],
+              "diagnosis samples": [b.validation_seed(j) for j in range(4)]}
     rel: dict[str, list[float]] = collections.defaultdict(list)
     for case in study.moistures:
         params = row["params"][f"{case.moisture_pct:g}"]["true"]
         for group, seeds in groups.items():
-            taus = collections.defaultdict(list)
+            taus: dict[float, list[float]] = collections.defaultdict(list)
             for seed in seeds:
                 packing = store.load_sample(deposit_test(study, case, seed=seed).key())
                 if packing is None:
@@ -70,23 +54,18 @@ def samples_against_lab(index: int, row: dict, folder: Path, store: TrialStore, 
                 for p in case.points:
                     test = study.shear_test(case, p.normal_stress_kpa, params, packing=packing, seed=seed)
                     taus[p.normal_stress_kpa].append(backend.run(test).tau_max_kpa)
-            for load, v in taus.items():
-                rel[group].append(float(np.mean(v)) / float(np.mean(lab[(case.moisture_pct, load)])) - 1.0)
+            # the lab's tau_max per load: the mean of its tests' peaks (the study reads it from the curves by Eq. 2)
+            for p in case.points:
+                rel[group].append(float(np.mean(taus[p.normal_stress_kpa])) / p.tau_kpa - 1.0)
     return [f"  {g:18s} ({len(groups[g])} seeds): tau at the true parameters / lab - 1 = {100 * np.mean(v):+5.1f} "
             f"+- {100 * np.std(v, ddof=1) / np.sqrt(len(v)):.1f} % ({len(v)} points)" for g, v in rel.items()]
 
 
-def flat_objective(name: str, store_path: Path) -> tuple[list[str], list[int]]:
-    import sqlite3
-
-    con = sqlite3.connect(f"file:{store_path}?mode=ro", uri=True)
-    q = ("select t.moisture_pct, json_extract(t.params_json, '$.cohesion_pa'), json_extract(t.params_json, '$.eta'), "
-         "t.objective, t.objective_se from trials t join studies s on s.id = t.study_id "
-         "where s.name = ? and t.state = 'COMPLETE' order by t.moisture_pct, t.number")
-    by = collections.defaultdict(list)
-    for m, c, e, o, se in con.execute(q, (name,)):
-        by[m].append((o, c, e, se if se is not None else 0.0))
-    con.close()
+def flat_objective(name: str, store: TrialStore) -> tuple[list[str], list[int]]:
+    study = store.find_study(name)
+    by: dict[float, list[tuple[float, float, float, float]]] = collections.defaultdict(list)
+    for t in store.trials(study.id, states=("COMPLETE",)):
+        by[t.moisture_pct].append((t.objective, t.params["cohesion_pa"], t.params["eta"], t.objective_se or 0.0))
     lines, counts = [], []
     for m, trials in sorted(by.items()):
         best = min(trials)
@@ -121,7 +100,7 @@ def main() -> None:
         print(f"twin {i} ({name}):", flush=True)
         for line in samples_against_lab(i, row, folder, store, backend):
             print(line, flush=True)
-        lines, c = flat_objective(name, work / "twins.db")
+        lines, c = flat_objective(name, store)
         counts += c
         print("\n".join(lines), flush=True)
     print(f"trials within 2 se of their moisture's best: {np.mean(counts):.2f} of 8 on average "
