@@ -127,9 +127,16 @@ class StoredOnly:
         pass
 
 
+def twin_folder(work: Path, index: int, engine: str, mean_curve: bool = False, own_samples: bool = False) -> Path:
+    """Where a twin's study files and lab curves live under the cache ``work`` (one folder per design: a twin
+    with samples of its own, or given the mean curve, is a study of its own)."""
+    own = "-own" if own_samples else ""
+    return work / f"twin-{index:02d}-{engine}" / (("mean-curve" if mean_curve else "repeats") + own)
+
+
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
-    own = "-own" if args.own_samples else ""  # a twin with samples of its own is a study of its own
-    folder = work / f"twin-{twin['index']:02d}-{twin['engine']}" / (("mean-curve" if args.mean_curve else "repeats") + own)
+    own = "-own" if args.own_samples else ""
+    folder = twin_folder(work, twin["index"], twin["engine"], args.mean_curve, args.own_samples)
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{(work / 'twins.db').resolve()}"
     lab = f"lab{args.lab_samples}" + ("" if args.mean_curve else "x")  # x: the repeats' curves one by one
@@ -340,6 +347,10 @@ def main() -> None:
                     help="earlier results of this script whose runs this run reuses: each twin's time column is the "
                          "longest of theirs and this run's (a re-diagnosis of stored runs takes seconds)")
     args = ap.parse_args()
+    if args.only and not args.report_only and Path(args.out).resolve() == (HERE / "diagnose_twins").resolve():
+        # a partial run would overwrite the committed table with some of its twins
+        raise SystemExit("--only runs some twins: give --out a path of its own (e.g. --out /tmp/twins), "
+                         "so that the committed benchmarks/diagnose_twins.json and .txt stay whole")
     if args.report_only:
         rows = json.loads(Path(args.out + ".json").read_text())
         text = report(rows, args, os.getloadavg()[:2])

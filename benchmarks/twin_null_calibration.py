@@ -30,11 +30,13 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
 
 from calib.backends.dem import DemBackend  # noqa: E402
 from calib.calibrator import deposit_test  # noqa: E402
 from calib.store.store import TrialStore  # noqa: E402
 from calib.study import load_study  # noqa: E402
+from diagnose_twins import twin_folder  # noqa: E402
 
 
 def samples_against_lab(index: int, row: dict, folder: Path, store: TrialStore, backend: DemBackend) -> list[str]:
@@ -83,19 +85,25 @@ def main() -> None:
     ap.add_argument("--twins", type=int, nargs="*", default=[0, 6, 12, 18], help="null twins of diagnose_twins.py")
     ap.add_argument("--fidelity", default="smoke")
     ap.add_argument("--results", default=str(HERE / "diagnose_twins.json"))
+    ap.add_argument("--mean-curve", action="store_true", help="the twins of diagnose_twins.py --mean-curve")
+    ap.add_argument("--own-samples", action="store_true", help="the twins of diagnose_twins.py --own-samples "
+                    "(give --results the table they were run into, e.g. benchmarks/diagnose_twins-own.json)")
     args = ap.parse_args()
     work = HERE / ".cache" / f"twins-{args.fidelity}"
     rows = {r["index"]: r for r in json.loads(Path(args.results).read_text())}
     store = TrialStore(f"sqlite:///{work / 'twins.db'}", create=False, readonly=True)
     backend = DemBackend()
     t0, load0 = time.monotonic(), os.getloadavg()[0]
-    print(f"benchmarks/twin_null_calibration.py --twins {' '.join(map(str, args.twins))} --fidelity {args.fidelity}")
+    print(f"benchmarks/twin_null_calibration.py --twins {' '.join(map(str, args.twins))} --fidelity {args.fidelity}"
+          + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else ""))
     counts = []
     for i in args.twins:
         row = rows[i]
         if row["effect"] is not None:
             raise SystemExit(f"twin {i} is not a null twin (its effect: {row['effect']})")
-        folder = work / f"twin-{i:02d}-{row['engine']}" / "repeats"
+        folder = twin_folder(work, i, row["engine"], args.mean_curve, args.own_samples)
+        if not (folder / "twin.yaml").exists():
+            raise SystemExit(f"twin {i}: no study in {folder} (run benchmarks/diagnose_twins.py with the same options first)")
         name = load_study(folder / "twin.yaml").name
         print(f"twin {i} ({name}):", flush=True)
         for line in samples_against_lab(i, row, folder, store, backend):
