@@ -15,7 +15,10 @@ once a refine trial finished, else the study's), ``search_error_pct`` is the
 objective of the search's best trial on the study's own (cheap) box and
 ``refine_before_error_pct`` that same trial's objective on the large box
 (refine trial 0), so before and after the correction are side by side;
-``trials_used`` counts the refine trials too. The fits are second-order polynomials of each calibrated parameter
+``trials_used`` counts the refine trials too. ``runs_peak_at_end`` counts the
+calibrated trial's runs whose curve peaks at its last sample (still rising when
+the run stopped: their τmax is the stress at the fidelity's shear distance, so
+a longer shear would give more; :func:`calib.results.peaks_at_end`). The fits are second-order polynomials of each calibrated parameter
 against moisture (lower order when fewer moisture contents are calibrated).
 
 Formats: ``csv`` is the table alone, a plain CSV (``pandas.read_csv`` reads
@@ -79,7 +82,7 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
 
     from calib.intervals import parameter_intervals
     from calib.refine import corrected_intervals
-    from calib.results import best_trial, refine_index, search_best, split_trials, trial_fidelity
+    from calib.results import best_trial, peaks_at_end, refine_index, search_best, split_trials, trial_fidelity
     from calib.shear import moisture_key
     from calib.store import TrialState
     from calib.validate import summarize as validation_summary
@@ -148,7 +151,9 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
             oos_error_se_pct=np.nan if v is None or v.error_se_pct is None else v.error_se_pct,
             oos_samples=0 if v is None else v.samples,
         )
+        fidelity = study.refine_study().fidelity if trial_fidelity(best) is not None else study.fidelity
         row.update(
+            runs_peak_at_end=peaks_at_end(store.runs(best.id), fidelity),
             trials_used=used,
             trials_failed=failed,
             best_trial=best.number,

@@ -36,7 +36,7 @@ __all__ = [
 
 _LOAD_COLUMN = re.compile(r"^(tau_lab|tau_sim|rel_error)_(?P<load>[0-9.eE+-]+)kpa(_pct)?$")
 _LOAD_LABELS = {"tau_lab": "τ lab", "tau_sim": "τ sim", "rel_error": "error [%]"}
-_COUNT_COLUMNS = ("trials_used", "trials_failed", "best_trial")
+_COUNT_COLUMNS = ("trials_used", "trials_failed", "best_trial", "runs_peak_at_end")
 
 
 @dataclass(frozen=True)
@@ -156,6 +156,7 @@ def _columns(records: Sequence[dict[str, Any]]) -> list[_Column]:
     take("trials", "used", "trials_used")
     take("trials", "failed", "trials_failed")
     take("trials", "best #", "best_trial")
+    take("trials", "runs peaking at the end", "runs_peak_at_end")
     for k in list(left):  # what the export gained since (intervals, out-of-sample error): under its own name
         take("more", k, k)
     return cols

@@ -12,7 +12,8 @@ from typing import Iterable, Sequence
 
 from calib.errors import StoreError
 from calib.optimizer import Observation
-from calib.store import TrialRecord, TrialState, TrialStore
+from calib.shear import Fidelity
+from calib.store import RunRecord, TrialRecord, TrialState, TrialStore
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,14 @@ def split_trials(trials: Iterable[TrialRecord], budget: int | None = None
 def trial_fidelity(trial: TrialRecord) -> str | None:
     """The fidelity a refine trial ran at (its details); None for a search trial (the study's fidelity)."""
     return (trial.details or {}).get("fidelity") if refine_index(trial) is not None else None
+
+
+def peaks_at_end(runs: Iterable[RunRecord], fidelity: Fidelity) -> int:
+    """How many COMPLETE ``runs`` peak at their curve's last sample: still rising when the run stopped, so their
+    tau_max (Eq. 2's maximum) is the stress at the fidelity's shear distance, not a peak of the material."""
+    last = fidelity.shear_distance_mm - 0.5 * fidelity.sample_interval_mm
+    return sum(r.status == "COMPLETE" and r.displacement_at_peak_mm is not None and r.displacement_at_peak_mm >= last
+               for r in runs)
 
 
 def observations(trials: Iterable[TrialRecord]) -> list[Observation]:

@@ -200,6 +200,21 @@ def test_export_table_and_fits(tmp_path):
         assert value == pytest.approx(t[f["parameter"]].to_numpy(), rel=1e-6)
 
 
+@pytest.mark.parametrize("distance_mm,at_end", [(None, 0), (2.0, 6)])
+def test_export_counts_the_calibrated_runs_that_peak_at_the_end_of_the_shear(tmp_path, distance_mm, at_end):
+    # the double's curve rises to 2 mm and stays flat: its peak is the sample at 2 mm. Sheared to the smoke
+    # preset's 3 mm the peak lies inside the curve; with a shear distance of 2 mm it is the curve's last sample
+    # (still rising when the run stopped), and every run of the calibrated trial (2 replicates x 3 loads) says so
+    extra = {} if distance_mm is None else {"apparatus": {"shear_distance_mm": distance_mm}}
+    study = make_study(tmp_path, budget=2, moistures=(18.7,), backend={"replicates": 2}, extra=extra)
+    run_study(study, executor=fakes.InlineExecutor())
+    with TrialStore(study.storage_url, create=False) as store:
+        cal = calibration(study, store, store.find_study("unit").id)
+    assert cal.table["runs_peak_at_end"].tolist() == [at_end]
+    back = pd.read_csv(io.StringIO(render(study, cal, "csv")))
+    assert back["runs_peak_at_end"].dtype.kind == "i"
+
+
 def test_a_run_past_its_timeout_fails_its_trial_with_the_reason(tmp_path):
     study = make_study(tmp_path, budget=2, moistures=(11.2,), options={"sleep_s": 3.0}, timeout_s=0.3)
     summaries = run_study(study, executor=fakes.InlineExecutor())
