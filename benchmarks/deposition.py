@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -39,6 +38,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+
+from benchstats import mean_se  # noqa: E402
 
 ROWS = HERE / ".cache" / "deposition-rows.json"
 RUNS = HERE / ".cache" / "deposition-runs.json"  # per run: the load and CPU share it had
@@ -75,11 +76,6 @@ def one(args: tuple[str, float, int, float, float, float]) -> dict:
         "loads_kpa": [p.normal_stress_kpa for p in case.points], "tau_lab_kpa": [p.tau_kpa for p in case.points],
         "tau_max_kpa": taus,
     }
-
-
-def mean_se(x) -> tuple[float, float]:
-    x = np.asarray(x, float)
-    return float(x.mean()), (float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else math.nan)
 
 
 def report(rows: list[dict], args) -> tuple[str, dict]:

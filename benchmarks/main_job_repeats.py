@@ -17,16 +17,17 @@ import sys
 import numpy as np
 import pandas as pd
 
+from benchstats import mean_se
+
 
 def summary(table: pd.DataFrame) -> dict:
     return {"in": table["objective"].to_numpy(float), "oos": table["oos_error_pct"].to_numpy(float),
             "cohesion_kpa": table["cohesion_normal_pa"].to_numpy(float) / 1e3, "eta": table["eta_roll"].to_numpy(float)}
 
 
-def mean_se(x) -> str:
-    x = np.asarray(x, float)
-    se = x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else float("nan")
-    return f"{x.mean():5.2f} +- {se:4.2f}"
+def mean_se_text(x) -> str:
+    mean, se = mean_se(x)
+    return f"{mean:5.2f} +- {se:4.2f}"
 
 
 def main(args: list[str]) -> None:
@@ -49,9 +50,9 @@ def main(args: list[str]) -> None:
               + f"   {s['in'].mean():7.2f}  {s['in'].max():8.2f}  {np.nanmean(s['oos']):8.2f}")
         print(f"{'':28s} " + " ".join(f"{c:6.1f} {e:6.3f}" for c, e in zip(s["cohesion_kpa"], s["eta"])))
     print(f"\nover the {len(rows)} runs (mean +- standard error):")
-    print(f"  in-sample mean   {mean_se([r['in'].mean() for r in rows])} %")
-    print(f"  worst moisture   {mean_se([r['in'].max() for r in rows])} %")
-    print(f"  out-of-sample    {mean_se([np.nanmean(r['oos']) for r in rows])} %")
+    print(f"  in-sample mean   {mean_se_text([r['in'].mean() for r in rows])} %")
+    print(f"  worst moisture   {mean_se_text([r['in'].max() for r in rows])} %")
+    print(f"  out-of-sample    {mean_se_text([np.nanmean(r['oos']) for r in rows])} %")
     print(f"  moistures over 10 % in sample: {sum(int((r['in'] > 10).sum()) for r in rows)} of "
           f"{sum(len(r['in']) for r in rows)}; out of sample: {sum(int((r['oos'] > 10).sum()) for r in rows)}")
     print(f"  eta: {min(r['eta'].min() for r in rows):.3f}-{max(r['eta'].max() for r in rows):.3f}; "
@@ -59,8 +60,8 @@ def main(args: list[str]) -> None:
     for i, m in enumerate(moistures):
         coh = ", ".join(f"{r['cohesion_kpa'][i]:.1f}" for r in rows)
         eta = ", ".join(f"{r['eta'][i]:.3f}" for r in rows)
-        print(f"  {m:5g} %: in sample {mean_se([r['in'][i] for r in rows])}, out of sample "
-              f"{mean_se([r['oos'][i] for r in rows])}, sigma_coh {coh} kPa, eta {eta}")
+        print(f"  {m:5g} %: in sample {mean_se_text([r['in'][i] for r in rows])}, out of sample "
+              f"{mean_se_text([r['oos'][i] for r in rows])}, sigma_coh {coh} kPa, eta {eta}")
 
 
 if __name__ == "__main__":

@@ -35,15 +35,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from calib.calibrator import deposit_test  # noqa: E402
-from calib.results import best_trial  # noqa: E402
+from calib.results import best_trial, peak_at_end, peaks_at_end  # noqa: E402
 from calib.shear import ShearResult, ShearTest  # noqa: E402
 from calib.store import TrialStore  # noqa: E402
 from calib.study import load_study  # noqa: E402
-
-
-def at_end(result: ShearResult) -> bool:
-    """The peak is the curve's last sample: the curve was still rising when the run stopped."""
-    return int(np.argmax(result.shear_stress_kpa)) == len(result.shear_stress_kpa) - 1
+from benchstats import mean_se  # noqa: E402
 
 
 def _run(test_dict: dict) -> dict:
@@ -53,11 +49,6 @@ def _run(test_dict: dict) -> dict:
     r = DemBackend().run(ShearTest.from_dict(test_dict))
     return {"d": np.asarray(r.displacement_mm).tolist(), "tau": np.asarray(r.shear_stress_kpa).tolist(),
             "wall_s": time.monotonic() - t0}
-
-
-def mean_se(x) -> tuple[float, float]:
-    x = np.asarray(x, float)
-    return float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
 def main() -> None:
@@ -79,15 +70,16 @@ def main() -> None:
     print(f"benchmarks/shear_distance.py {args.study} --distance {args.distance:g}: fidelity {study.fidelity.name}, "
           f"shear distance {short_mm:g} mm, sampled every {study.fidelity.sample_interval_mm:g} mm")
 
-    jobs, stored_ends = [], collections.Counter()
+    jobs, stored_ends = [], {}
     for case in study.moistures:
         best = best_trial(store.trials(record.id, case.moisture_pct))
         if best is None:
             continue
         search = [r for r in store.runs(best.id) if r.status == "COMPLETE"]
         valid = [r for r in store.validation_runs(best.id) if r.status == "COMPLETE"]
-        ends_s = sum(at_end(r.result()) for r in search)
-        ends_v = sum(at_end(ShearResult.from_dict(r.result_data)) for r in valid)
+        ends_s = peaks_at_end(search, study.fidelity)
+        ends_v = sum(peak_at_end(ShearResult.from_dict(r.result_data).displacement_at_peak_mm, study.fidelity)
+                     for r in valid)
         stored_ends[case.moisture_pct] = (ends_s, len(search), ends_v, len(valid))
         seeds = sorted({r.seed for r in valid})[: args.samples]
         for r in valid:
@@ -115,9 +107,10 @@ def main() -> None:
     for j, o in zip(jobs, outs):
         d, tau = np.asarray(o["d"]), np.asarray(o["tau"])
         first = d <= short_mm + 1e-9
-        t_short, t_long = float(tau[first].max()), float(tau.max())
+        t_short, d_short = ShearResult.peak(d[first], tau[first])
+        t_long, d_long = ShearResult.peak(d, tau)
         prefix_dev.append(abs(t_short / j["stored_tau"] - 1.0))
-        rows[j["moisture"]].append((j["load"], t_short, t_long, float(d[np.argmax(tau)]), bool(np.argmax(tau[first]) == first.sum() - 1),
+        rows[j["moisture"]].append((j["load"], t_short, t_long, d_long, peak_at_end(d_short, study.fidelity),
                                     o["wall_s"]))
     print(f"check: tau_max over the first {short_mm:g} mm of the long runs against the stored validation runs: "
           f"largest relative difference {max(prefix_dev):.2e} over {len(prefix_dev)} runs")

@@ -82,7 +82,8 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
 
     from calib.intervals import parameter_intervals
     from calib.refine import corrected_intervals
-    from calib.results import best_trial, peaks_at_end, refine_index, search_best, split_trials, trial_fidelity
+    from calib.results import (best_trial, peaks_at_end, refine_index, search_best, split_trials, trial_fidelity,
+                               trial_study)
     from calib.shear import moisture_key
     from calib.store import TrialState
     from calib.validate import summarize as validation_summary
@@ -151,9 +152,8 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
             oos_error_se_pct=np.nan if v is None or v.error_se_pct is None else v.error_se_pct,
             oos_samples=0 if v is None else v.samples,
         )
-        fidelity = study.refine_study().fidelity if trial_fidelity(best) is not None else study.fidelity
         row.update(
-            runs_peak_at_end=peaks_at_end(store.runs(best.id), fidelity),
+            runs_peak_at_end=peaks_at_end(store.runs(best.id), trial_study(study, best).fidelity),
             trials_used=used,
             trials_failed=failed,
             best_trial=best.number,

@@ -8,12 +8,15 @@ its optimiser history and its final summary.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 from calib.errors import StoreError
 from calib.optimizer import Observation
 from calib.shear import Fidelity
 from calib.store import RunRecord, TrialRecord, TrialState, TrialStore
+
+if TYPE_CHECKING:
+    from calib.study import Study
 
 
 @dataclass(frozen=True)
@@ -69,12 +72,21 @@ def trial_fidelity(trial: TrialRecord) -> str | None:
     return (trial.details or {}).get("fidelity") if refine_index(trial) is not None else None
 
 
+def trial_study(study: "Study", trial: TrialRecord) -> "Study":
+    """``study`` at the fidelity ``trial`` ran at: the refine fidelity for a refine trial (optimizer.refine)."""
+    return study.refine_study() if trial_fidelity(trial) is not None else study
+
+
+def peak_at_end(displacement_at_peak_mm: float, fidelity: Fidelity) -> bool:
+    """The peak is the curve's last sample: the curve was still rising when the run stopped, so its tau_max
+    (Eq. 2's maximum) is the stress at the fidelity's shear distance, not a peak of the material."""
+    return displacement_at_peak_mm >= fidelity.shear_distance_mm - 0.5 * fidelity.sample_interval_mm
+
+
 def peaks_at_end(runs: Iterable[RunRecord], fidelity: Fidelity) -> int:
-    """How many COMPLETE ``runs`` peak at their curve's last sample: still rising when the run stopped, so their
-    tau_max (Eq. 2's maximum) is the stress at the fidelity's shear distance, not a peak of the material."""
-    last = fidelity.shear_distance_mm - 0.5 * fidelity.sample_interval_mm
-    return sum(r.status == "COMPLETE" and r.displacement_at_peak_mm is not None and r.displacement_at_peak_mm >= last
-               for r in runs)
+    """How many COMPLETE ``runs`` peak at their curve's last sample (:func:`peak_at_end`)."""
+    return sum(r.status == "COMPLETE" and r.displacement_at_peak_mm is not None
+               and peak_at_end(r.displacement_at_peak_mm, fidelity) for r in runs)
 
 
 def observations(trials: Iterable[TrialRecord]) -> list[Observation]:

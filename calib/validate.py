@@ -28,7 +28,7 @@ import numpy as np
 from calib import jobs
 from calib.calibrator import deposit_test, run_tau
 from calib.errors import CalibError, ExecutorError, StoreError
-from calib.results import best_trial, trial_fidelity
+from calib.results import best_trial, trial_study
 from calib.scoring import score_replicates
 from calib.shear import Packing, ShearResult, load_key
 from calib.store import TrialStore
@@ -144,7 +144,7 @@ class Validator:
     # ------------------------------------------------------------------ internals
     def _at(self, best) -> Study:
         """The study at the fidelity ``best`` ran at: the refine fidelity for a refine trial (optimizer.refine)."""
-        return self.study.refine_study() if trial_fidelity(best) is not None else self.study
+        return trial_study(self.study, best)
 
     def _finished_loads(self, best, seed: int) -> set[float]:
         """Load keys of ``best``'s COMPLETE validation runs on the sample of ``seed``."""

@@ -43,7 +43,7 @@ from calib.calibrator import deposit_test
 from calib.diagnose.library import LIBRARY, Candidate, candidate, supported
 from calib.errors import CalibError, ExecutorError, StoreError, StudyError
 from calib.lab import MoistureCase
-from calib.results import best_trial, trial_fidelity
+from calib.results import best_trial, trial_study
 from calib.shear import Packing, ShearResult, ShearTest
 from calib.store import TrialStore
 from calib.study import Study
@@ -163,8 +163,7 @@ class Diagnoser:
 
     def at(self, case: MoistureCase) -> Study:
         """The study at the fidelity the calibrated trial of ``case`` ran at."""
-        b = self.best[case.moisture_pct]
-        return self.study.refine_study() if trial_fidelity(b) is not None else self.study
+        return trial_study(self.study, self.best[case.moisture_pct])
 
     def params(self, case: MoistureCase) -> dict[str, float]:
         return {k: float(v) for k, v in self.best[case.moisture_pct].params.items()}
