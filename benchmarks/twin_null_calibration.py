@@ -39,11 +39,12 @@ from calib.study import load_study  # noqa: E402
 from diagnose_twins import twin_folder  # noqa: E402
 
 
-def samples_against_lab(index: int, row: dict, folder: Path, store: TrialStore, backend: DemBackend) -> list[str]:
+def samples_against_lab(index: int, row: dict, folder: Path, store: TrialStore, backend: DemBackend,
+                        diagnosis_samples: int) -> list[str]:
     study = load_study(folder / "twin.yaml")
     b = study.backend
     groups = {"search samples": [b.sample_seed(j) for j in range(b.replicates)],
-              "diagnosis samples": [b.validation_seed(j) for j in range(4)]}
+              "diagnosis samples": [b.validation_seed(j) for j in range(diagnosis_samples)]}
     rel: dict[str, list[float]] = collections.defaultdict(list)
     for case in study.moistures:
         params = row["params"][f"{case.moisture_pct:g}"]["true"]
@@ -88,14 +89,19 @@ def main() -> None:
     ap.add_argument("--mean-curve", action="store_true", help="the twins of diagnose_twins.py --mean-curve")
     ap.add_argument("--own-samples", action="store_true", help="the twins of diagnose_twins.py --own-samples "
                     "(give --results the table they were run into, e.g. benchmarks/diagnose_twins-own.json)")
+    ap.add_argument("--replicates", type=int, default=4,
+                    help="the --replicates the diagnosis of diagnose_twins.py ran with (its fresh samples per moisture)")
     args = ap.parse_args()
+    if args.replicates < 1:
+        raise SystemExit("--replicates must be >= 1")
     work = HERE / ".cache" / f"twins-{args.fidelity}"
     rows = {r["index"]: r for r in json.loads(Path(args.results).read_text())}
     store = TrialStore(f"sqlite:///{work / 'twins.db'}", create=False, readonly=True)
     backend = DemBackend()
     t0, load0 = time.monotonic(), os.getloadavg()[0]
     print(f"benchmarks/twin_null_calibration.py --twins {' '.join(map(str, args.twins))} --fidelity {args.fidelity}"
-          + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else ""))
+          + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else "")
+          + (f" --replicates {args.replicates}" if args.replicates != 4 else ""))
     counts = []
     for i in args.twins:
         row = rows[i]
@@ -106,7 +112,7 @@ def main() -> None:
             raise SystemExit(f"twin {i}: no study in {folder} (run benchmarks/diagnose_twins.py with the same options first)")
         name = load_study(folder / "twin.yaml").name
         print(f"twin {i} ({name}):", flush=True)
-        for line in samples_against_lab(i, row, folder, store, backend):
+        for line in samples_against_lab(i, row, folder, store, backend, args.replicates):
             print(line, flush=True)
         lines, c = flat_objective(name, store)
         counts += c

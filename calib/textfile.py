@@ -63,6 +63,14 @@ def is_file(path: Path) -> bool:
         return False
 
 
+def is_dir(path: Path) -> bool:
+    """Whether ``path`` names a folder; False, not OSError, for a name the system cannot look up."""
+    try:
+        return path.is_dir()
+    except OSError:
+        return False
+
+
 def read_text(path: Path, what: str, where: str) -> str:
     """The text of ``path`` (``what``: "CSV file", "study file"), universal newlines.
 

@@ -495,6 +495,13 @@ def test_missing_study_file(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_folder_given_as_the_study_file_is_refused_as_a_folder(tmp_path: Path) -> None:
+    with pytest.raises(StudyError, match="is a folder; give the study file") as err:
+        load_study(tmp_path)
+    assert "\n" not in str(err.value)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_name_too_long_for_the_system_is_not_found(workdir: Path, base: dict) -> None:
     # os.stat raises ENAMETOOLONG for a path component over 255 bytes; Path.is_file lets it through
     with pytest.raises(StudyError, match="study file not found"):

@@ -16,7 +16,7 @@ from calib.study import physics, sections
 from calib.study.lab_section import parse_lab
 from calib.study.model import Study
 from calib.study.toolkit import Ctx, mapping
-from calib.textfile import is_file, read_text
+from calib.textfile import is_dir, is_file, read_text
 
 
 def load_study(
@@ -36,6 +36,8 @@ def load_study(
     """
     label = str(path)
     p = Path(path)
+    if is_dir(p):
+        raise StudyError(f"{label}: is a folder; give the study file (YAML) inside it")
     if not is_file(p):
         raise StudyError(f"{label}: study file not found")
     text = read_text(p, "study file", label)
