@@ -15,6 +15,8 @@ It prints, per run and moisture, the in-sample and out-of-sample errors and sigm
 * how smoothly sigma_coh follows the moisture: R^2 of the quadratic fit the paper uses (its Fig. 7), per run.
 
 Run:  python benchmarks/fixed_eta.py --searched A.csv B.csv --fixed C.csv D.csv   (results: benchmarks/fixed_eta.txt)
+``--name TEXT`` names the second variant in the output (default "fixed"): any other change to the study (a wider
+range of eta, say) is compared the same way, paired on the same samples.
 Each CSV is what `calib export STUDY.yaml -o TABLE.csv` wrote after `calib run` and `calib validate`.
 """
 
@@ -61,6 +63,7 @@ def main() -> None:
     ap.add_argument("--searched", nargs="+", required=True, help="exports of the main job (eta searched)")
     ap.add_argument("--fixed", nargs="+", required=True, help="exports of the same runs with eta fixed, in the same order")
     ap.add_argument("--labels", nargs="*", help="one label per run (default: run 1, run 2, ...)")
+    ap.add_argument("--name", default="fixed", help="what to call the variant given by --fixed in the output")
     args = ap.parse_args()
     if len(args.searched) != len(args.fixed):
         raise SystemExit("--searched and --fixed need as many tables each: run i of one pairs with run i of the other")
@@ -72,9 +75,11 @@ def main() -> None:
     for a, b, label in zip(searched, fixed, labels):
         if a["moisture_pct"].tolist() != b["moisture_pct"].tolist():
             raise SystemExit(f"{label}: the two tables have different moisture contents")
+    name = args.name
     etas = sorted({float(v) for t in fixed for v in t["eta_roll"]})
-    print(f"eta fixed at {', '.join(f'{e:g}' for e in etas)}; eta searched in the study's range")
-    print("per moisture: in sample / out of sample [%], sigma_coh [kPa] (eta) - searched | fixed")
+    if len(etas) <= 2:
+        print(f"{name}: eta {', '.join(f'{e:g}' for e in etas)}; searched: eta searched in the study's range")
+    print(f"per moisture: in sample / out of sample [%], sigma_coh [kPa] (eta) - searched | {name}")
     diffs = []
     for a, b, label in zip(searched, fixed, labels):
         print(f"\n{label}")
@@ -83,20 +88,20 @@ def main() -> None:
                   f"{ra['cohesion_normal_pa'] / 1e3:6.1f} ({ra['eta_roll']:.3f})   |   {rb['objective']:6.2f} / "
                   f"{rb['oos_error_pct']:5.2f}  {rb['cohesion_normal_pa'] / 1e3:6.1f} ({rb['eta_roll']:.3f})")
             diffs.append(float(rb["oos_error_pct"] - ra["oos_error_pct"]))
-        for name, t in (("searched", a), ("fixed", b)):
+        for variant, t in (("searched", a), (name, b)):
             x = t["moisture_pct"].to_numpy(float)
-            print(f"  {name:8s}: in-sample mean {t['objective'].mean():5.2f} %, worst {t['objective'].max():5.2f} %, "
+            print(f"  {variant:8s}: in-sample mean {t['objective'].mean():5.2f} %, worst {t['objective'].max():5.2f} %, "
                   f"out of sample mean {np.nanmean(t['oos_error_pct']):5.2f} %; sigma_coh against moisture, "
                   f"quadratic R^2 {quadratic_r2(x, t['cohesion_normal_pa'].to_numpy(float)):.2f}")
     m, se = mean_se(diffs)
-    print(f"\nout of sample, fixed - searched, paired by moisture and run: {m:+.2f} +- {se:.2f} %-points "
+    print(f"\nout of sample, {name} - searched, paired by moisture and run: {m:+.2f} +- {se:.2f} %-points "
           f"(mean +- se, n = {len(diffs)})")
-    for name, tables in (("searched", searched), ("fixed", fixed)):
+    for variant, tables in (("searched", searched), (name, fixed)):
         ins = [t["objective"].mean() for t in tables]
         oos = [np.nanmean(t["oos_error_pct"]) for t in tables]
         s = spread(tables)
         s_text = "" if s is None else f"; sigma_coh from run to run: mean |ln ratio| {s[0]:.2f} +- {s[1]:.2f}"
-        print(f"{name:8s}: in-sample mean {np.mean(ins):5.2f} %, out of sample {np.mean(oos):5.2f} % "
+        print(f"{variant:8s}: in-sample mean {np.mean(ins):5.2f} %, out of sample {np.mean(oos):5.2f} % "
               f"(mean over {len(tables)} runs){s_text}")
 
 
