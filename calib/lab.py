@@ -46,7 +46,7 @@ import numpy as np
 
 from calib.errors import StudyError
 from calib.shear.keys import LOAD_DECIMALS, MOISTURE_DECIMALS, load_key, moisture_key
-from calib.textfile import is_file, read_text
+from calib.textfile import is_dir, is_file, read_text
 
 if TYPE_CHECKING:
     from calib.lab_curves import LabCurve
@@ -206,6 +206,8 @@ def read_table(
     """
     if missing is None:
         missing = lambda header: [c for c in required if c not in header]
+    if is_dir(path):
+        raise StudyError(f"{where}: {path} is a folder; give the CSV file inside it")
     if not is_file(path):
         raise StudyError(f"{where}: CSV file {path} not found")
     lines = read_text(path, "CSV file", where).splitlines()

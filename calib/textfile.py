@@ -57,16 +57,17 @@ def decode(raw: bytes) -> tuple[str, str]:
 
 def is_file(path: Path) -> bool:
     """Whether ``path`` names a file; False, not OSError, for a name the system cannot look up (too long, say)."""
-    try:
-        return path.is_file()
-    except OSError:
-        return False
+    return _looks(path, Path.is_file)
 
 
 def is_dir(path: Path) -> bool:
     """Whether ``path`` names a folder; False, not OSError, for a name the system cannot look up."""
+    return _looks(path, Path.is_dir)
+
+
+def _looks(path: Path, test) -> bool:
     try:
-        return path.is_dir()
+        return test(path)
     except OSError:
         return False
 

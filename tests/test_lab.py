@@ -83,6 +83,12 @@ def test_missing_csv_names_the_path(tmp_path: Path) -> None:
     assert str(tmp_path / "absent.csv") in str(err.value)
 
 
+def test_a_folder_given_as_a_csv_is_refused_as_a_folder(tmp_path: Path) -> None:
+    with pytest.raises(StudyError, match="is a folder; give the CSV file inside it") as err:
+        load_shear_strength_csv(tmp_path)
+    assert str(tmp_path) in str(err.value) and "\n" not in str(err.value)
+
+
 def test_tau_max_from_curve_eq2() -> None:
     # Table 2: 14.42 kPa on the 60 x 60 mm box is a peak force of 14.42e3 Pa * 3.6e-3 m^2 = 51.912 N
     h = np.linspace(0.0, 6.0, 61)
