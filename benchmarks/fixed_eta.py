@@ -77,7 +77,7 @@ def main() -> None:
             raise SystemExit(f"{label}: the two tables have different moisture contents")
     name = args.name
     etas = sorted({float(v) for t in fixed for v in t["eta_roll"]})
-    if len(etas) <= 2:
+    if len(etas) == 1:  # one value for every moisture and run: the variant fixes eta
         print(f"{name}: eta {', '.join(f'{e:g}' for e in etas)}; searched: eta searched in the study's range")
     print(f"per moisture: in sample / out of sample [%], sigma_coh [kPa] (eta) - searched | {name}")
     diffs = []
