@@ -1,0 +1,146 @@
+"""How much of the out-of-sample error is the samples' scatter? The noise floor and the noise-corrected error.
+
+`calib validate` scores the calibrated parameters on K fresh samples: the Eq. 25 error of the mean tau per load over
+the K samples against the lab. Even a model whose mean tau equals the lab's at every load shows an error there,
+because the mean of K samples scatters about the model's mean. For one point (one moisture, one load) with a run's
+standard deviation ``s`` (``cv`` times tau), an exact model's expected relative error is the mean of a half-normal,
+
+    E|tau_bar - tau_lab| / tau_lab = sqrt(2 / pi) * cv / sqrt(K),
+
+and Eq. 25's mean over the loads has the mean of those as its expectation (a mean is linear: the correlation between
+the loads of one sample does not enter). That is the *noise floor*: no calibration scores below it on K fresh
+samples except by luck. What is left beyond it is the model's error against the lab, estimated without the noise by
+
+    b^2 = ((tau_bar - tau_lab)^2 - (cv tau_bar)^2 / K) / tau_lab^2          (unbiased for the squared relative bias)
+
+per point; the *noise-corrected error* of a study is sqrt(mean b^2) over its moistures and loads (an RMS, not Eq. 25's
+mean: only a square can be corrected for the noise without knowing the bias), with the standard error of mean b^2
+over the moistures (the loads of one moisture share samples, so a moisture is the independent unit).
+
+``cv`` is pooled over every point of the study (one squared coefficient of variation, its degrees of freedom the sum
+of (samples - 1) over the points), from the fresh samples of the calibrated trials; ``--pool all`` also pools every
+other trial that was run on the fresh samples (`benchmarks/selection.py` runs the best few of each moisture), which
+gives more degrees of freedom at parameters near the calibrated ones. The degrees of freedom are nominal: every point
+of a study is run on the same K fresh seeds (a seed's packing differs between moistures, whose materials differ, but
+it starts from the same generated spheres), and the other trials of ``--pool all`` on the very same samples, so part
+of the scatter (a denser sample is stronger at every load) is estimated from K draws, and the +- on ``cv`` and on the
+floor is too small by an unknown factor.
+
+Run:  python benchmarks/noise_floor.py STUDY.yaml [STUDY.yaml ...] [--labels ...]   (results: benchmarks/noise_floor.txt)
+Each study must have been calibrated (`calib run`) and validated (`calib validate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+
+import numpy as np
+
+from benchstats import mean_se
+
+from calib.calibrator import run_tau
+from calib.results import best_trial
+from calib.shear import load_key
+from calib.store import TrialState, TrialStore
+from calib.study import load_study
+from calib.validate import _seeds
+
+HALF_NORMAL = math.sqrt(2.0 / math.pi)
+
+
+def fresh_table(study, store, trial, case, samples: int) -> np.ndarray | None:
+    """tau [kPa] of ``trial`` on the fresh samples, one row per sample that finished every load (None: < 2)."""
+    loads = [load_key(p.normal_stress_kpa) for p in case.points]
+    seeds = _seeds(study, samples)
+    by_seed: dict[int, dict[float, float]] = {}
+    for r in store.validation_runs(trial.id):
+        if r.status == "COMPLETE" and r.seed in seeds:
+            by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
+    rows = [[by_seed[s][k] for k in loads] for s in seeds if s in by_seed and all(k in by_seed[s] for k in loads)]
+    return np.array(rows) if len(rows) >= 2 else None
+
+
+def pooled_cv2(tables: list[np.ndarray]) -> tuple[float, int]:
+    """One squared coefficient of variation of a run, pooled over every point of ``tables``, and its dof."""
+    num, dof = 0.0, 0
+    for t in tables:
+        n = t.shape[0]
+        num += float(((t.var(axis=0, ddof=1) / t.mean(axis=0) ** 2) * (n - 1)).sum())
+        dof += (n - 1) * t.shape[1]
+    return num / dof, dof
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("studies", nargs="+")
+    ap.add_argument("--labels", nargs="*")
+    ap.add_argument("--pool", choices=("calibrated", "all"), default="calibrated",
+                    help="the trials whose fresh samples give the scatter (default: the calibrated trials)")
+    args = ap.parse_args()
+    labels = args.labels or [os.path.basename(os.path.dirname(os.path.abspath(p))) for p in args.studies]
+    if len(labels) != len(args.studies):
+        raise SystemExit("--labels: one per study")
+    summary = []
+    for path, label in zip(args.studies, labels):
+        study = load_study(path)
+        store = TrialStore(study.storage_url, create=False)
+        record = store.find_study(study.name, study.spec(), study.spec_hash())
+        if record is None:
+            raise SystemExit(f"{path}: the study is not in its store; run calib run and calib validate first")
+        k = study.validation.samples
+        cal, pool = [], []
+        for case in study.moistures:
+            trials = store.trials(record.id, case.moisture_pct)
+            best = best_trial(trials)
+            if best is None:
+                continue
+            t = fresh_table(study, store, best, case, k)
+            if t is None:
+                continue
+            cal.append((case, best, t))
+            if args.pool == "all":
+                pool += [x for x in (fresh_table(study, store, o, case, k) for o in trials
+                                     if o.state is TrialState.COMPLETE and o.id != best.id) if x is not None]
+        if not cal:
+            raise SystemExit(f"{path}: no calibrated trial has two fresh samples; run calib validate first")
+        cv2, dof = pooled_cv2([t for _, _, t in cal] + pool)
+        cv = math.sqrt(cv2)
+        cv_rse = 1.0 / math.sqrt(2.0 * dof)  # relative se of a standard deviation from dof degrees of freedom
+        print(f"{label}: {len(cal)} moistures, {k} fresh samples each; one run's scatter (pooled) cv = "
+              f"{100 * cv:.1f} +- {100 * cv * cv_rse:.1f} % (nominal: {dof} dof, from the "
+              f"{'calibrated trials' if args.pool == 'calibrated' else f'calibrated and {len(pool)} other trials'})")
+        print(f"  noise floor of Eq. 25 (an exact model's expected error) with K samples: "
+              + ", ".join(f"K={n} {100 * HALF_NORMAL * cv / math.sqrt(n):.2f}" for n in (1, 2, 3, 4, 8)) + " %")
+        print(f"  {'moisture':>8}  {'out of sample':>13}  {'floor (K=' + str(k) + ')':>12}  {'noise-corrected RMS':>19}")
+        b2_m, oos = [], []
+        for case, best, t in cal:
+            lab = np.array([p.tau_kpa for p in case.points])
+            n = t.shape[0]
+            tb = t.mean(axis=0)
+            err = float(np.mean(np.abs(tb - lab) / lab) * 100)
+            floor = 100 * HALF_NORMAL * cv / math.sqrt(n)
+            b2 = ((tb - lab) ** 2 - cv2 * tb**2 / n) / lab**2
+            b2_m.append(float(b2.mean()))
+            oos.append(err)
+            print(f"  {case.moisture_pct:7.1f}%  {err:12.2f}%  {floor:11.2f}%  {100 * math.sqrt(max(b2.mean(), 0.0)):18.2f}%")
+        m, se = mean_se(b2_m)
+        lo, hi = max(m - 1.96 * se, 0.0), max(m + 1.96 * se, 0.0)
+        floor = 100 * HALF_NORMAL * cv / math.sqrt(k)
+        om, ose = mean_se(oos)
+        print(f"  out of sample {om:.2f} +- {ose:.2f} % against a floor of {floor:.2f} +- {floor * cv_rse:.2f} %; "
+              f"noise-corrected RMS error {100 * math.sqrt(max(m, 0.0)):.2f} % "
+              f"(95 %: {100 * math.sqrt(lo):.2f}-{100 * math.sqrt(hi):.2f} %; mean b^2 {m:+.5f} +- {se:.5f})")
+        summary.append((label, om, floor, m))
+        store.close()
+    if len(summary) > 1:
+        b = [s[3] for s in summary]
+        m, se = mean_se(b)
+        print(f"\nover the {len(summary)} studies: out of sample {np.mean([s[1] for s in summary]):.2f} %, floor "
+              f"{np.mean([s[2] for s in summary]):.2f} %, noise-corrected RMS {100 * math.sqrt(max(m, 0.0)):.2f} % "
+              f"(mean b^2 {m:+.5f} +- {se:.5f} over the studies)")
+
+
+if __name__ == "__main__":
+    main()
