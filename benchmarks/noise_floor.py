@@ -111,7 +111,7 @@ def main() -> None:
         print(f"{label}: {len(cal)} moistures, {k} fresh samples each; one run's scatter (pooled) cv = "
               f"{100 * cv:.1f} +- {100 * cv * cv_rse:.1f} % (nominal: {dof} dof, from the "
               f"{'calibrated trials' if args.pool == 'calibrated' else f'calibrated and {len(pool)} other trials'})")
-        print(f"  noise floor of Eq. 25 (an exact model's expected error) with K samples: "
+        print("  noise floor of Eq. 25 (an exact model's expected error) with K samples: "
               + ", ".join(f"K={n} {100 * HALF_NORMAL * cv / math.sqrt(n):.2f}" for n in (1, 2, 3, 4, 8)) + " %")
         print(f"  {'moisture':>8}  {'out of sample':>13}  {'floor (K=' + str(k) + ')':>12}  {'noise-corrected RMS':>19}")
         b2_m, oos = [], []
