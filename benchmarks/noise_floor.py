@@ -45,10 +45,7 @@ from calib.results import best_trial
 from calib.shear import load_key
 from calib.store import TrialState, TrialStore
 from calib.study import load_study
-from calib.validate import _seeds
-
-HALF_NORMAL = math.sqrt(2.0 / math.pi)
-
+from calib.validate import HALF_NORMAL, _seeds, pooled_cv2
 
 def fresh_table(study, store, trial, case, samples: int) -> np.ndarray | None:
     """tau [kPa] of ``trial`` on the fresh samples, one row per sample that finished every load (None: < 2)."""
@@ -60,16 +57,6 @@ def fresh_table(study, store, trial, case, samples: int) -> np.ndarray | None:
             by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
     rows = [[by_seed[s][k] for k in loads] for s in seeds if s in by_seed and all(k in by_seed[s] for k in loads)]
     return np.array(rows) if len(rows) >= 2 else None
-
-
-def pooled_cv2(tables: list[np.ndarray]) -> tuple[float, int]:
-    """One squared coefficient of variation of a run, pooled over every point of ``tables``, and its dof."""
-    num, dof = 0.0, 0
-    for t in tables:
-        n = t.shape[0]
-        num += float(((t.var(axis=0, ddof=1) / t.mean(axis=0) ** 2) * (n - 1)).sum())
-        dof += (n - 1) * t.shape[1]
-    return num / dof, dof
 
 
 def main() -> None:
@@ -105,7 +92,7 @@ def main() -> None:
                                      if o.state is TrialState.COMPLETE and o.id != best.id) if x is not None]
         if not cal:
             raise SystemExit(f"{path}: no calibrated trial has two fresh samples; run calib validate first")
-        cv2, dof = pooled_cv2([t for _, _, t in cal] + pool)
+        cv2, dof = pooled_cv2([t for _, _, t in cal] + pool)  # type: ignore[misc]: cal has 2+ samples each
         cv = math.sqrt(cv2)
         cv_rse = 1.0 / math.sqrt(2.0 * dof)  # relative se of a standard deviation from dof degrees of freedom
         print(f"{label}: {len(cal)} moistures, {k} fresh samples each; one run's scatter (pooled) cv = "

@@ -154,7 +154,7 @@ def cmd_status(args) -> int:
 
 def cmd_validate(args) -> int:
     from calib.store import TrialStore
-    from calib.validate import Validator, format_validation
+    from calib.validate import Validator, format_floor, format_validation
     from calib.executors import make_executor
 
     study = _load(args)
@@ -201,6 +201,9 @@ def cmd_validate(args) -> int:
         store.close()
     for v in results:
         print(format_validation(v))
+    floor = format_floor(results)
+    if floor is not None:
+        print(floor)
     return 0
 
 

@@ -8,7 +8,10 @@ interval on each searched parameter (``interval_low_<name>`` /
 ``interval_high_<name>``, :mod:`calib.intervals`; for a row calibrated by a
 refine trial, :func:`calib.refine.corrected_intervals`), the out-of-sample error
 of `calib validate` with its standard error (``oos_error_pct``,
-``oos_error_se_pct``, ``oos_samples``; empty before validation) and how
+``oos_error_se_pct``, ``oos_samples``; empty before validation), the error
+an exact model would score on as many fresh samples (``oos_floor_pct``,
+:func:`calib.validate.noise_floor_pct`; empty for an objective other than
+``mean`` or with fewer than 2 fresh samples) and how
 many trials were used. With ``optimizer.refine`` (:mod:`calib.refine`)
 ``fidelity`` names the fidelity the row's trial ran at (the refine fidelity
 once a refine trial finished, else the study's), ``search_error_pct`` is the
@@ -151,6 +154,7 @@ def calibration(study: Study, store: TrialStore, study_id: int) -> Calibration:
             oos_error_pct=np.nan if v is None or v.error_pct is None else v.error_pct,
             oos_error_se_pct=np.nan if v is None or v.error_se_pct is None else v.error_se_pct,
             oos_samples=0 if v is None else v.samples,
+            oos_floor_pct=np.nan if v is None or v.floor_pct is None else v.floor_pct,
         )
         row.update(
             runs_peak_at_end=peaks_at_end(store.runs(best.id), trial_study(study, best).fidelity),

@@ -149,6 +149,7 @@ def _columns(records: Sequence[dict[str, Any]]) -> list[_Column]:
     take("out of sample", "error [%]", "oos_error_pct")
     take("out of sample", "± se [%]", "oos_error_se_pct")
     take("out of sample", "samples", "oos_samples")
+    take("out of sample", "exact model [%]", "oos_floor_pct")
     for k in sorted(k for k in left if k.startswith("interval_low_")):
         name = k[len("interval_low_"):]
         take(f"interval of {name}", "low", k)

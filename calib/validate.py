@@ -9,6 +9,21 @@ the search), every lab load on each, and scores them as a trial is scored
 (:func:`calib.scoring.score_replicates`): the mean tau per load over the
 fresh samples, its Eq. 25 error, and that error's standard error.
 
+Even a model whose mean tau equals the lab's at every load scores above zero
+on K fresh samples, because the mean of K samples scatters about the model's
+mean. :func:`noise_floor_pct` gives that expected error for Eq. 25's mean
+(the study's default objective): with one run's coefficient of variation
+``cv`` (pooled by :func:`pooled_cv2` over every load and moisture of the
+validation, each with its K samples), ``E|mean of K - tau| / tau`` is the mean
+of a half-normal, ``sqrt(2 / pi) * cv / sqrt(K)``, and a mean over the loads
+has the mean of those as its expectation whatever the correlation between the
+loads of one sample. An out-of-sample error near that floor cannot tell the
+calibrated parameters from exact ones (`benchmarks/noise_floor.txt`). The
+pooling assumes one coefficient of variation for every point; the points share
+their K seeds, so the floor is itself uncertain by more than its degrees of
+freedom say. For the objectives ``max`` and ``rms`` the expectation depends on
+that correlation, and no floor is given.
+
 Runs are kept in the store (``validation_runs``) as they arrive, so an
 interrupted validation continues where it stopped and a finished run is
 never recomputed; a failed run is recorded with its reason and retried by
@@ -19,8 +34,9 @@ better trial validates the new one.
 from __future__ import annotations
 
 import logging
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -50,6 +66,32 @@ class Validation:
     error_se_pct: float | None  # its standard error (None with fewer than 2 samples)
     tau_kpa: list[float] | None
     tau_se_kpa: list[float] | None
+    floor_pct: float | None = None  # the error an exact model is expected to score on these samples (noise_floor_pct)
+
+
+HALF_NORMAL = math.sqrt(2.0 / math.pi)  # E|z| of a standard normal z
+
+
+def pooled_cv2(tables: list[np.ndarray]) -> tuple[float, int] | None:
+    """One run's squared coefficient of variation, pooled over every point of ``tables``, and its degrees of freedom.
+
+    Each table holds tau, one row per sample and one column per load; a table
+    with fewer than 2 rows carries no scatter. None when none does.
+    """
+    num, dof = 0.0, 0
+    for t in tables:
+        t = np.atleast_2d(np.asarray(t, dtype=float))
+        n = t.shape[0]
+        if n < 2:
+            continue
+        num += float((t.var(axis=0, ddof=1) / t.mean(axis=0) ** 2).sum() * (n - 1))
+        dof += (n - 1) * t.shape[1]
+    return None if dof == 0 else (num / dof, dof)
+
+
+def noise_floor_pct(cv: float, samples: int) -> float:
+    """Eq. 25's mean error [%] that a model exact in the mean is expected to score on ``samples`` samples."""
+    return 100.0 * HALF_NORMAL * cv / math.sqrt(samples)
 
 
 def _seeds(study: Study, samples: int) -> list[int]:
@@ -61,7 +103,7 @@ def summarize(study: Study, store: TrialStore, study_id: int, samples: int | Non
 
     ``samples``: count only the first ``samples`` fresh samples; None: every fresh sample validated so far.
     """
-    out = []
+    out, tables = [], []
     for case in study.moistures:
         best = best_trial(store.trials(study_id, case.moisture_pct))
         if best is None:
@@ -79,10 +121,15 @@ def summarize(study: Study, store: TrialStore, study_id: int, samples: int | Non
             out.append(Validation(case.moisture_pct, best.number, 0, failed, None, None, None, None))
             continue
         table = np.array([[by_seed[s][load] for load in loads] for s in full])
+        tables.append(table)
         sc = score_replicates(table, [p.tau_kpa for p in case.points], study.objective)
         out.append(Validation(case.moisture_pct, best.number, len(full), failed, sc.objective, sc.objective_se,
                               sc.tau_kpa.tolist(), None if sc.tau_se_kpa is None else sc.tau_se_kpa.tolist()))
-    return out
+    pooled = pooled_cv2(tables)
+    if pooled is None or study.objective != "mean":
+        return out
+    cv = math.sqrt(pooled[0])
+    return [v if not v.samples else replace(v, floor_pct=noise_floor_pct(cv, v.samples)) for v in out]
 
 
 class Validator:
@@ -230,4 +277,16 @@ def format_validation(v: Validation) -> str:
             f"+- {se} (n = {v.samples} fresh samples{fail})")
 
 
-__all__ = ["Validation", "Validator", "format_validation", "summarize", "validate_study"]
+def format_floor(results: list[Validation]) -> str | None:
+    """The line under `calib validate`'s table: the noise floor (:func:`noise_floor_pct`), or None without one."""
+    floors = sorted({(v.samples, round(v.floor_pct, 2)) for v in results if v.floor_pct is not None})
+    if not floors:
+        return None
+    k, f = floors[0]
+    cv = f / (100.0 * HALF_NORMAL) * math.sqrt(k)
+    at = ", ".join(f"{ff:.2f} % on {kk}" for kk, ff in floors)
+    return (f"  noise floor: a model whose mean tau equals the lab's would score about {at} fresh samples "
+            f"(one run scatters by {100 * cv:.1f} % here, pooled); an error near it cannot be told from exact")
+
+
+__all__ = ["Validation", "Validator", "format_floor", "format_validation", "noise_floor_pct", "pooled_cv2", "summarize", "validate_study"]
