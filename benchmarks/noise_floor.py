@@ -34,17 +34,16 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 
 import numpy as np
 
 from benchstats import mean_se
+from stored import labels_for, open_validated
 
 from calib.calibrator import run_tau
 from calib.results import best_trial
 from calib.shear import load_key
-from calib.store import TrialState, TrialStore
-from calib.study import load_study
+from calib.store import TrialState
 from calib.validate import HALF_NORMAL, _seeds, pooled_cv2
 
 def fresh_table(study, store, trial, case, samples: int) -> np.ndarray | None:
@@ -66,20 +65,14 @@ def main() -> None:
     ap.add_argument("--pool", choices=("calibrated", "all"), default="calibrated",
                     help="the trials whose fresh samples give the scatter (default: the calibrated trials)")
     args = ap.parse_args()
-    labels = args.labels or [os.path.basename(os.path.dirname(os.path.abspath(p))) for p in args.studies]
-    if len(labels) != len(args.studies):
-        raise SystemExit("--labels: one per study")
+    labels = labels_for(args.studies, args.labels)
     summary = []
     for path, label in zip(args.studies, labels):
-        study = load_study(path)
-        store = TrialStore(study.storage_url, create=False)
-        record = store.find_study(study.name, study.spec(), study.spec_hash())
-        if record is None:
-            raise SystemExit(f"{path}: the study is not in its store; run calib run and calib validate first")
+        study, store, study_id = open_validated(path)
         k = study.validation.samples
         cal, pool = [], []
         for case in study.moistures:
-            trials = store.trials(record.id, case.moisture_pct)
+            trials = store.trials(study_id, case.moisture_pct)
             best = best_trial(trials)
             if best is None:
                 continue

@@ -38,6 +38,7 @@ import warnings
 import numpy as np
 
 from benchstats import mean_se
+from stored import labels_for, open_validated
 
 from calib.calibrator import run_tau
 from calib.executors import make_executor
@@ -45,8 +46,7 @@ from calib.optimizer import _dimensions, _gp, known_noise
 from calib.results import search_best
 from calib.scoring import score_replicates
 from calib.shear import load_key
-from calib.store import TrialState, TrialStore
-from calib.study import load_study
+from calib.store import TrialState
 from calib.validate import Validator, _seeds
 
 RULES = ("observed", "gp-own", "gp-pooled")
@@ -136,20 +136,14 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=4, help="also run the TOP lowest-objective trials of each moisture")
     ap.add_argument("--labels", nargs="*", help="one label per study (default: the folder's name)")
     args = ap.parse_args()
-    labels = args.labels or [os.path.basename(os.path.dirname(os.path.abspath(p))) for p in args.studies]
-    if len(labels) != len(args.studies):
-        raise SystemExit("--labels: one per study")
+    labels = labels_for(args.studies, args.labels)
     t0 = time.time()
     load0 = os.getloadavg()
     cpu0 = os.times()
     rows = []  # (label, moisture, {rule: (trial, err, se)}, oracle (trial, err, se), n trials run)
     for path, label in zip(args.studies, labels):
-        study = load_study(path)
-        store = TrialStore(study.storage_url, create=False)
-        record = store.find_study(study.name, study.spec(), study.spec_hash())
-        if record is None:
-            raise SystemExit(f"{path}: the study is not in its store; run calib run and calib validate first")
-        by_m = {c.moisture_pct: complete(store.trials(record.id, c.moisture_pct)) for c in study.moistures}
+        study, store, study_id = open_validated(path)
+        by_m = {c.moisture_pct: complete(store.trials(study_id, c.moisture_pct)) for c in study.moistures}
         chosen_rules = picks(study, by_m)
         chosen: dict[float, list] = {}
         for m, done in by_m.items():

@@ -76,16 +76,19 @@ def pooled_cv2(tables: list[np.ndarray]) -> tuple[float, int] | None:
     """One run's squared coefficient of variation, pooled over every point of ``tables``, and its degrees of freedom.
 
     Each table holds tau, one row per sample and one column per load; a table
-    with fewer than 2 rows carries no scatter. None when none does.
+    with fewer than 2 rows carries no scatter, nor does a load whose mean is
+    not positive or that holds a non-finite tau. None when none does.
     """
     num, dof = 0.0, 0
     for t in tables:
         t = np.atleast_2d(np.asarray(t, dtype=float))
         n = t.shape[0]
-        if n < 2:
+        mean = t.mean(axis=0)
+        ok = np.isfinite(t).all(axis=0) & (mean > 0)  # a coefficient of variation needs a positive mean
+        if n < 2 or not ok.any():
             continue
-        num += float((t.var(axis=0, ddof=1) / t.mean(axis=0) ** 2).sum() * (n - 1))
-        dof += (n - 1) * t.shape[1]
+        num += float((t[:, ok].var(axis=0, ddof=1) / mean[ok] ** 2).sum() * (n - 1))
+        dof += (n - 1) * int(ok.sum())
     return None if dof == 0 else (num / dof, dof)
 
 

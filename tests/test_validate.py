@@ -90,6 +90,8 @@ def test_pooled_scatter_against_hand_values():
     assert pooled_cv2([np.array([[10.0], [10.0], [13.0]]), np.array([[9.0], [11.0]])]) == pytest.approx(
         ((2 * 3 / 121 + 0.02) / 3, 3))
     assert pooled_cv2([np.array([[5.0, 7.0]])]) is None and pooled_cv2([]) is None
+    # a load with no positive mean (or a NaN) has no coefficient of variation: it is left out, not a NaN
+    assert pooled_cv2([np.array([[9.0, 0.0], [11.0, 0.0]]), np.array([[np.nan], [1.0]])]) == pytest.approx((0.02, 1))
 
 
 def test_no_floor_for_an_objective_whose_expectation_needs_the_correlation(tmp_path):

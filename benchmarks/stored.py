@@ -1,0 +1,26 @@
+"""Reading a finished main job's store from a benchmark script (import it from a script in this folder)."""
+
+from __future__ import annotations
+
+import os
+
+from calib.store import TrialStore
+from calib.study import load_study
+
+
+def labels_for(paths: list[str], labels: list[str] | None) -> list[str]:
+    """One label per study file: the ones given, or each file's folder name."""
+    labels = labels or [os.path.basename(os.path.dirname(os.path.abspath(p))) for p in paths]
+    if len(labels) != len(paths):
+        raise SystemExit("--labels: one per study")
+    return labels
+
+
+def open_validated(path: str):
+    """(study, store, study id) of a study calibrated by `calib run` and validated by `calib validate`."""
+    study = load_study(path)
+    store = TrialStore(study.storage_url, create=False)
+    record = store.find_study(study.name, study.spec(), study.spec_hash())
+    if record is None:
+        raise SystemExit(f"{path}: the study is not in its store; run calib run and calib validate first")
+    return study, store, record.id
