@@ -26,7 +26,7 @@ it starts from the same generated spheres), and the other trials of ``--pool all
 of the scatter (a denser sample is stronger at every load) is estimated from K draws, and the +- on ``cv`` and on the
 floor is too small by an unknown factor.
 
-Run:  python benchmarks/noise_floor.py STUDY.yaml [STUDY.yaml ...] [--labels ...]   (results: benchmarks/noise_floor.txt)
+Run:  python benchmarks/noise_floor.py STUDY.yaml [STUDY.yaml ...] [--labels ...] [--samples N]   (results: benchmarks/noise_floor.txt)
 Each study must have been calibrated (`calib run`) and validated (`calib validate`).
 """
 
@@ -62,6 +62,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("studies", nargs="+")
     ap.add_argument("--labels", nargs="*")
+    ap.add_argument("--samples", type=int, help="fresh samples per moisture to use (default: the study's "
+                    "validation.samples; more once `calib validate --samples N` has run them)")
     ap.add_argument("--pool", choices=("calibrated", "all"), default="calibrated",
                     help="the trials whose fresh samples give the scatter (default: the calibrated trials)")
     args = ap.parse_args()
@@ -69,7 +71,7 @@ def main() -> None:
     summary = []
     for path, label in zip(args.studies, labels):
         study, store, study_id = open_validated(path)
-        k = study.validation.samples
+        k = args.samples or study.validation.samples
         cal, pool = [], []
         for case in study.moistures:
             trials = store.trials(study_id, case.moisture_pct)
