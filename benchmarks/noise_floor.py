@@ -15,7 +15,8 @@ samples except by luck. What is left beyond it is the model's error against the 
 
 per point; the *noise-corrected error* of a study is sqrt(mean b^2) over its moistures and loads (an RMS, not Eq. 25's
 mean: only a square can be corrected for the noise without knowing the bias), with the standard error of mean b^2
-over the moistures (the loads of one moisture share samples, so a moisture is the independent unit).
+over the moistures (the loads of one moisture share samples, so a moisture is the independent unit); with several
+studies, the same over the moistures of all of them.
 
 ``cv`` is pooled over every point of the study (one squared coefficient of variation, its degrees of freedom the sum
 of (samples - 1) over the points), from the fresh samples of the calibrated trials; ``--pool all`` also pools every
@@ -114,14 +115,16 @@ def main() -> None:
         print(f"  out of sample {om:.2f} +- {ose:.2f} % against a floor of {floor:.2f} +- {floor * cv_rse:.2f} %; "
               f"noise-corrected RMS error {100 * math.sqrt(max(m, 0.0)):.2f} % "
               f"(95 %: {100 * math.sqrt(lo):.2f}-{100 * math.sqrt(hi):.2f} %; mean b^2 {m:+.5f} +- {se:.5f})")
-        summary.append((label, om, floor, m))
+        summary.append((label, om, floor, b2_m))
         store.close()
     if len(summary) > 1:
-        b = [s[3] for s in summary]
+        b = [v for s in summary for v in s[3]]
         m, se = mean_se(b)
+        lo, hi = max(m - 1.96 * se, 0.0), max(m + 1.96 * se, 0.0)
         print(f"\nover the {len(summary)} studies: out of sample {np.mean([s[1] for s in summary]):.2f} %, floor "
               f"{np.mean([s[2] for s in summary]):.2f} %, noise-corrected RMS {100 * math.sqrt(max(m, 0.0)):.2f} % "
-              f"(mean b^2 {m:+.5f} +- {se:.5f} over the studies)")
+              f"(95 %: {100 * math.sqrt(lo):.2f}-{100 * math.sqrt(hi):.2f} %; mean b^2 {m:+.5f} +- {se:.5f} over the "
+              f"{len(b)} moistures of all studies)")
 
 
 if __name__ == "__main__":
