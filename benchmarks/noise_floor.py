@@ -59,12 +59,22 @@ def fresh_table(study, store, trial, case, samples: int) -> np.ndarray | None:
     return np.array(rows) if len(rows) >= 2 else None
 
 
+def corrected(t: np.ndarray, lab: np.ndarray, cv2: float) -> tuple[float, float]:
+    """(Eq. 25 error [%] of the mean tau over the rows of ``t``, mean b^2 over the loads)."""
+    n = t.shape[0]
+    tb = t.mean(axis=0)
+    b2 = ((tb - lab) ** 2 - cv2 * tb**2 / n) / lab**2
+    return float(np.mean(np.abs(tb - lab) / lab) * 100), float(b2.mean())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("studies", nargs="+")
     ap.add_argument("--labels", nargs="*")
     ap.add_argument("--samples", type=int, help="fresh samples per moisture to use (default: the study's "
                     "validation.samples; more once `calib validate --samples N` has run them)")
+    ap.add_argument("--each", action="store_true", help="also every other trial run on as many fresh samples, "
+                    "under its moisture's calibrated trial (benchmarks/selection.py --samples N runs them)")
     ap.add_argument("--pool", choices=("calibrated", "all"), default="calibrated",
                     help="the trials whose fresh samples give the scatter (default: the calibrated trials)")
     args = ap.parse_args()
@@ -100,14 +110,18 @@ def main() -> None:
         b2_m, oos = [], []
         for case, best, t in cal:
             lab = np.array([p.tau_kpa for p in case.points])
-            n = t.shape[0]
-            tb = t.mean(axis=0)
-            err = float(np.mean(np.abs(tb - lab) / lab) * 100)
-            floor = 100 * HALF_NORMAL * cv / math.sqrt(n)
-            b2 = ((tb - lab) ** 2 - cv2 * tb**2 / n) / lab**2
-            b2_m.append(float(b2.mean()))
+            err, b2 = corrected(t, lab, cv2)
+            floor = 100 * HALF_NORMAL * cv / math.sqrt(t.shape[0])
+            b2_m.append(b2)
             oos.append(err)
-            print(f"  {case.moisture_pct:7.1f}%  {err:12.2f}%  {floor:11.2f}%  {100 * math.sqrt(max(b2.mean(), 0.0)):18.2f}%")
+            print(f"  {case.moisture_pct:7.1f}%  {err:12.2f}%  {floor:11.2f}%  {100 * math.sqrt(max(b2, 0.0)):18.2f}%")
+            if args.each:
+                for o in store.trials(study_id, case.moisture_pct):
+                    ot = None if o.id == best.id or o.state is not TrialState.COMPLETE else fresh_table(study, store, o, case, k)
+                    if ot is not None and ot.shape[0] == t.shape[0]:
+                        e, b = corrected(ot, lab, cv2)
+                        print(f"  {'':8}  {e:12.2f}%  {'':12}  {100 * math.sqrt(max(b, 0.0)):18.2f}%   trial {o.number} "
+                              f"(in sample {o.objective:.2f} %; " + ", ".join(f"{n} {v:.4g}" for n, v in o.params.items()) + ")")
         m, se = mean_se(b2_m)
         lo, hi = max(m - 1.96 * se, 0.0), max(m + 1.96 * se, 0.0)
         floor = 100 * HALF_NORMAL * cv / math.sqrt(k)

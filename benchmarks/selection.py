@@ -22,7 +22,7 @@ stored), per moisture content:
    moisture and study (mean +- standard error). ``oracle`` (the lowest out-of-sample error among the trials run on
    fresh samples) is the ceiling of any rule over those trials; it is not a rule, being chosen on the fresh samples.
 
-Run:  python benchmarks/selection.py STUDY.yaml [STUDY.yaml ...] [--top 4]   (results: benchmarks/selection.txt)
+Run:  python benchmarks/selection.py STUDY.yaml [STUDY.yaml ...] [--top 4] [--samples N]   (results: benchmarks/selection.txt)
 Each study is run in place: copy the folder of a finished main job first if its store must stay as it was.
 """
 
@@ -134,6 +134,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("studies", nargs="+", help="study files of finished, validated main jobs")
     ap.add_argument("--top", type=int, default=4, help="also run the TOP lowest-objective trials of each moisture")
+    ap.add_argument("--samples", type=int, help="fresh samples per moisture (default: the study's validation.samples)")
     ap.add_argument("--labels", nargs="*", help="one label per study (default: the folder's name)")
     args = ap.parse_args()
     labels = labels_for(args.studies, args.labels)
@@ -153,7 +154,7 @@ def main() -> None:
         spec = study.executor
         executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
         try:
-            v = TrialsValidator(study, store, executor, chosen=chosen)
+            v = TrialsValidator(study, store, executor, chosen=chosen, samples=args.samples)
             todo = v.missing_runs()
             print(f"{label}: {sum(len(c) for c in chosen.values())} trials on {v.samples} fresh samples, "
                   f"{todo} runs to do", file=sys.stderr, flush=True)
