@@ -41,22 +41,14 @@ import numpy as np
 from benchstats import mean_se
 from stored import labels_for, open_validated
 
-from calib.calibrator import run_tau
 from calib.results import best_trial
-from calib.shear import load_key
 from calib.store import TrialState
-from calib.validate import HALF_NORMAL, _seeds, pooled_cv2
+from calib.validate import fresh_table as validated_table, noise_floor_pct, pooled_cv2
 
 def fresh_table(study, store, trial, case, samples: int) -> np.ndarray | None:
-    """tau [kPa] of ``trial`` on the fresh samples, one row per sample that finished every load (None: < 2)."""
-    loads = [load_key(p.normal_stress_kpa) for p in case.points]
-    seeds = _seeds(study, samples)
-    by_seed: dict[int, dict[float, float]] = {}
-    for r in store.validation_runs(trial.id):
-        if r.status == "COMPLETE" and r.seed in seeds:
-            by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
-    rows = [[by_seed[s][k] for k in loads] for s in seeds if s in by_seed and all(k in by_seed[s] for k in loads)]
-    return np.array(rows) if len(rows) >= 2 else None
+    """tau [kPa] of ``trial`` on the first ``samples`` fresh samples, a row per sample with every load (None: < 2)."""
+    t = validated_table(study, store.validation_runs(trial.id), case, samples)
+    return t if len(t) >= 2 else None
 
 
 def corrected(t: np.ndarray, lab: np.ndarray, cv2: float) -> tuple[float, float]:
@@ -105,13 +97,13 @@ def main() -> None:
               f"{100 * cv:.1f} +- {100 * cv * cv_rse:.1f} % (nominal: {dof} dof, from the "
               f"{'calibrated trials' if args.pool == 'calibrated' else f'calibrated and {len(pool)} other trials'})")
         print("  noise floor of Eq. 25 (an exact model's expected error) with K samples: "
-              + ", ".join(f"K={n} {100 * HALF_NORMAL * cv / math.sqrt(n):.2f}" for n in (1, 2, 3, 4, 8)) + " %")
+              + ", ".join(f"K={n} {noise_floor_pct(cv, n):.2f}" for n in (1, 2, 3, 4, 8)) + " %")
         print(f"  {'moisture':>8}  {'out of sample':>13}  {'floor (K=' + str(k) + ')':>12}  {'noise-corrected RMS':>19}")
         b2_m, oos = [], []
         for case, best, t in cal:
             lab = np.array([p.tau_kpa for p in case.points])
             err, b2 = corrected(t, lab, cv2)
-            floor = 100 * HALF_NORMAL * cv / math.sqrt(t.shape[0])
+            floor = noise_floor_pct(cv, t.shape[0])
             b2_m.append(b2)
             oos.append(err)
             print(f"  {case.moisture_pct:7.1f}%  {err:12.2f}%  {floor:11.2f}%  {100 * math.sqrt(max(b2, 0.0)):18.2f}%")
@@ -124,7 +116,7 @@ def main() -> None:
                               f"(in sample {o.objective:.2f} %; " + ", ".join(f"{n} {v:.4g}" for n, v in o.params.items()) + ")")
         m, se = mean_se(b2_m)
         lo, hi = max(m - 1.96 * se, 0.0), max(m + 1.96 * se, 0.0)
-        floor = 100 * HALF_NORMAL * cv / math.sqrt(k)
+        floor = noise_floor_pct(cv, k)
         om, ose = mean_se(oos)
         print(f"  out of sample {om:.2f} +- {ose:.2f} % against a floor of {floor:.2f} +- {floor * cv_rse:.2f} %; "
               f"noise-corrected RMS error {100 * math.sqrt(max(m, 0.0)):.2f} % "

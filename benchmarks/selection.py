@@ -40,21 +40,19 @@ import numpy as np
 from benchstats import mean_se
 from stored import labels_for, open_validated
 
-from calib.calibrator import run_tau
 from calib.executors import make_executor
 from calib.optimizer import _dimensions, _gp, known_noise
-from calib.results import search_best
+from calib.results import refine_index, search_best
 from calib.scoring import score_replicates
-from calib.shear import load_key
 from calib.store import TrialState
-from calib.validate import Validator, _seeds
+from calib.validate import Validator, _seeds, fresh_table
 
 RULES = ("observed", "gp-own", "gp-pooled")
 
 
 def complete(trials):
     return [t for t in trials if t.state is TrialState.COMPLETE and t.objective is not None
-            and math.isfinite(t.objective) and not (t.details or {}).get("refine")]
+            and math.isfinite(t.objective) and refine_index(t) is None]
 
 
 def _posterior_mean(space, rows: np.ndarray, y: np.ndarray, ses, extra_dims=(), seed: int = 0) -> np.ndarray:
@@ -116,16 +114,10 @@ class TrialsValidator(Validator):
 
 
 def oos(study, store, trial, case, samples: int):
-    """(error, se) of ``trial`` on the first ``samples`` fresh samples; None if a load is missing."""
-    loads = [load_key(p.normal_stress_kpa) for p in case.points]
-    by_seed: dict[int, dict[float, float]] = {}
-    for r in store.validation_runs(trial.id):
-        if r.status == "COMPLETE" and r.seed in set(_seeds(study, samples)):
-            by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
-    full = [s for s in sorted(by_seed) if all(load in by_seed[s] for load in loads)]
-    if len(full) < samples:
+    """(error, se) of ``trial`` on the first ``samples`` fresh samples; None if one of them lacks a load."""
+    table = fresh_table(study, store.validation_runs(trial.id), case, samples)
+    if len(table) < samples:
         return None
-    table = np.array([[by_seed[s][load] for load in loads] for s in full])
     sc = score_replicates(table, [p.tau_kpa for p in case.points], study.objective)
     return sc.objective, sc.objective_se
 

@@ -67,6 +67,7 @@ class Validation:
     tau_kpa: list[float] | None
     tau_se_kpa: list[float] | None
     floor_pct: float | None = None  # the error an exact model is expected to score on these samples (noise_floor_pct)
+    scatter_cv: float | None = None  # one run's coefficient of variation behind floor_pct (pooled_cv2), set with it
 
 
 HALF_NORMAL = math.sqrt(2.0 / math.pi)  # E|z| of a standard normal z
@@ -113,26 +114,32 @@ def summarize(study: Study, store: TrialStore, study_id: int, samples: int | Non
             continue
         runs = store.validation_runs(best.id)
         failed = sum(r.status != "COMPLETE" for r in runs)
-        loads = [load_key(p.normal_stress_kpa) for p in case.points]
-        by_seed: dict[int, dict[float, float]] = {}
-        wanted = None if samples is None else set(_seeds(study, samples))
-        for r in runs:
-            if r.status == "COMPLETE" and (wanted is None or r.seed in wanted):
-                by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
-        full = [s for s in sorted(by_seed) if all(load in by_seed[s] for load in loads)]
-        if not full:
+        table = fresh_table(study, runs, case, samples)
+        if not len(table):
             out.append(Validation(case.moisture_pct, best.number, 0, failed, None, None, None, None))
             continue
-        table = np.array([[by_seed[s][load] for load in loads] for s in full])
         tables.append(table)
         sc = score_replicates(table, [p.tau_kpa for p in case.points], study.objective)
-        out.append(Validation(case.moisture_pct, best.number, len(full), failed, sc.objective, sc.objective_se,
+        out.append(Validation(case.moisture_pct, best.number, len(table), failed, sc.objective, sc.objective_se,
                               sc.tau_kpa.tolist(), None if sc.tau_se_kpa is None else sc.tau_se_kpa.tolist()))
     pooled = pooled_cv2(tables)
     if pooled is None or study.objective != "mean":
         return out
     cv = math.sqrt(pooled[0])
-    return [v if not v.samples else replace(v, floor_pct=noise_floor_pct(cv, v.samples)) for v in out]
+    return [v if not v.samples else replace(v, floor_pct=noise_floor_pct(cv, v.samples), scatter_cv=cv) for v in out]
+
+
+def fresh_table(study: Study, runs, case, samples: int | None = None) -> np.ndarray:
+    """tau [kPa] of one trial's validation ``runs``: one row per fresh sample (by seed) that finished every load of
+    ``case``, one column per load; no rows when none did. ``samples``: only the first ``samples`` fresh samples."""
+    loads = [load_key(p.normal_stress_kpa) for p in case.points]
+    wanted = None if samples is None else set(_seeds(study, samples))
+    by_seed: dict[int, dict[float, float]] = {}
+    for r in runs:
+        if r.status == "COMPLETE" and (wanted is None or r.seed in wanted):
+            by_seed.setdefault(r.seed, {})[load_key(r.normal_stress_kpa)] = run_tau(study, r)
+    full = [s for s in sorted(by_seed) if all(load in by_seed[s] for load in loads)]
+    return np.array([[by_seed[s][load] for load in loads] for s in full], dtype=float).reshape(len(full), len(loads))
 
 
 class Validator:
@@ -282,14 +289,13 @@ def format_validation(v: Validation) -> str:
 
 def format_floor(results: list[Validation]) -> str | None:
     """The line under `calib validate`'s table: the noise floor (:func:`noise_floor_pct`), or None without one."""
-    floors = sorted({(v.samples, round(v.floor_pct, 2)) for v in results if v.floor_pct is not None})
-    if not floors:
+    with_floor = [v for v in results if v.floor_pct is not None and v.scatter_cv is not None]
+    if not with_floor:
         return None
-    k, f = floors[0]
-    cv = f / (100.0 * HALF_NORMAL) * math.sqrt(k)
-    at = ", ".join(f"{ff:.2f} % on {kk}" for kk, ff in floors)
+    at = ", ".join(f"{f:.2f} % on {k}" for k, f in sorted({(v.samples, round(v.floor_pct, 2)) for v in with_floor}))
     return (f"  noise floor: a model whose mean tau equals the lab's would score about {at} fresh samples "
-            f"(one run scatters by {100 * cv:.1f} % here, pooled); an error near it cannot be told from exact")
+            f"(one run scatters by {100 * with_floor[0].scatter_cv:.1f} % here, pooled); an error near it cannot be "
+            f"told from exact")
 
 
-__all__ = ["Validation", "Validator", "format_floor", "format_validation", "noise_floor_pct", "pooled_cv2", "summarize", "validate_study"]
+__all__ = ["Validation", "Validator", "format_floor", "format_validation", "fresh_table", "noise_floor_pct", "pooled_cv2", "summarize", "validate_study"]
