@@ -34,6 +34,7 @@ def moisture(x: float) -> dict:
 def study_doc(threads: Any) -> dict:
     d = yaml.safe_load((ROOT / "studies" / "quick.yaml").read_text())
     d["lab"] = {"moistures": [moisture(18.7)]}
+    d["backend"].pop("shared_samples_moisture_pct", None)  # the main job's 23.6 % is not in these lab data
     d["backend"]["threads"] = threads
     return d
 

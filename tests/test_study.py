@@ -582,6 +582,7 @@ def test_csv_timestep_column_optional(workdir: Path, base: dict) -> None:
         "moisture_pct,particle_density_kg_m3,particle_friction_angle_deg\n11.2,1379,42.2\n"
     )
     base["lab"].update(materials="data/m.csv", moisture_pct=11.2)
+    base["backend"].pop("shared_samples_moisture_pct")  # its 23.6 % is not in these lab data
     case = load_study(write(workdir, base)).moistures[0]
     assert case == MoistureCase(11.2, 1379.0, 42.2, None, tuple(LabPoint(s, t) for s, t in zip(LOADS, TABLE2_MEASURED[11.2])))
 

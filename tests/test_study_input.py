@@ -42,6 +42,7 @@ def doc() -> dict[str, Any]:
     """The quick study with inline lab data at two moistures."""
     d = yaml.safe_load((STUDIES / "quick.yaml").read_text())
     d["lab"] = {"moistures": [moisture(11.2, taus=(14.42, 17.42, 25.47)), moisture(18.7)]}
+    d["backend"].pop("shared_samples_moisture_pct", None)  # the main job's 23.6 % is not in these lab data
     return d
 
 

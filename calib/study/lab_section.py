@@ -70,8 +70,9 @@ Where = dict[float, str]
 
 def parse_lab(
     ctx: Ctx, node: Any, base_dir: Path, box: BoxGeometry | None = None
-) -> tuple[tuple[MoistureCase, ...], Where]:
-    """The moisture cases (sorted by moisture) and where each comes from.
+) -> tuple[tuple[MoistureCase, ...], Where, tuple[MoistureCase, ...]]:
+    """The moisture cases (sorted by moisture), where each comes from, and every moisture case of the lab data
+    before ``lab.moisture_pct`` picks from them (the materials ``backend.shared_samples_moisture_pct`` may name).
 
     Args:
         box: the study's shear box (default: the paper's); its area turns
@@ -98,6 +99,7 @@ def parse_lab(
         cases, points_at, labels = _parse_csvs(ctx, lab, base_dir, where, subset=subset)
     if has_curves:
         cases = _with_curves(ctx, lab, base_dir, box, cases, where, points_at, labels, subset, inline)
+    pool = tuple(sorted(cases, key=lambda c: c.moisture_pct))  # every moisture the lab data give a material for
     if lab.get("moisture_pct") is not None:
         cases = _select(ctx, cases, lab["moisture_pct"], f"{p}.moisture_pct")
     else:
@@ -115,7 +117,7 @@ def parse_lab(
         problem = envelope_problem(c.points)
         if problem is not None:
             raise StudyError(f"{points_at[moisture_key(c.moisture_pct)]} {problem}; add a load or leave this moisture out")
-    return tuple(sorted(cases, key=lambda c: c.moisture_pct)), where
+    return tuple(sorted(cases, key=lambda c: c.moisture_pct)), where, pool
 
 
 def _case(ctx: Ctx, path: str, row: Mapping[str, Any], points: tuple[LabPoint, ...], sep: str = ".") -> MoistureCase:

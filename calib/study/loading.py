@@ -105,13 +105,15 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
     wall = sections.parse_wall(ctx, top.get("wall"))
     box, speed, distance, damping = sections.parse_apparatus(ctx, top.get("apparatus"))
     effects, young = sections.parse_effects(ctx, top.get("effects"))
-    cases, where = parse_lab(ctx, top["lab"], base_dir, box=box)
+    cases, where, pool = parse_lab(ctx, top["lab"], base_dir, box=box)
     if young is not None:
         cases = _apply_young(ctx, cases, young, particle.young_pa)
     parameters = sections.parse_parameters(ctx, top["parameters"])
     objective = sections.parse_objective(ctx, top.get("objective"))
     optimizer = sections.parse_optimizer(ctx, top.get("optimizer"), "optimizer")
-    backend = sections.parse_backend(ctx, top["backend"])
+    backend, shared_case = sections.check_shared_samples(ctx, sections.parse_backend(ctx, top["backend"]), cases, pool)
+    if shared_case is not None and young is not None:
+        shared_case = _apply_young(ctx, (shared_case,), young, particle.young_pa)[0]
     executor = sections.parse_executor(ctx, top.get("executor"), "executor")
     validation = sections.parse_validation(ctx, top.get("validation"))
     if top.get("storage") is None:
@@ -139,6 +141,7 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
         description=description,
         young_modulus_moisture=young,
         validation=validation,
+        shared_sample_case=shared_case,
     )
     study = dataclasses.replace(study, peak=sections.parse_peak(ctx, top.get("peak"), study.fidelity.shear_distance_mm))
     physics.check_depositable(

@@ -55,6 +55,9 @@ class Study:
     young_modulus_moisture: YoungModulusMoisture | None = None
     peak: PeakSpec = PeakSpec()
     validation: ValidationSpec = ValidationSpec()
+    #: with backend.shared_samples_moisture_pct: the lab's case at that moisture (its material deposits every sample;
+    #: it may be a moisture that lab.moisture_pct left out)
+    shared_sample_case: MoistureCase | None = None
 
     # ------------------------------------------------------------------ lookups
     def moisture(self, moisture_pct: float) -> MoistureCase:
@@ -64,6 +67,20 @@ class Study:
                 return case
         have = ", ".join(f"{c.moisture_pct:g}" for c in self.moistures)
         raise StudyError(f"study '{self.name}' has no moisture content {moisture_pct:g} %; it has {have}")
+
+    def deposit_case(self, case: MoistureCase) -> MoistureCase:
+        """The case whose material deposits ``case``'s samples: ``case`` itself, or with
+        ``backend.shared_samples_moisture_pct`` that moisture's case (the same samples for every moisture)."""
+        shared = self.backend.shared_samples_moisture_pct
+        if shared is None:
+            return case
+        return self.shared_sample_case if self.shared_sample_case is not None else self.moisture(shared)
+
+    def with_own_samples(self) -> "Study":
+        """This study with each moisture depositing its own samples (``backend.shared_samples_moisture_pct`` unset):
+        for a benchmark about one moisture's own sample."""
+        return dataclasses.replace(self, backend=dataclasses.replace(self.backend, shared_samples_moisture_pct=None),
+                                   shared_sample_case=None)
 
     @property
     def storage_path(self) -> Path | None:
@@ -192,6 +209,9 @@ class Study:
                 "timestep": self.backend.timestep,
                 # only when set: a study from before replicates keeps its spec hash
                 **({"replicates": self.backend.replicates} if self.backend.replicates != 1 else {}),
+                # only when set; with the material that deposits the samples (it may be a moisture left out)
+                **({"shared_samples": self._shared_material()} if self.backend.shared_samples_moisture_pct is not None
+                   else {}),
             },
             **({"peak": dataclasses.asdict(self.peak)} if not self.peak.is_default() else {}),
             "effects": self.effects.key_dict(),  # effects added later only when set: older studies keep their hash
@@ -200,6 +220,11 @@ class Study:
             if self.young_modulus_moisture is None
             else dataclasses.asdict(self.young_modulus_moisture),
         }
+
+    def _shared_material(self) -> dict[str, Any]:
+        c = self.deposit_case(self.moistures[0])
+        return {"moisture_pct": c.moisture_pct, "density_kg_m3": c.density_kg_m3, "friction_deg": c.friction_deg,
+                "timestep_s": c.timestep_s, "young_pa": c.young_pa}
 
     def spec_json(self) -> str:
         return json.dumps(self.spec(), sort_keys=True, separators=(",", ":"))

@@ -20,6 +20,7 @@ from calib import fidelity as fidelity_mod
 from calib.addresses import executor_address_problem
 from calib.envelope import OBJECTIVES
 from calib.errors import BackendError, StudyError
+from calib.lab import MoistureCase, same_moisture
 from calib.shear import BoxGeometry, Effects, ParticleMaterial, WallMaterial
 from calib.study.specs import (
     ACQUISITIONS,
@@ -128,6 +129,10 @@ BACKEND_FIELDS = (
           "candidate (seeds seed .. seed + replicates - 1); a trial is scored on the mean tau per load", minimum=1),
     Field("timestep", "choice", "lab: Table 1's time step per moisture; fidelity: the fidelity's factor of Eq. 23",
           choices=TIMESTEP_SOURCES),
+    Field("shared_samples_moisture_pct", "number", "a moisture content of the study: every moisture runs on the samples "
+          "deposited with this moisture's material (density, friction angle, time step), one deposition per seed for the "
+          "whole study instead of one per moisture; each run still shears with its own moisture's material. Default: "
+          "each moisture deposits its own (the paper's)"),
 )
 BACKEND_OWN = ("name", "fidelity", "options")  # read by _parse_backend itself
 EXECUTOR_FIELDS = (
@@ -391,7 +396,23 @@ def parse_backend(ctx: Ctx, node: Any) -> BackendSpec:
         threads=THREADS_AUTO if b.get("threads") == "auto" else b.get("threads", d.threads),
         timestep=b.get("timestep", d.timestep),
         replicates=_replicates(ctx, b.get("replicates", d.replicates), f"{p}.replicates"),
+        shared_samples_moisture_pct=b.get("shared_samples_moisture_pct"),
     )
+
+
+def check_shared_samples(ctx: Ctx, backend: BackendSpec, cases, pool) -> tuple[BackendSpec, MoistureCase | None]:
+    """``backend.shared_samples_moisture_pct`` must name a moisture content of the lab data (one of the study's, or
+    one that ``lab.moisture_pct`` left out); returns the spec with that case's own value (so that 18.70 and 18.7 are
+    one study) and the case, or (backend, None) when unset."""
+    want = backend.shared_samples_moisture_pct
+    if want is None:
+        return backend, None
+    for c in (*cases, *pool):
+        if same_moisture(c.moisture_pct, float(want)):
+            return dataclasses.replace(backend, shared_samples_moisture_pct=c.moisture_pct), c
+    have = ", ".join(f"{c.moisture_pct:g}" for c in pool or cases)
+    raise ctx.fail("backend.shared_samples_moisture_pct", f"is {want:g}, not a moisture content of the lab data; give one "
+                   f"of {have} (or leave it out: each moisture deposits its own samples)")
 
 
 def _replicates(ctx: Ctx, k: int, path: str) -> int:

@@ -166,6 +166,9 @@ class BackendSpec:
     threads: int = 1  # >= 1, or THREADS_AUTO ("auto"): the cores the executor leaves each job (calib.jobs.job_threads)
     timestep: str = "lab"  # "lab" | "fidelity"
     replicates: int = 1  # samples per moisture content (seeds seed .. seed + replicates - 1)
+    #: None: each moisture deposits its own samples with its own material (the paper's); a moisture of the
+    #: study: every moisture runs on the samples deposited with that moisture's material
+    shared_samples_moisture_pct: float | None = None
 
     def sample_seed(self, replicate: int) -> int:
         """The seed of replicate sample ``replicate`` (0-based) of every moisture content."""
