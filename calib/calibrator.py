@@ -114,9 +114,12 @@ def deposit_test(study: Study, case: MoistureCase, replicate: int = 0, *, seed: 
 
     Deposition does not depend on the candidate (bonds are set after it and the
     engine deposits with a fixed rolling resistance), so cohesion and eta are
-    zeroed: the key, hence the sample, is the same for every candidate.
+    zeroed: the key, hence the sample, is the same for every candidate. With
+    ``backend.shared_samples_moisture_pct`` it is also the same for every
+    moisture (:meth:`Study.deposit_case`).
     """
     values = {d.name: d.low for d in study.parameters.dimensions}
+    case = study.deposit_case(case)  # backend.shared_samples_moisture_pct: one material deposits every moisture's samples
     test = study.shear_test(case, case.points[0].normal_stress_kpa, values, replicate=replicate, seed=seed)
     particle = dataclasses.replace(test.particle, cohesion_normal_pa=0.0, cohesion_shear_pa=0.0, eta_roll=0.0, eta_twist=0.0)
     return test.replace(particle=particle)
@@ -223,14 +226,25 @@ class Calibrator:
         b = self.study.backend
         return b.name, dict(b.options), self.timeout.run_s
 
+    def _holders(self, key: str) -> list[tuple["_Case", int]]:
+        """(samples, replicate) of every moisture and level whose sample is ``key`` (several with
+        ``backend.shared_samples_moisture_pct``)."""
+        out = []
+        for c in self.cases:
+            for h in (c, c.large) if c.large is not None else (c,):
+                out += [(h, r) for r, k in enumerate(h.sample_keys) if k == key]
+        return out
+
     def _submit_deposit(self, c: _Case, replicate: int, large: bool = False) -> None:
         name, options, timeout_s = self._backend_args()
         test = deposit_test(self.refine_study if large else self.study, c.case, replicate)
-        c.depositing.add(replicate)
+        key = (c.large if large else c).sample_keys[replicate]
+        for h, r in self._holders(key):  # one deposition for every moisture that shares the sample
+            h.depositing.add(r)
         tag = ":refine" if large else ""
         self._submit(f"deposit:{c.case.moisture_pct}:{replicate}{tag}", jobs.deposit, name, options, test.to_dict(),
-                     timeout_s, info=_InFlight("deposit", c.case.moisture_pct, time.monotonic(), replicate=replicate,
-                                               large=large))
+                     timeout_s, info=_InFlight("deposit", c.case.moisture_pct, time.monotonic(), test_key=key,
+                                               replicate=replicate, large=large))
 
     def _level(self, c: _Case, trial) -> tuple[_Case, Study]:
         """The samples and the study (hence fidelity) that ``trial`` runs with: the refine ones for a refine trial."""
@@ -353,19 +367,20 @@ class Calibrator:
     def _record(self, job, info: _InFlight, payload: dict[str, Any] | None, error: str | None) -> None:
         c = self._case(info.moisture_pct)
         if info.kind == "deposit":
-            r = info.replicate
-            h = c.large if info.large else c  # the samples of the refine fidelity, or of the search
-            h.depositing.discard(r)
+            key = info.test_key
+            where = self.study.deposit_case(c.case).moisture_pct  # the moisture whose material deposited it
+            sample, reason = None, None
             if payload is not None and payload.get("ok"):
-                h.samples[r] = Packing.from_dict(payload["packing"])
-                self.store.save_sample(h.sample_keys[r], self.study_id, c.case.moisture_pct, h.samples[r])
-                h.sample_errors[r] = None
+                sample = Packing.from_dict(payload["packing"])
+                self.store.save_sample(key, self.study_id, where, sample)
             else:
-                h.sample_errors[r] = error or payload.get("error", "deposition failed")
-                self.store.record_deposit_failure(h.sample_keys[r], self.study_id, c.case.moisture_pct,
-                                                  h.sample_errors[r])
-                log.error("moisture %g: deposition of replicate %d%s failed: %s", c.case.moisture_pct, r,
-                          " at the refine fidelity (no refine trials)" if info.large else "", h.sample_errors[r])
+                reason = error or payload.get("error", "deposition failed")
+                self.store.record_deposit_failure(key, self.study_id, where, reason)
+                log.error("moisture %g: deposition of replicate %d%s failed: %s", c.case.moisture_pct, info.replicate,
+                          " at the refine fidelity (no refine trials)" if info.large else "", reason)
+            for h, r in self._holders(key):  # the samples of the refine fidelity, or of the search, of each sharer
+                h.depositing.discard(r)
+                h.samples[r], h.sample_errors[r] = sample, reason
             return
         name = self.study.backend.name
         trial = next(t for t in c.trials if t.id == info.trial_id)

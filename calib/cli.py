@@ -144,7 +144,7 @@ def cmd_status(args) -> int:
         budget = args.budget or study.optimizer.budget
         failures = store.deposit_failures(study_id)
         summaries = [summarize(c.moisture_pct, store.trials(study_id, c.moisture_pct), budget,
-                               failures.get(moisture_key(c.moisture_pct))) for c in study.moistures]
+                               failures.get(moisture_key(study.deposit_case(c).moisture_pct))) for c in study.moistures]
     finally:
         store.close()
     print(f"study '{study.name}' ({study.storage_url}), objective: {study.objective} relative error")

@@ -213,10 +213,14 @@ class Validator:
         key = deposit_test(self._at(best), case, seed=seed).key()
         sample = self.store.load_sample(key)
         if sample is None:
+            for info in self.inflight.values():  # a sample shared by the moistures, already on its way
+                if info["kind"] == "deposit" and info["key"] == key:
+                    info["waiting"].append((case, best, seed))
+                    return
             test = deposit_test(self._at(best), case, seed=seed)
             job = self.executor.submit(f"validate-deposit:{case.moisture_pct}:{seed}", jobs.deposit, b.name,
                                        dict(b.options), test.to_dict(), self.timeout.run_s)
-            self.inflight[job] = {"kind": "deposit", "case": case, "best": best, "seed": seed, "key": key}
+            self.inflight[job] = {"kind": "deposit", "case": case, "best": best, "seed": seed, "key": key, "waiting": []}
             return
         self._submit_runs(case, best, seed, sample, b)
 
@@ -234,18 +238,22 @@ class Validator:
     def _record(self, info: dict[str, Any], payload: dict[str, Any] | None, error: str | None, b) -> None:
         ok = payload is not None and payload.get("ok")
         if info["kind"] == "deposit":
-            case, best, seed = info["case"], info["best"], info["seed"]
+            case = info["case"]
+            users = [(case, info["best"], info["seed"]), *info["waiting"]]  # several with shared samples
+            where = self.study.deposit_case(case).moisture_pct  # the moisture whose material deposited it
             if ok:
                 sample = Packing.from_dict(payload["packing"])
-                self.store.save_sample(info["key"], self.study_id, case.moisture_pct, sample)
-                self._submit_runs(case, best, seed, sample, b)
+                self.store.save_sample(info["key"], self.study_id, where, sample)
+                for c, best, seed in users:
+                    self._submit_runs(c, best, seed, sample, b)
             else:
                 reason = error or payload.get("error", "deposition failed")
-                self.store.record_deposit_failure(info["key"], self.study_id, case.moisture_pct, reason)
-                for p in case.points:  # each load of this sample is recorded as failed, with the reason
-                    self.store.add_validation_run(best.id, seed, p.normal_stress_kpa, b.name, "", "FAILED",
-                                                  error=f"deposition of the fresh sample failed: {reason}")
-                log.error("validation sample %d at %g %% failed to deposit: %s", seed, case.moisture_pct, reason)
+                self.store.record_deposit_failure(info["key"], self.study_id, where, reason)
+                for c, best, seed in users:
+                    for p in c.points:  # each load of this sample is recorded as failed, with the reason
+                        self.store.add_validation_run(best.id, seed, p.normal_stress_kpa, b.name, "", "FAILED",
+                                                      error=f"deposition of the fresh sample failed: {reason}")
+                    log.error("validation sample %d at %g %% failed to deposit: %s", seed, c.moisture_pct, reason)
             return
         if ok:
             result = ShearResult.from_dict(payload["result"])

@@ -26,7 +26,8 @@ pytestmark = pytest.mark.usefixtures("analytic_backend")  # tests/conftest.py
 
 
 def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict | None = None, moistures=(11.2, 18.7),
-               objective: str = "mean", timeout_s: float = 600, backend: dict | None = None, extra: dict | None = None):
+               objective: str = "mean", timeout_s: float = 600, backend: dict | None = None, extra: dict | None = None,
+               select: list | None = None):
     cases = {
         11.2: (1379, 42.2, 4.7, [(11.96, 14.42), (19.61, 17.42), (29.42, 25.47)]),
         18.7: (1393, 41.6, 4.8, [(11.96, 12.58), (19.61, 17.78), (29.42, 25.06)]),
@@ -47,6 +48,8 @@ def make_study(tmp_path: Path, *, budget: int = 6, batch: int = 1, options: dict
         "storage": "sqlite:///unit.db",
         **(extra or {}),
     }
+    if select is not None:  # lab.moisture_pct: the moistures the study calibrates
+        data["lab"]["moisture_pct"] = select
     tmp_path.mkdir(parents=True, exist_ok=True)
     return study_from_dict(data, base_dir=tmp_path, source="unit.yaml")
 
@@ -314,3 +317,60 @@ def test_shared_moistures_propose_from_one_surrogate_and_resume_exactly(tmp_path
     got_ref, _ = trial_table(ref.storage_url)
     assert [t[3] for t in got_ref if t[1] < 3] == [t[3] for t in got_a if t[1] < 3]
     assert [t[3] for t in got_ref if t[1] >= 3] != [t[3] for t in got_a if t[1] >= 3]
+
+
+def test_shared_samples_deposit_once_per_replicate_for_every_moisture(tmp_path):
+    study = make_study(tmp_path, budget=3, moistures=(11.2, 18.7, 28.2), options={"seed_noise_kpa": 1.0},
+                       backend={"replicates": 2, "seed": 4, "shared_samples_moisture_pct": 18.70})
+    assert study.backend.shared_samples_moisture_pct == 18.7
+    executor = fakes.InlineExecutor(slots=4)
+    run_study(study, executor=executor)
+    deposits = [k for k in executor.submitted if k.startswith("deposit:")]
+    assert len(deposits) == 2  # not 3 moistures x 2
+    keys = {case.moisture_pct: [deposit_test(study, case, r).key() for r in range(2)] for case in study.moistures}
+    assert keys[11.2] == keys[18.7] == keys[28.2] and keys[11.2][0] != keys[11.2][1]
+    with TrialStore(study.storage_url, create=False) as store:
+        sid = store.find_study("unit").id
+        trials = store.trials(sid)
+        assert len(trials) == 9 and all(t.objective is not None for t in trials)
+        assert all(store.load_sample(k) is not None for k in keys[11.2])
+        runs = store.runs(study_id=sid)
+    assert len(runs) == 9 * 2 * 3 and {r.replicate for r in runs} == {0, 1}
+    # each moisture still shears with its own material: its runs are its own tests
+    assert len({r.test_key for r in runs}) == len(runs)
+
+
+def test_shared_samples_are_deposited_with_the_named_moisture_s_material(tmp_path):
+    own = make_study(tmp_path / "own", moistures=(11.2, 28.2))
+    shared = make_study(tmp_path / "shared", moistures=(11.2, 28.2), backend={"shared_samples_moisture_pct": 28.2})
+    dry, wet = shared.moistures
+    assert deposit_test(shared, dry).key() == deposit_test(shared, wet).key() == deposit_test(own, wet).key()
+    assert deposit_test(own, dry).key() != deposit_test(own, wet).key()
+    d = deposit_test(shared, dry)
+    assert (d.particle.friction_deg, d.particle.density_kg_m3) == (37.5, 1410)
+    # the runs keep their moisture's material; the option is part of the study's identity, absent when unset
+    assert shared.shear_test(dry, 11.96, {"cohesion_pa": 1e4, "eta": 0.05}).particle.friction_deg == 42.2
+    assert "shared_samples" not in own.spec()["backend"]
+    assert shared.spec()["backend"]["shared_samples"] == {"moisture_pct": 28.2, "density_kg_m3": 1410, "friction_deg": 37.5,
+                                                          "timestep_s": 5.0e-6, "young_pa": None}
+    assert own.spec_hash() != make_study(tmp_path / "s2", moistures=(11.2, 28.2),
+                                         backend={"shared_samples_moisture_pct": 11.2}).spec_hash()
+
+
+def test_shared_samples_must_name_a_moisture_of_the_study(tmp_path):
+    from calib.errors import StudyError
+
+    with pytest.raises(StudyError) as err:
+        make_study(tmp_path, moistures=(11.2, 18.7), backend={"shared_samples_moisture_pct": 19})
+    msg = str(err.value)
+    assert "\n" not in msg and "backend.shared_samples_moisture_pct" in msg and "11.2, 18.7" in msg
+    assert not (tmp_path / "unit.db").exists()
+
+
+def test_shared_samples_may_come_from_a_moisture_the_study_leaves_out(tmp_path):
+    study = make_study(tmp_path, moistures=(11.2, 28.2), backend={"shared_samples_moisture_pct": 28.2}, select=[11.2])
+    assert [c.moisture_pct for c in study.moistures] == [11.2]
+    d = deposit_test(study, study.moistures[0])
+    assert (d.particle.friction_deg, d.particle.density_kg_m3) == (37.5, 1410)
+    # the left-out moisture's material is part of the study's identity
+    assert study.spec()["backend"]["shared_samples"]["friction_deg"] == 37.5

@@ -166,10 +166,14 @@ def test_workers_stop_soon_after_their_coordinator_is_killed(tmp_path):
 # --------------------------------------------------------------------------- defect 9: nothing calibrated
 
 
-def test_a_failed_deposition_makes_run_fail_and_status_say_why(tmp_path):
-    """Defect 9: a moisture whose sample could not be deposited: `run` exits non-zero; `status` names it and why."""
+@pytest.mark.parametrize("shared", [False, True], ids=["own samples", "shared samples"])
+def test_a_failed_deposition_makes_run_fail_and_status_say_why(tmp_path, shared):
+    """Defect 9: a moisture whose sample could not be deposited: `run` exits non-zero; `status` names it and why
+    (with shared samples, for every moisture that runs on the failed one)."""
     doc = study_doc(budget=2)
     doc["backend"]["options"]["fail_deposit"] = True
+    if shared:
+        doc["backend"]["shared_samples_moisture_pct"] = 18.7
     path = write_study(tmp_path, doc)
     r = calib("run", str(path), "-q", cwd=tmp_path)
     assert r.returncode != 0

@@ -104,6 +104,19 @@ def test_no_floor_for_an_objective_whose_expectation_needs_the_correlation(tmp_p
     assert table["oos_floor_pct"].isna().all()
 
 
+def test_shared_samples_validate_on_one_deposition_per_fresh_seed(tmp_path):
+    study = make_study(tmp_path, budget=4, options={"seed_noise_kpa": 1.0},
+                       backend={"seed": 3, "shared_samples_moisture_pct": 11.2})
+    run_study(study, executor=fakes.InlineExecutor(slots=2))
+    executor = fakes.InlineExecutor(slots=4)  # both moistures ask for a sample while its deposition is in flight
+    results = validate_study(study, samples=2, executor=executor)
+    assert len([k for k in executor.submitted if k.startswith("validate-deposit:")]) == 2  # not 2 moistures x 2
+    assert len([k for k in executor.submitted if k.startswith("validate:")]) == 2 * 2 * 3
+    assert all(v.samples == 2 and v.failed_runs == 0 for v in results)
+    with TrialStore(study.storage_url, create=False) as store:
+        assert Validator(study, store, fakes.InlineExecutor(), samples=2).missing_runs() == 0
+
+
 def test_validation_resumes_without_recomputing(tmp_path):
     study = calibrated(tmp_path)
 
