@@ -126,7 +126,7 @@ def run_ladder(a, state: dict, say) -> None:
     from calib.backends.dem import DemBackend
     from calib.backends.dem.sample import sphere_count
 
-    study = load_study(str(STUDY))
+    study = load_study(str(STUDY)).with_own_samples()  # one moisture's own samples
     case = study.moisture(a.moisture)
     values = {"cohesion_pa": a.cohesion_pa, "eta": a.eta}
     backend = DemBackend(cache_dir=a.cache_dir)

@@ -54,7 +54,7 @@ def one(args: tuple[str, float, int, float, float, float]) -> dict:
     from calib.calibrator import deposit_test
     from calib.study import load_study
 
-    study = load_study(study_path)
+    study = load_study(study_path).with_own_samples()  # the moisture's own samples
     case = study.moisture(moisture)
     t0 = time.perf_counter()
     packing = deposit(deposit_test(study, case, seed=seed), relax_damping=damping)
