@@ -1,10 +1,10 @@
 # The README's main job: the paper's data, all six moisture contents, at the
 # "quick" fidelity (box scaled by 0.35, about 750 spheres, 2.5 mm/s, 2.5 mm of
-# shear, inertia mass-scaled by 100), two replicate samples per moisture, one
-# surrogate shared by the moistures, and a small budget; then `calib validate`
-# runs the calibrated parameters on three fresh samples per moisture.
+# shear, inertia mass-scaled by 100), two replicate samples shared by the
+# moistures, one surrogate shared by the moistures, and a small budget; then
+# `calib validate` runs the calibrated parameters on three fresh samples.
 name: quick
-description: Hulled millet, six moisture contents, quick fidelity, 2 replicate samples, 8 trials per moisture content.
+description: Hulled millet, six moisture contents, quick fidelity, 2 replicate samples shared by the moistures, 8 trials per moisture content.
 
 material:
   diameter_mm: 1.8
@@ -60,7 +60,12 @@ backend:
   # deposition to an unbalanced force of 1e-2 instead of the paper's 1e-3 (0.69x the
   # steps); benchmarks/noise.txt compares the two on the same seeds
   fidelity: {preset: quick, deposit_unbalanced: 1.0e-2}
-  replicates: 2             # two samples per moisture; a trial is scored on the mean over both
+  replicates: 2             # two samples; a trial is scored on the mean over both
+  # every moisture runs on the same two samples, deposited with the material of
+  # 23.6 % (the middle of the lab's friction angles, 37.5-42.2 deg): 2 depositions
+  # instead of 12, and 3 instead of 18 for `calib validate`; each run shears with its
+  # own moisture's material. What it moves: benchmarks/shared_samples.txt
+  shared_samples_moisture_pct: 23.6
   timestep: fidelity        # mass scaling allows a larger step than Table 1's
   timeout_s: 600
   seed: 0
