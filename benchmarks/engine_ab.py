@@ -23,7 +23,6 @@ Prints its table; ``--out FILE`` also writes it there.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import os
