@@ -210,14 +210,14 @@ class Validator:
 
     def _start(self, case, best, seed: int, b) -> None:
         """Submit the deposition of the sample of ``seed`` (or, if stored, its missing runs)."""
-        key = deposit_test(self._at(best), case, seed=seed).key()
+        test = deposit_test(self._at(best), case, seed=seed)
+        key = test.key()
         sample = self.store.load_sample(key)
         if sample is None:
             for info in self.inflight.values():  # a sample shared by the moistures, already on its way
                 if info["kind"] == "deposit" and info["key"] == key:
                     info["waiting"].append((case, best, seed))
                     return
-            test = deposit_test(self._at(best), case, seed=seed)
             job = self.executor.submit(f"validate-deposit:{case.moisture_pct}:{seed}", jobs.deposit, b.name,
                                        dict(b.options), test.to_dict(), self.timeout.run_s)
             self.inflight[job] = {"kind": "deposit", "case": case, "best": best, "seed": seed, "key": key, "waiting": []}

@@ -111,7 +111,7 @@ def _build(data: Any, *, base_dir: Path, label: str, path: Path | None) -> Study
     parameters = sections.parse_parameters(ctx, top["parameters"])
     objective = sections.parse_objective(ctx, top.get("objective"))
     optimizer = sections.parse_optimizer(ctx, top.get("optimizer"), "optimizer")
-    backend, shared_case = sections.check_shared_samples(ctx, sections.parse_backend(ctx, top["backend"]), cases, pool)
+    backend, shared_case = sections.check_shared_samples(ctx, sections.parse_backend(ctx, top["backend"]), pool)
     if shared_case is not None and young is not None:
         shared_case = _apply_young(ctx, (shared_case,), young, particle.young_pa)[0]
     executor = sections.parse_executor(ctx, top.get("executor"), "executor")

@@ -400,17 +400,17 @@ def parse_backend(ctx: Ctx, node: Any) -> BackendSpec:
     )
 
 
-def check_shared_samples(ctx: Ctx, backend: BackendSpec, cases, pool) -> tuple[BackendSpec, MoistureCase | None]:
-    """``backend.shared_samples_moisture_pct`` must name a moisture content of the lab data (one of the study's, or
-    one that ``lab.moisture_pct`` left out); returns the spec with that case's own value (so that 18.70 and 18.7 are
-    one study) and the case, or (backend, None) when unset."""
+def check_shared_samples(ctx: Ctx, backend: BackendSpec, pool) -> tuple[BackendSpec, MoistureCase | None]:
+    """``backend.shared_samples_moisture_pct`` must name a moisture content of the lab data ``pool`` (every case
+    before ``lab.moisture_pct`` picks the study's, so it may be one left out); returns the spec with that case's own
+    value (so that 18.70 and 18.7 are one study) and the case, or (backend, None) when unset."""
     want = backend.shared_samples_moisture_pct
     if want is None:
         return backend, None
-    for c in (*cases, *pool):
+    for c in pool:
         if same_moisture(c.moisture_pct, float(want)):
             return dataclasses.replace(backend, shared_samples_moisture_pct=c.moisture_pct), c
-    have = ", ".join(f"{c.moisture_pct:g}" for c in pool or cases)
+    have = ", ".join(f"{c.moisture_pct:g}" for c in pool)
     raise ctx.fail("backend.shared_samples_moisture_pct", f"is {want:g}, not a moisture content of the lab data; give one "
                    f"of {have} (or leave it out: each moisture deposits its own samples)")
 
