@@ -33,24 +33,13 @@ import time
 import numpy as np
 
 from benchstats import mean_se
-from stored import open_validated
+from stored import PlanValidator, open_validated
 
 from calib.executors import make_executor
 from calib.results import best_trial, refine_index
 from calib.scoring import score_replicates
 from calib.store import TrialState
-from calib.validate import Validator, fresh_table
-
-
-class SeedsValidator(Validator):
-    """`calib validate`'s machinery on chosen trials and chosen fresh-sample seeds."""
-
-    def __init__(self, *args, plan: list, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self._plan = plan
-
-    def plan(self):
-        return list(self._plan)
+from calib.validate import fresh_table
 
 
 def table_on(study, store, trial, case, seeds) -> np.ndarray:
@@ -64,7 +53,7 @@ def run_plan(study, store, plan) -> tuple[int, float]:
     spec = study.executor
     executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
     try:
-        v = SeedsValidator(study, store, executor, plan=plan)
+        v = PlanValidator(study, store, executor, plan=plan)
         todo = v.missing_runs()
         print(f"  {len({t.id for _, t, _ in plan})} trials, {len({s for *_, s in plan})} seeds: {todo} runs to do",
               file=sys.stderr, flush=True)

@@ -38,14 +38,14 @@ import warnings
 import numpy as np
 
 from benchstats import mean_se
-from stored import labels_for, open_validated
+from stored import PlanValidator, labels_for, open_validated
 
 from calib.executors import make_executor
 from calib.optimizer import _dimensions, _gp, known_noise
 from calib.results import refine_index, search_best
 from calib.scoring import score_replicates
 from calib.store import TrialState
-from calib.validate import Validator, _seeds, fresh_table
+from calib.validate import _seeds, fresh_table
 
 RULES = ("observed", "gp-own", "gp-pooled")
 
@@ -101,18 +101,6 @@ def picks(study, by_moisture: dict[float, list]) -> dict[float, dict[str, object
     return out
 
 
-class TrialsValidator(Validator):
-    """`calib validate`'s machinery run on a chosen set of trials instead of each moisture's best."""
-
-    def __init__(self, *args, chosen: dict[float, list], **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.chosen = chosen
-
-    def plan(self):
-        return [(case, t, seed) for case in self.study.moistures for t in self.chosen.get(case.moisture_pct, [])
-                for seed in _seeds(self.study, self.samples)]
-
-
 def oos(study, store, trial, case, samples: int):
     """(error, se) of ``trial`` on the first ``samples`` fresh samples; None if one of them lacks a load."""
     table = fresh_table(study, store.validation_runs(trial.id), case, samples)
@@ -146,7 +134,10 @@ def main() -> None:
         spec = study.executor
         executor = make_executor(spec.kind, workers=spec.workers, address=spec.address)
         try:
-            v = TrialsValidator(study, store, executor, chosen=chosen, samples=args.samples)
+            seeds = _seeds(study, args.samples or study.validation.samples)
+            plan = [(case, t, seed) for case in study.moistures for t in chosen.get(case.moisture_pct, [])
+                    for seed in seeds]
+            v = PlanValidator(study, store, executor, plan=plan, samples=args.samples)
             todo = v.missing_runs()
             print(f"{label}: {sum(len(c) for c in chosen.values())} trials on {v.samples} fresh samples, "
                   f"{todo} runs to do", file=sys.stderr, flush=True)

@@ -89,6 +89,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
            f"{ref:g} %; sigma_coh = tau_coh = {args.cohesion_pa:g} Pa, eta = {args.eta:g}; mean +- se over the seeds; "
            "paired: the same seed on its own and on the shared sample", ""]
     summary: dict = {"reference_pct": ref, "per_moisture": {}}
+    over_loads: dict[float, np.ndarray] = {}
     for m in args.moistures:
         seeds = [s for s in range(args.seeds) if (m, m, s) in run and (m, ref, s) in run]
         if not seeds:
@@ -103,6 +104,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
         per_load = [mean_se(diff[:, i]) for i in range(len(loads))]
         over = mean_se(diff.mean(axis=1))
         sd_own = [float(own[:, i].std(ddof=1) / own[:, i].mean() * 100) for i in range(len(loads))]
+        over_loads[m] = diff.mean(axis=1)  # one point per seed for the pooled line below
         summary["per_moisture"][f"{m:g}"] = {"seeds": seeds, "tau_pct_per_load": per_load, "tau_pct_mean_over_loads": over,
                                              "solid_fraction_own": sf_own, "solid_fraction_shared": sf_sh,
                                              "cv_own_pct_per_load": sd_own}
@@ -125,10 +127,8 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
             continue
         dphi = study.moisture(ref).friction_deg - study.moisture(m).friction_deg
         per["deposit_friction_shift_deg"] = dphi
-        for s in per["seeds"]:
-            own = np.array(run[m, m, s]["tau_max_kpa"])
-            x.append(dphi)
-            y.append(float(((np.array(run[m, ref, s]["tau_max_kpa"]) - own) / own * 100.0).mean()))
+        x += [dphi] * len(over_loads[m])
+        y += over_loads[m].tolist()
     if len(x) > 2:
         x, y = np.array(x), np.array(y)
         b = float((x * y).sum() / (x * x).sum())

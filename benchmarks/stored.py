@@ -6,6 +6,7 @@ import os
 
 from calib.store import TrialStore
 from calib.study import load_study
+from calib.validate import Validator
 
 
 def labels_for(paths: list[str], labels: list[str] | None) -> list[str]:
@@ -24,3 +25,15 @@ def open_validated(path: str):
     if record is None:
         raise SystemExit(f"{path}: the study is not in its store; run calib run and calib validate first")
     return study, store, record.id
+
+
+class PlanValidator(Validator):
+    """`calib validate`'s machinery on a given plan of (case, trial, seed) instead of each moisture's calibrated trial
+    on the study's validation seeds: the runs are stored as that trial's validation runs, so nothing runs twice."""
+
+    def __init__(self, *args, plan: list, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._plan = list(plan)
+
+    def plan(self):
+        return list(self._plan)
