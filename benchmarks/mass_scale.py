@@ -42,6 +42,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from benchstats import mean_se  # noqa: E402
+from labruns import lab_runs  # noqa: E402
 from noise import objective_sd  # noqa: E402
 
 ROWS = HERE / ".cache" / "mass-scale-rows.json"
@@ -65,27 +66,15 @@ def deposit_one(args: tuple[str, int]) -> dict:
 def run_one(args: tuple[str, float, int, dict, float, float, float]) -> dict:
     """The lab loads of ``moisture`` on one packing at mass scaling ``factor``."""
     study_path, moisture, seed, packing, factor, cohesion_pa, eta = args
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-    from calib.backends.dem import DemBackend
-    from calib.shear import Packing
-    from calib.study import load_study
 
-    study = load_study(study_path)
-    case = study.moisture(moisture)
-    pk = Packing.from_dict(packing)
-    backend = DemBackend()
-    taus, secs, inertial = [], [], []
-    for point in case.points:
-        test = study.shear_test(case, point.normal_stress_kpa, {"cohesion_pa": cohesion_pa, "eta": eta}, packing=pk, seed=seed)
-        test = test.replace(fidelity=dataclasses.replace(test.fidelity, mass_scale=float(factor)))
-        t0 = time.perf_counter()
-        r = backend.run(test)
-        secs.append(time.perf_counter() - t0)
-        taus.append(r.tau_max_kpa)
-        inertial.append(r.diagnostics["inertial_number"])
-    return {"kind": "run", "moisture": moisture, "seed": seed, "factor": factor, "tau_max_kpa": taus, "run_s": secs,
-            "inertial_number": inertial, "loads_kpa": [p.normal_stress_kpa for p in case.points],
-            "tau_lab_kpa": [p.tau_kpa for p in case.points]}
+    def scaled(test):
+        return test.replace(fidelity=dataclasses.replace(test.fidelity, mass_scale=float(factor)))
+
+    points, results = lab_runs(study_path, moisture, packing, seed, cohesion_pa, eta, scaled)
+    return {"kind": "run", "moisture": moisture, "seed": seed, "factor": factor, "tau_max_kpa": [r.tau_max_kpa for r in results],
+            "run_s": [r.wall_s["total"] for r in results],
+            "inertial_number": [r.diagnostics["inertial_number"] for r in results],
+            "loads_kpa": [p.normal_stress_kpa for p in points], "tau_lab_kpa": [p.tau_kpa for p in points]}
 
 
 def scatter_ratio(tables: dict, factor: float, base: float, k: int) -> tuple[float, float, dict[float, float]]:

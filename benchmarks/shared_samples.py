@@ -39,6 +39,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from benchstats import mean_se  # noqa: E402
+from labruns import lab_runs  # noqa: E402
 
 ROWS = HERE / ".cache" / "shared-samples-rows.json"
 
@@ -63,22 +64,11 @@ def deposit_one(args: tuple[str, float, int]) -> dict:
 def run_one(args: tuple[str, float, float, int, dict, float, float]) -> dict:
     """The lab loads of ``moisture`` on one packing deposited with the material of ``deposited``."""
     study_path, moisture, deposited, seed, packing, cohesion_pa, eta = args
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-    from calib.backends.dem import DemBackend
-    from calib.shear import Packing
-    from calib.study import load_study
-
-    study = load_study(study_path)
-    case = study.moisture(moisture)
-    pk = Packing.from_dict(packing)
-    backend = DemBackend()
-    taus = []
     t0 = time.perf_counter()
-    for point in case.points:
-        test = study.shear_test(case, point.normal_stress_kpa, {"cohesion_pa": cohesion_pa, "eta": eta}, packing=pk, seed=seed)
-        taus.append(backend.run(test).tau_max_kpa)
-    return {"kind": "run", "moisture": moisture, "deposited": deposited, "seed": seed, "tau_max_kpa": taus,
-            "run_s": (time.perf_counter() - t0) / len(taus), "loads_kpa": [p.normal_stress_kpa for p in case.points]}
+    points, results = lab_runs(study_path, moisture, packing, seed, cohesion_pa, eta)
+    return {"kind": "run", "moisture": moisture, "deposited": deposited, "seed": seed,
+            "tau_max_kpa": [r.tau_max_kpa for r in results], "run_s": (time.perf_counter() - t0) / len(results),
+            "loads_kpa": [p.normal_stress_kpa for p in points]}
 
 
 def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
