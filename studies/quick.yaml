@@ -1,10 +1,11 @@
 # The README's main job: the paper's data, all six moisture contents, at the
 # "quick" fidelity (box scaled by 0.35, about 750 spheres, 2.5 mm/s, 2.5 mm of
-# shear, inertia mass-scaled by 100), two replicate samples shared by the
-# moistures, one surrogate shared by the moistures, and a small budget; then
-# `calib validate` runs the calibrated parameters on three fresh samples.
+# shear) with inertia mass-scaled by 400 instead of its 100, four replicate
+# samples shared by the moistures, one surrogate shared by the moistures, and a
+# small budget; then `calib validate` runs the calibrated parameters on three
+# fresh samples.
 name: quick
-description: Hulled millet, six moisture contents, quick fidelity, 2 replicate samples shared by the moistures, 8 trials per moisture content.
+description: Hulled millet, six moisture contents, quick fidelity with mass scaling x400, 4 replicate samples shared by the moistures, 8 trials per moisture content.
 
 material:
   diameter_mm: 1.8
@@ -59,11 +60,15 @@ backend:
   name: dem
   # deposition to an unbalanced force of 1e-2 instead of the paper's 1e-3 (0.69x the
   # steps); benchmarks/noise.txt compares the two on the same seeds
-  fidelity: {preset: quick, deposit_unbalanced: 1.0e-2}
-  replicates: 2             # two samples; a trial is scored on the mean over both
-  # every moisture runs on the same two samples, deposited with the material of
-  # 23.6 % (the middle of the lab's friction angles, 37.5-42.2 deg): 2 depositions
-  # instead of 12, and 3 instead of 18 for `calib validate`; each run shears with its
+  # and inertia scaled by 400 instead of the preset's 100: half the steps of a run, and room
+  # for four samples in the time of two; on 16 samples sheared at both, tau_max moves by
+  # -2.2 +- 0.9 % near the calibrated parameters (10 kPa, eta 0.12) and by -0.2 +- 0.9 %
+  # at eta 0.05 (benchmarks/mass_scale.txt, mass_scale-eta0.05.txt)
+  fidelity: {preset: quick, deposit_unbalanced: 1.0e-2, mass_scale: 400}
+  replicates: 4             # four samples; a trial is scored on the mean over them
+  # every moisture runs on the same four samples, deposited with the material of
+  # 23.6 % (the middle of the lab's friction angles, 37.5-42.2 deg): 4 depositions
+  # instead of 24, and 3 instead of 18 for `calib validate`; each run shears with its
   # own moisture's material. What it moves: benchmarks/shared_samples.txt
   shared_samples_moisture_pct: 23.6
   timestep: fidelity        # mass scaling allows a larger step than Table 1's

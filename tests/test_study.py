@@ -112,9 +112,10 @@ def test_shipped_studies_hold_the_papers_tables(fname: str, preset: str, cohesio
 def test_quick_study_budget_and_fidelity() -> None:
     study = load_study(STUDIES / "quick.yaml")
     assert (study.optimizer.initial_points, study.optimizer.budget) == (4, 8)
-    assert study.optimizer.share_moistures and study.backend.replicates == 2 and study.validation.samples == 3
-    # no apparatus speed/distance: the fidelity's own apply, deposited to 1e-2 (benchmarks/noise.txt)
-    assert study.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2)
+    assert study.optimizer.share_moistures and study.backend.replicates == 4 and study.validation.samples == 3
+    # no apparatus speed/distance: the fidelity's own apply, deposited to 1e-2 (benchmarks/noise.txt), inertia
+    # scaled by 400 (benchmarks/mass_scale.txt)
+    assert study.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2, mass_scale=400.0)
 
 
 def test_paper_study_apparatus_matches_the_paper() -> None:
@@ -235,7 +236,7 @@ def test_fidelity_timestep_leaves_dt_to_the_engine() -> None:
     study = load_study(STUDIES / "quick.yaml")
     test = study.shear_test(study.moistures[0], 11.96, {"cohesion_pa": 1e4, "eta": 0.1})
     assert test.timestep_s is None
-    assert test.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2)
+    assert test.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2, mass_scale=400.0)
 
 
 def test_untied_parameters(workdir: Path, base: dict) -> None:
@@ -482,7 +483,9 @@ def test_yaml_numbers_without_a_dot_and_fidelity_overrides(workdir: Path) -> Non
     # PyYAML reads 1e6 (no dot) as a string; the loader takes it as the number it means
     text = (STUDIES / "quick.yaml").read_text()
     text = text.replace("{low: 2.0e3, high: 2.0e5, scale: log}", "{low: 1e3, high: 1e6, scale: log}")
-    text = text.replace("fidelity: {preset: quick, deposit_unbalanced: 1.0e-2}", "fidelity: {preset: quick, box_scale: 0.4}")
+    fid = "fidelity: {preset: quick, deposit_unbalanced: 1.0e-2, mass_scale: 400}"
+    assert fid in text
+    text = text.replace(fid, "fidelity: {preset: quick, box_scale: 0.4}")
     study = load_study(write(workdir, text))
     dim = study.parameters.dimension("cohesion_pa")
     assert (dim.low, dim.high) == (1e3, 1e6)
