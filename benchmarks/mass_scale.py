@@ -41,7 +41,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from benchstats import mean_se  # noqa: E402
+from benchstats import footer, mean_se  # noqa: E402
 from labruns import lab_runs  # noqa: E402
 from noise import objective_sd  # noqa: E402
 
@@ -175,8 +175,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
     deps = [r for r in rows if r["kind"] == "deposit"]
     if deps:
         out.append(f"deposition: {mean_se([r['deposit_s'] for r in deps])[0]:.0f} s each ({len(deps)})")
-    out.append(f"# {meta.get('when', '?')}: load average at the start {meta.get('load_start', '?')}, at the end "
-               f"{meta.get('load_end', '?')} on {os.cpu_count()} cores; {args.jobs} jobs; {meta.get('note', '')}")
+    out.append(footer(meta, args.jobs))
     return "\n".join(out), summary
 
 

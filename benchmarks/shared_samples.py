@@ -38,7 +38,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from benchstats import mean_se  # noqa: E402
+from benchstats import footer, mean_se  # noqa: E402
 from labruns import lab_runs  # noqa: E402
 
 ROWS = HERE / ".cache" / "shared-samples-rows.json"
@@ -134,8 +134,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
         out += ["", f"deposition: {ds[0]:.0f} +- {ds[1]:.0f} s each ({len(deps)} depositions, "
                 f"{mean_se([r['steps'] for r in deps])[0]:.0f} steps on average); a study of M moistures x K samples "
                 "deposits M x K of them with its own samples, K with shared ones"]
-    out.append(f"# {meta.get('when', '?')}: load average at the start {meta.get('load_start', '?')}, at the end "
-               f"{meta.get('load_end', '?')} on {os.cpu_count()} cores; {args.jobs} jobs; {meta.get('note', '')}")
+    out.append(footer(meta, args.jobs))
     return "\n".join(out), summary
 
 
