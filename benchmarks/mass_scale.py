@@ -41,7 +41,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from benchstats import footer, mean_se  # noqa: E402
+from benchstats import end_meta, footer, mean_se, run_meta, write_results  # noqa: E402
 from labruns import lab_runs  # noqa: E402
 from noise import objective_sd  # noqa: E402
 
@@ -93,7 +93,7 @@ def scatter_ratio(tables: dict, factor: float, base: float, k: int) -> tuple[flo
             per[m] = a / b
         return float(np.sqrt(np.mean(num) / np.mean(den))), per
 
-    n = next(iter(tables.values()))[0][base].shape[0]
+    n = min(tau[base].shape[0] for tau, _ in tables.values())
     whole, per = ratio(list(range(n)))
     leave = np.array([ratio([j for j in range(n) if j != i])[0] for i in range(n)])
     se = float(np.sqrt((n - 1) / n * ((leave - leave.mean()) ** 2).sum()))
@@ -147,7 +147,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
         summary["per_moisture"][f"{m:g}"] = per
         tables[m] = (tau, lab)
         out.append("")
-    if tables and args.k < len(seeds):
+    if tables and args.k < min(len(tau[base]) for tau, _ in tables.values()):
         out.append(f"one trial's objective SD on K = {args.k} samples at each factor over its SD on one sample at x{base:g} "
                    f"(the main job's scatter against one sample's); jackknife se over the seeds, which the moistures share:")
         summary["scatter_ratio"] = {}
@@ -209,7 +209,7 @@ def main() -> None:
         ROWS.parent.mkdir(parents=True, exist_ok=True)
         ROWS.write_text(json.dumps(stored))
 
-    meta = {"when": time.strftime("%Y-%m-%dT%H:%M"), "load_start": f"{os.getloadavg()[0]:.2f}", "note": args.note}
+    meta = run_meta(args.note)
     have = {r["seed"] for r in rows if r["kind"] == "deposit"}
     todo = [] if args.report else [(args.study, s) for s in range(args.seeds) if s not in have]
     print(f"{len(todo)} depositions to run", flush=True)
@@ -226,12 +226,8 @@ def main() -> None:
             save(got)
             print(f"{got['moisture']:g} % seed {got['seed']} x{got['factor']:g}: "
                   f"{', '.join(f'{t:.2f}' for t in got['tau_max_kpa'])} kPa, {np.mean(got['run_s']):.1f} s/run", flush=True)
-    load = os.getloadavg()
-    meta["load_end"] = f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
-    text, summary = report(rows, args, meta)
-    (HERE / f"mass_scale{args.suffix}.txt").write_text(text + "\n")
-    slim = [{k: v for k, v in r.items() if k != "packing"} for r in rows]
-    (HERE / f"mass_scale{args.suffix}.json").write_text(json.dumps({"rows": slim, "summary": summary}, indent=0))
+    text, summary = report(rows, args, end_meta(meta))
+    write_results(HERE / f"mass_scale{args.suffix}", text, rows, summary)
     print(text)
 
 

@@ -38,7 +38,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from benchstats import footer, mean_se  # noqa: E402
+from benchstats import end_meta, footer, mean_se, run_meta, write_results  # noqa: E402
 from labruns import lab_runs  # noqa: E402
 
 ROWS = HERE / ".cache" / "shared-samples-rows.json"
@@ -160,7 +160,7 @@ def main() -> None:
         ROWS.parent.mkdir(parents=True, exist_ok=True)
         ROWS.write_text(json.dumps(rows))
 
-    meta = {"when": time.strftime("%Y-%m-%dT%H:%M"), "load_start": f"{os.getloadavg()[0]:.2f}", "note": args.note}
+    meta = run_meta(args.note)
     have = {(r["moisture"], r["seed"]) for r in rows if r["kind"] == "deposit"}
     todo = [(args.study, m, s) for s in range(args.seeds) for m in [args.reference, *args.moistures] if (m, s) not in have]
     print(f"{len(todo)} depositions to run", flush=True)
@@ -177,12 +177,8 @@ def main() -> None:
             save(got)
             print(f"{got['moisture']:g} % on the {got['deposited']:g} % sample, seed {got['seed']}: "
                   f"{', '.join(f'{t:.2f}' for t in got['tau_max_kpa'])} kPa", flush=True)
-    load = os.getloadavg()
-    meta["load_end"] = f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
-    text, summary = report(rows, args, meta)
-    (HERE / "shared_samples.txt").write_text(text + "\n")
-    slim = [{k: v for k, v in r.items() if k != "packing"} for r in rows]
-    (HERE / "shared_samples.json").write_text(json.dumps({"rows": slim, "summary": summary}, indent=0))
+    text, summary = report(rows, args, end_meta(meta))
+    write_results(HERE / "shared_samples", text, rows, summary)
     print(text)
 
 
