@@ -75,7 +75,7 @@ def resolve(spec: str | dict[str, Any] | Fidelity, where: str = "fidelity") -> F
     """
     fields = [f.name for f in dataclasses.fields(Fidelity) if f.name != "name"]
     if isinstance(spec, Fidelity):
-        base, overrides, label = spec, {f: getattr(spec, f) for f in fields}, spec.name
+        base, overrides, label = spec, {f: getattr(spec, f) for f in fields if getattr(spec, f) is not None}, spec.name
     else:
         if isinstance(spec, str):
             spec = {"preset": spec}

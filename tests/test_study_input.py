@@ -454,3 +454,8 @@ def test_option_names_match_what_the_backends_accept() -> None:
                 accepted |= {p for p, v in inspect.signature(klass.__init__).parameters.items()
                              if p != "self" and v.kind not in (inspect.Parameter.VAR_KEYWORD, inspect.Parameter.VAR_POSITIONAL)}
         assert cls.option_names == frozenset(accepted), name
+
+
+def test_deposit_timestep_factor_above_one_is_refused(tmp_path: Path, doc: dict) -> None:
+    doc["backend"]["fidelity"] = {"preset": "quick", "timestep_factor": 0.8, "deposit_timestep_factor": 1.2}
+    assert "backend.fidelity.deposit_timestep_factor must be <= 1, got 1.2" in refused(tmp_path, doc)

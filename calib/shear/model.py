@@ -90,6 +90,16 @@ class BoxGeometry:
         )
 
 
+def _less_later_defaults(obj: Any) -> dict[str, Any]:
+    """``asdict(obj)`` without the fields of ``obj.LATER_FIELDS`` that hold their default value."""
+    d = dataclasses.asdict(obj)
+    default = type(obj)()
+    for name in obj.LATER_FIELDS:
+        if getattr(obj, name) == getattr(default, name):
+            d.pop(name)
+    return d
+
+
 @dataclass(frozen=True)
 class Fidelity:
     """How much physics is paid for. Presets live with the in-house engine.
@@ -97,9 +107,16 @@ class Fidelity:
     box_scale: linear scale of the box (particle count goes with its cube).
     timestep_factor: dt = factor * min R sqrt(rho/E) (Eq. 23) when the test
         gives no explicit ``timestep_s``.
+    deposit_timestep_factor: the factor of the deposition (steps 1-2) if it
+        differs; None: ``timestep_factor``. Lets the shear take a larger step
+        while the samples stay those deposited at the smaller one.
     mass_scale: density multiplier for inertia only (gravity force unscaled).
     deposit_unbalanced: unbalanced-force ratio that ends deposition.
     """
+
+    #: fields added after runs, samples and studies were first stored: left out of their keys
+    #: while at their default, so that those keep their hashes
+    LATER_FIELDS: ClassVar[tuple[str, ...]] = ("deposit_timestep_factor",)
 
     name: str = "custom"
     box_scale: float = 1.0
@@ -110,6 +127,16 @@ class Fidelity:
     deposit_unbalanced: float = 1e-3
     deposit_max_steps: int = 2_000_000
     sample_interval_mm: float = 0.1
+    deposit_timestep_factor: float | None = None
+
+    @property
+    def deposit_factor(self) -> float:
+        """The time step factor of the deposition."""
+        return self.timestep_factor if self.deposit_timestep_factor is None else self.deposit_timestep_factor
+
+    def to_dict(self) -> dict[str, Any]:
+        """asdict(self) less the LATER_FIELDS at their default: what tests, keys and study specs carry."""
+        return _less_later_defaults(self)
 
 
 @dataclass(frozen=True)
@@ -145,11 +172,7 @@ class Effects:
     def key_dict(self) -> dict[str, Any]:
         """asdict(self) less the LATER_FIELDS at their default (plus a mark of the consolidation rule
         when it is on): what the keys of runs and studies hash."""
-        d = dataclasses.asdict(self)
-        default = Effects()
-        for name in self.LATER_FIELDS:
-            if getattr(self, name) == getattr(default, name):
-                d.pop(name)
+        d = _less_later_defaults(self)
         if self.consolidation_cohesion != 0.0:
             # consolidation cohesion acted at bonding (under gravity) before it acted at the end of
             # loading: runs and studies with it on under the old rule are not reused
@@ -226,7 +249,7 @@ class ShearTest:
             "normal_stress_kpa": self.normal_stress_kpa,
             "wall": dataclasses.asdict(self.wall),
             "box": dataclasses.asdict(self.box),
-            "fidelity": dataclasses.asdict(self.fidelity),
+            "fidelity": self.fidelity.to_dict(),
             "effects": dataclasses.asdict(self.effects),
             "damping": self.damping,
             "timestep_s": self.timestep_s,

@@ -185,7 +185,7 @@ class Study:
         # fidelity: like the budget, more refine trials continue the same sequence
         optimizer.pop("refine")
         if self.optimizer.refine is not None:
-            optimizer["refine"] = {"fidelity": dataclasses.asdict(self.refine_study().fidelity)}
+            optimizer["refine"] = {"fidelity": self.refine_study().fidelity.to_dict()}
         return {
             "spec_version": SPEC_VERSION,
             "name": self.name,
@@ -203,7 +203,7 @@ class Study:
             "optimizer": optimizer,
             "backend": {
                 "name": self.backend.name,
-                "fidelity": dataclasses.asdict(self.fidelity),
+                "fidelity": self.fidelity.to_dict(),
                 "options": jsonable(self.backend.options),
                 "seed": self.backend.seed,
                 "timestep": self.backend.timestep,

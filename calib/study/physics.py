@@ -57,12 +57,14 @@ def check_box(ctx: Ctx, particle: ParticleMaterial, box: BoxGeometry, fidelity: 
 
 
 def check_timestep_factor(ctx: Ctx, fidelity: Fidelity, where: str) -> None:
-    if fidelity.timestep_factor > 1:
-        raise ctx.fail(
-            f"{where}.timestep_factor",
-            f"must be <= 1, got {fidelity.timestep_factor:g}: dt = factor x the critical step of Eq. 23, and a step "
-            f"above it makes the explicit integration blow up",
-        )
+    for name in ("timestep_factor", "deposit_timestep_factor"):
+        value = getattr(fidelity, name)
+        if value is not None and value > 1:
+            raise ctx.fail(
+                f"{where}.{name}",
+                f"must be <= 1, got {value:g}: dt = factor x the critical step of Eq. 23, and a step "
+                f"above it makes the explicit integration blow up",
+            )
 
 
 def check_lab_timesteps(

@@ -86,7 +86,7 @@ def deposit_key(test: ShearTest, relax_damping: float = DEPOSIT_DAMPING) -> str:
         "particle": [p.diameter_mm, p.diameter_std_mm, p.young_pa, p.stiffness_ratio, p.density_kg_m3, deposit_friction_deg(test)],
         "wall": [test.wall.young_pa, test.wall.stiffness_ratio, test.wall.friction_deg, test.wall.density_kg_m3],
         "box": [test.box.length_mm, test.box.width_mm, test.box.lower_height_mm, test.box.upper_height_mm],
-        "fidelity": [f.box_scale, f.timestep_factor, f.deposit_unbalanced, f.deposit_max_steps],
+        "fidelity": [f.box_scale, f.deposit_factor, f.deposit_unbalanced, f.deposit_max_steps],
         "timestep_s": test.timestep_s,
         "gravity": test.gravity_m_s2,
         "seed": test.seed,
@@ -235,7 +235,7 @@ def deposit(test: ShearTest, cache_dir: str | Path | None = None, relax_damping:
     L, W, hl, hu = geometry_m(test)
     walls = build_walls(L, W, hl, hu, rim=proc.deposit_rim_m(float(rad.mean())), frame_top=proc.frame_top_m(top, float(rad.max())),
                         extra=proc.top_extra_m(float(rad.mean())))
-    dt = timestep(test, rad, mass_scale=1.0)  # real inertia: the fall is the physical one
+    dt = timestep(test, rad, mass_scale=1.0, deposit=True)  # real inertia: the fall is the physical one
     phi_deposit = deposit_friction_deg(test)
     P = make_params(test, dt, eta_r=0.0, eta_tw=0.0, cohesion=False, effects=False, damping=FALL_DAMPING,
                     friction_deg=phi_deposit)

@@ -48,10 +48,14 @@ def geometry_m(test: ShearTest) -> tuple[float, float, float, float]:
     return proc.box_m(b.length_mm, b.width_mm, b.lower_height_mm, b.upper_height_mm, test.fidelity.box_scale)
 
 
-def timestep(test: ShearTest, rad_m: np.ndarray, mass_scale: float | None = None) -> float:
-    """dt = (test.timestep_s or factor * Eq. 23) * sqrt(mass_scale) (procedure.timestep)."""
+def timestep(test: ShearTest, rad_m: np.ndarray, mass_scale: float | None = None, deposit: bool = False) -> float:
+    """dt = (test.timestep_s or factor * Eq. 23) * sqrt(mass_scale) (procedure.timestep).
+
+    ``deposit``: the deposition's factor (``Fidelity.deposit_factor``) instead of the shear's.
+    """
     p = test.particle
-    return proc.timestep(test.timestep_s, test.fidelity.timestep_factor, float(rad_m.min()), p.density_kg_m3, p.young_pa,
+    factor = test.fidelity.deposit_factor if deposit else test.fidelity.timestep_factor
+    return proc.timestep(test.timestep_s, factor, float(rad_m.min()), p.density_kg_m3, p.young_pa,
                          test.fidelity.mass_scale if mass_scale is None else mass_scale)
 
 

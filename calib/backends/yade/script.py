@@ -143,11 +143,18 @@ def generate(test):
     return pos, 0.5 * d, float(pos[:, 2].max() + s)
 
 
-def timestep(test, radii):
-    """dt = (timestep_s or factor * Eq. 23) * sqrt(mass_scale) (calib_procedure.timestep)."""
+def timestep(test, radii, deposit=False):
+    """dt = (timestep_s or factor * Eq. 23) * sqrt(mass_scale) (calib_procedure.timestep).
+
+    ``deposit``: the deposition's factor (fidelity deposit_timestep_factor, when given).
+    """
     p = test["particle"]
-    return proc.timestep(test.get("timestep_s"), test["fidelity"]["timestep_factor"], float(min(radii)),
-                         p["density_kg_m3"], p["young_pa"], test["fidelity"]["mass_scale"])
+    fid = test["fidelity"]
+    factor = fid["timestep_factor"]
+    if deposit and fid.get("deposit_timestep_factor") is not None:
+        factor = fid["deposit_timestep_factor"]
+    return proc.timestep(test.get("timestep_s"), factor, float(min(radii)), p["density_kg_m3"], p["young_pa"],
+                         fid["mass_scale"])
 
 
 # --------------------------------------------------------------------------- the test
@@ -262,7 +269,7 @@ class ShearBox:
         )  # fmt: skip
         self.add_spheres(centres, radii)
         self.engines(damping)
-        O.dt = timestep(self.test, radii)
+        O.dt = timestep(self.test, radii, deposit=self.phase == "deposit")
         self.diagnostics["dt_s"] = O.dt
 
     # ------------------------------------------------------------ step 2

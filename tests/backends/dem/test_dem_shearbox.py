@@ -140,3 +140,43 @@ def test_disk_cache_returns_the_same_packing(tmp_path, packing):
     assert list(tmp_path.glob("packing-*.json"))
     b = DemBackend(cache_dir=tmp_path).deposit(smoke_test())
     assert b.digest() == packing.digest()
+
+
+def test_deposit_timestep_factor_keeps_the_sample_and_steps_the_shear_at_its_own_factor(packing):
+    import dataclasses
+
+    from calib.backends.dem.sample import deposit_key
+    from calib.backends.dem.shearbox import timestep
+
+    base = smoke_test(packing=packing)
+    fid = dataclasses.replace(SMOKE, timestep_factor=0.8, deposit_timestep_factor=SMOKE.timestep_factor)
+    test = base.replace(fidelity=fid)
+    rad = packing.radii_mm * 1e-3
+    # the deposition is the one at the smaller factor: same step, same key, so the same sample
+    assert timestep(test, rad, mass_scale=1.0, deposit=True) == timestep(base, rad, mass_scale=1.0, deposit=True)
+    assert deposit_key(test.replace(packing=None)) == deposit_key(base.replace(packing=None))
+    assert deposit_key(base.replace(packing=None, fidelity=dataclasses.replace(SMOKE, timestep_factor=0.8))) != deposit_key(base)
+    # the shear takes the larger step: 0.8 / 0.5 of it, and as many times fewer steps over the same distance
+    a, b = DemBackend().run(base), DemBackend().run(test)
+    assert b.diagnostics["dt_s"] == pytest.approx(a.diagnostics["dt_s"] * 0.8 / SMOKE.timestep_factor, rel=1e-12)
+    assert b.steps["shear"] == pytest.approx(a.steps["shear"] * SMOKE.timestep_factor / 0.8, rel=0.01)
+    assert np.isfinite(b.shear_stress_kpa).all() and b.tau_max_kpa > 0
+
+
+def test_fidelity_fields_added_later_leave_the_keys_of_older_tests():
+    import dataclasses
+    import hashlib
+    import json
+
+    t = smoke_test()
+    d = t.to_dict()
+    assert "deposit_timestep_factor" not in d["fidelity"]  # at its default (None) it is not written
+    d.pop("threads")
+    d["effects"] = t.effects.key_dict()
+    d["packing"] = None
+    older = hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":"), default=float).encode()).hexdigest()[:32]
+    assert t.key() == older
+    set_ = t.replace(fidelity=dataclasses.replace(SMOKE, deposit_timestep_factor=0.3))
+    assert set_.key() != older
+    assert ShearTest.from_dict(set_.to_dict()).fidelity == set_.fidelity  # written when set, read back
+    assert ShearTest.from_dict(t.to_dict()).fidelity == t.fidelity
