@@ -66,27 +66,31 @@ def deposit_one(args: tuple[str, int]) -> dict:
             "packing": packing.to_dict()}
 
 
-def setting(text: str) -> str:
-    """A setting of ``--factors``: "M" (mass scaling M) or "M/F" (and the time step F x Eq. 23 instead of the fidelity's)."""
+def label(factor: float, dt_factor: float | None) -> str:
+    """A setting's name: "M", or "M/F" when the shear's time step factor F replaces the fidelity's."""
+    return f"{factor:g}" + (f"/{dt_factor:g}" if dt_factor is not None else "")
+
+
+def parse_setting(text: str) -> tuple[float, float | None]:
+    """(mass scaling, time step factor or None) of "M" or "M/F"."""
     mass, _, dt = text.partition("/")
+    return float(mass), (float(dt) if dt else None)
+
+
+def setting(text: str) -> str:
+    """A setting of ``--factors``, checked: "M" (mass scaling M) or "M/F" (and the time step F x Eq. 23 instead of the fidelity's)."""
     try:
-        m = float(mass)
-        f = float(dt) if dt else None
+        m, f = parse_setting(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--factors: {text!r} is not M or M/F (mass scaling, time step factor), e.g. 400 or 400/0.8")
     if m < 1 or (f is not None and not 0 < f <= 2):
         raise argparse.ArgumentTypeError(f"--factors: {text!r} needs a mass scaling >= 1 and a time step factor in (0, 2]")
-    return f"{m:g}" + (f"/{f:g}" if f is not None else "")
-
-
-def parse_setting(label: str) -> tuple[float, float | None]:
-    mass, _, dt = label.partition("/")
-    return float(mass), (float(dt) if dt else None)
+    return label(m, f)
 
 
 def row_setting(row: dict) -> str:
     """The setting a stored run row was sheared at (rows before time step factors have none)."""
-    return f"{row['factor']:g}" + (f"/{row['dt_factor']:g}" if row.get("dt_factor") is not None else "")
+    return label(row["factor"], row.get("dt_factor"))
 
 
 def run_one(args: tuple[str, float, int, dict, str, float, float]) -> dict:
@@ -108,7 +112,7 @@ def run_one(args: tuple[str, float, int, dict, str, float, float]) -> dict:
             "loads_kpa": [p.normal_stress_kpa for p in points], "tau_lab_kpa": [p.tau_kpa for p in points]}
 
 
-def scatter_ratio(tables: dict, factor: float, base: float, k: int) -> tuple[float, float, dict[float, float]]:
+def scatter_ratio(tables: dict, factor: str, base: str, k: int) -> tuple[float, float, dict[float, float]]:
     """sqrt(mean over moistures of SD_K(factor)^2 / mean of SD_1(base)^2), with its jackknife se over the seeds.
 
     Every moisture is run on the same seeds (the samples are shared), so a seed
@@ -143,7 +147,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
     # the mass scaling it is applied to)
     second = args.factors[1] if len(args.factors) > 2 else None
     pooled2: dict[str, list[float]] = {f: [] for f in args.factors[2:]}
-    tables: dict[float, tuple[dict[float, np.ndarray], np.ndarray]] = {}
+    tables: dict[float, tuple[dict[str, np.ndarray], np.ndarray]] = {}
     for m in args.moistures:
         seeds = [s for s in range(args.seeds) if all((m, s, f) in run for f in args.factors)]
         if not seeds:
@@ -165,19 +169,19 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
                 diffs += f"   {d[0]:+5.1f} +- {d[1]:3.1f} %"
             out.append(f"  {s:8.2f}{cells}{diffs}")
         for f in args.factors:
-            per["tau_kpa"][f"{f}"] = tau[f].tolist()
+            per["tau_kpa"][f] = tau[f].tolist()
         for f in args.factors[1:]:
             over = (tau[f] - tau[base]) / tau[base] * 100.0
-            per["paired_pct"][f"{f}"] = mean_se(over.mean(axis=1))
+            per["paired_pct"][f] = mean_se(over.mean(axis=1))
             pooled[f] += over.mean(axis=1).tolist()
             if f in pooled2:
                 pooled2[f] += ((tau[f] - tau[second]) / tau[second] * 100.0).mean(axis=1).tolist()
-            out.append(f"  x{f} vs x{base}, mean over the loads: {per['paired_pct'][f'{f}'][0]:+.1f} +- "
-                       f"{per['paired_pct'][f'{f}'][1]:.1f} %")
+            out.append(f"  x{f} vs x{base}, mean over the loads: {per['paired_pct'][f][0]:+.1f} +- "
+                       f"{per['paired_pct'][f][1]:.1f} %")
         sds = {}
         for f in args.factors:
             ks = [k for k in (1, 2, 4) if k < len(seeds)]
-            sds[f"{f}"] = {k: objective_sd(tau[f], lab, k)[0] for k in ks}
+            sds[f] = {k: objective_sd(tau[f], lab, k)[0] for k in ks}
         per["objective_sd_pct_points"] = sds
         out.append("  objective SD [%-points] of one trial on K samples: " + "; ".join(
             f"x{f}: " + ", ".join(f"K={k} {v:.2f}" for k, v in d.items()) for f, d in sds.items()))
@@ -191,7 +195,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
         ratios = {}
         for f in args.factors:
             r, se, per_m = scatter_ratio(tables, f, base, k)
-            ratios[f"{f}"] = [r, se]
+            ratios[f] = [r, se]
             out.append(f"  K = {k} at x{f}: {r:.2f} +- {se:.2f} over the moistures ({', '.join(f'{m:g} %: {v:.2f}' for m, v in per_m.items())})")
         summary.setdefault("scatter_ratio", ratios)  # the first K's (the key of the earlier reports)
         summary.setdefault("scatter_ratio_by_k", {})[str(k)] = ratios
@@ -199,7 +203,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
     out.append("pooled over moistures (one point per moisture x seed, the mean over the loads):")
     for f in args.factors[1:]:
         if pooled[f]:
-            summary["pooled_pct"][f"{f}"] = mean_se(pooled[f])
+            summary["pooled_pct"][f] = mean_se(pooled[f])
             out.append(f"  x{f} vs x{base}: {mean_se(pooled[f])[0]:+.2f} +- {mean_se(pooled[f])[1]:.2f} % "
                        f"(n = {len(pooled[f])})")
     for f, vals in pooled2.items():
@@ -213,7 +217,7 @@ def report(rows: list[dict], args, meta: dict) -> tuple[str, dict]:
         if rs:
             secs = [x for r in rs for x in r["run_s"]]
             inert = [x for r in rs for x in r["inertial_number"]]
-            summary["run_s"][f"{f}"] = mean_se(secs)
+            summary["run_s"][f] = mean_se(secs)
             out.append(f"  x{f:<5} {mean_se(secs)[0]:5.2f} +- {mean_se(secs)[1]:.2f} s   I = {np.mean(inert):.1e} "
                        f"({min(inert):.1e}..{max(inert):.1e})   ({len(secs)} runs)")
     deps = [r for r in rows if r["kind"] == "deposit"]
