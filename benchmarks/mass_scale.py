@@ -82,9 +82,9 @@ def setting(text: str) -> str:
     try:
         m, f = parse_setting(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--factors: {text!r} is not M or M/F (mass scaling, time step factor), e.g. 400 or 400/0.8")
+        raise argparse.ArgumentTypeError(f"{text!r} is not M or M/F (mass scaling, time step factor), e.g. 400 or 400/0.8")
     if m < 1 or (f is not None and not 0 < f <= 2):
-        raise argparse.ArgumentTypeError(f"--factors: {text!r} needs a mass scaling >= 1 and a time step factor in (0, 2]")
+        raise argparse.ArgumentTypeError(f"{text!r} needs a mass scaling >= 1 and a time step factor in (0, 2]")
     return label(m, f)
 
 
