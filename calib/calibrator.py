@@ -200,8 +200,11 @@ class Calibrator:
     def _load_cases(self) -> None:
         self.cases = []
         span = (self.study.moistures[0].moisture_pct, self.study.moistures[-1].moisture_pct)
+        loads = [p.normal_stress_kpa for case in self.study.moistures for p in case.points]
         for case in self.study.moistures:
-            c = _Case(case, CandidateOptimizer(self.study.parameters, self.study.optimizer, case.moisture_pct, span))
+            lab = [(p.normal_stress_kpa, p.tau_kpa) for p in case.points]
+            c = _Case(case, CandidateOptimizer(self.study.parameters, self.study.optimizer, case.moisture_pct, span, lab=lab,
+                                               objective=self.study.objective, load_range_kpa=(min(loads), max(loads))))
             c.trials = self.store.trials(self.study_id, case.moisture_pct)
             k = self.study.backend.replicates
             c.sample_keys = [deposit_test(self.study, case, r).key() for r in range(k)]

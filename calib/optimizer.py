@@ -62,6 +62,11 @@ class Observation:
     objective: float | None
     finished: bool
     objective_se: float | None = None  # standard error over replicate samples (None: unknown)
+    #: the loads it ran and its tau at each (mean over replicates) with their standard errors; None: not known
+    #: (a failed or pending trial, or one stored before they were kept)
+    normal_stress_kpa: tuple[float, ...] | None = None
+    tau_kpa: tuple[float, ...] | None = None
+    tau_se_kpa: tuple[float, ...] | None = None
 
 
 def _random_state(seed: int, moisture_pct: float) -> int:
@@ -251,11 +256,21 @@ class CandidateOptimizer:
     """
 
     def __init__(self, space: ParameterSpace, spec: OptimizerSpec, moisture_pct: float,
-                 moisture_range: tuple[float, float] | None = None) -> None:
+                 moisture_range: tuple[float, float] | None = None, *,
+                 lab: Sequence[tuple[float, float]] = (), objective: str = "mean",
+                 load_range_kpa: tuple[float, float] | None = None) -> None:
         self.space = space
         self.spec = spec
         self.moisture_pct = moisture_pct
         self.moisture_range = moisture_range or (moisture_pct, moisture_pct)
+        #: this moisture's lab points (normal stress, tau) [kPa] and the study's objective: ``surrogate: tau``
+        #: scores its posterior draws as a trial is scored
+        self.lab = tuple((float(s), float(t)) for s, t in lab)
+        self.objective = objective
+        loads = [s for s, _ in self.lab]
+        self.load_range_kpa = load_range_kpa or ((min(loads), max(loads)) if loads else (1.0, 1.0))
+        if spec.surrogate == "tau" and not self.lab:
+            raise ValueError("optimizer.surrogate 'tau' needs the moisture's lab points (lab=...)")
         self.random_state = _random_state(spec.seed, moisture_pct)
         self._pristine = None  # skopt Optimizer with its initial design drawn, copied per proposal
         # checkpoint fits, keyed by the exact data they were fitted on (a cache, never a source of truth)
@@ -309,6 +324,11 @@ class CandidateOptimizer:
         """
         if not self.ready(history):
             raise ValueError("proposal requested before the batch window allows it")
+        if self.spec.surrogate == "tau" and len(history) >= self.spec.initial_points:
+            with threadpool_limits(limits=1, user_api="blas"):
+                proposal = self._propose_tau(history, others)
+            if proposal is not None:
+                return proposal
         if self.pooled(history):
             with threadpool_limits(limits=1, user_api="blas"):
                 return self._propose_pooled(history, others)
@@ -405,6 +425,62 @@ class CandidateOptimizer:
             ei = gaussian_ei(X, gp, y_opt=float(np.min(ys)), xi=0.01)
         best = space.inverse_transform(np.asarray(cand)[[int(np.argmax(ei))]])[0]
         return {n: float(v) for n, v in zip(names, best)}
+
+    def _propose_tau(self, history: Sequence[Observation],
+                     others: Sequence[tuple[float, Observation]]) -> dict[str, float] | None:
+        """Expected improvement of the objective through a GP of tau per load (:mod:`calib.tau_surrogate`).
+
+        The model sees this moisture's settled trials (those proposal
+        ``len(history)`` may see, as :meth:`told`) and, with
+        ``share_moistures``, the other moistures' settled trials, every load a
+        row; this moisture's later trials (the batch window) are believed at the
+        model's mean, its failed ones keep candidates away. Candidates as in
+        :meth:`_propose_pooled`. None when no settled trial knows its taus (a
+        study whose trials predate them): the caller falls back to the
+        objective's surrogate.
+        """
+        from calib import tau_surrogate as ts
+
+        names = self.space.names
+        space = self._optimizer(None).space
+        k = len(history)
+        settled = self.settled(k)
+
+        def unit(h: Observation) -> list[float]:
+            return space.transform([[float(h.values[n]) for n in names]])[0].tolist()
+
+        def known(h: Observation) -> bool:
+            return h.finished and h.tau_kpa is not None and h.normal_stress_kpa is not None
+
+        own_u = self._moisture_feature(self.moisture_pct)
+        rows: list[ts.Row] = []
+        done_u, pending_u, failed_u = [], [], []
+        for i, h in enumerate(history):
+            if i >= settled:
+                pending_u.append(unit(h))
+            elif known(h):
+                rows += ts.rows_of(unit(h), own_u, h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa, self.load_range_kpa)
+                done_u.append(unit(h))
+            elif h.objective is None or not math.isfinite(h.objective):
+                failed_u.append(unit(h))
+        theirs = sorted(((abs(m - self.moisture_pct), m, h) for m, h in others if known(h)), key=lambda t: t[0])
+        for _, m, h in theirs:
+            rows += ts.rows_of(unit(h), self._moisture_feature(m), h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa,
+                               self.load_range_kpa)
+        if not rows:
+            return None
+        seed = int(self.random_state + 7919 * k) & 0x7FFFFFFF
+        cand = np.asarray(space.transform(space.rvs(ACQ_POINTS, random_state=seed)), dtype=float)
+        if theirs:
+            cand = np.vstack([cand, np.array([unit(h) for _, _, h in theirs], dtype=float)])
+        loads = np.array([s for s, _ in self.lab], dtype=float)
+        features = np.array([ts.load_feature(s, self.load_range_kpa) for s in loads])
+        dim = len(names)
+        best = ts.propose_unit(rows, np.array(pending_u, dtype=float).reshape(-1, dim),
+                               np.array(failed_u, dtype=float).reshape(-1, dim), np.array(done_u, dtype=float).reshape(-1, dim),
+                               cand, own_u, features, np.array([t for _, t in self.lab], dtype=float), self.objective, seed)
+        values = space.inverse_transform(np.asarray(best, dtype=float).reshape(1, -1))[0]
+        return {n: float(v) for n, v in zip(names, values)}
 
     # ------------------------------------------------------------------ internals
     def _optimizer(self, estimator):

@@ -95,9 +95,21 @@ def observations(trials: Iterable[TrialRecord]) -> list[Observation]:
     Refine trials are left out: they ran on another box, and the search's
     surrogate models the study's own fidelity.
     """
-    return [Observation(dict(t.params), t.objective if t.state is TrialState.COMPLETE else None, t.state.is_finished(),
-                        t.objective_se if t.state is TrialState.COMPLETE else None)
-            for t in trials if refine_index(t) is None]
+    return [_observation(t) for t in trials if refine_index(t) is None]
+
+
+def _observation(t: TrialRecord) -> Observation:
+    complete = t.state is TrialState.COMPLETE
+    d = t.details or {}
+    taus = d.get("tau_sim_kpa") if complete else None
+    loads = d.get("normal_stress_kpa") if complete else None
+    se = d.get("tau_se_kpa") if complete else None
+    known = taus is not None and loads is not None and len(taus) == len(loads)
+    return Observation(dict(t.params), t.objective if complete else None, t.state.is_finished(),
+                       t.objective_se if complete else None,
+                       normal_stress_kpa=tuple(float(v) for v in loads) if known else None,
+                       tau_kpa=tuple(float(v) for v in taus) if known else None,
+                       tau_se_kpa=tuple(float(v) for v in se) if known and se is not None and len(se) == len(taus) else None)
 
 
 def _lowest(trials: Iterable[TrialRecord]) -> TrialRecord | None:

@@ -319,6 +319,34 @@ def test_shared_moistures_propose_from_one_surrogate_and_resume_exactly(tmp_path
     assert [t[3] for t in got_ref if t[1] >= 3] != [t[3] for t in got_a if t[1] >= 3]
 
 
+def test_the_tau_surrogate_proposes_from_stored_taus_and_resumes_exactly(tmp_path):
+    import dataclasses
+
+    def tau(path, share):
+        st = make_study(path, budget=6)
+        return dataclasses.replace(st, optimizer=dataclasses.replace(st.optimizer, surrogate="tau", share_moistures=share))
+
+    a = tau(tmp_path / "a", True)
+    run_study(a, executor=fakes.InlineExecutor(slots=2))
+    b = tau(tmp_path / "b", True)
+    with pytest.raises(Interrupted):
+        run_study(b, executor=_Interrupting(after=20, slots=2))
+    run_study(b, executor=fakes.InlineExecutor(slots=1), require_existing=True)
+    got_a, _ = trial_table(a.storage_url)
+    got_b, _ = trial_table(b.storage_url)
+    assert got_a == got_b  # the same trials whatever the slots and the interruption
+    shared = make_study(tmp_path / "ref", budget=6)
+    shared = dataclasses.replace(shared, optimizer=dataclasses.replace(shared.optimizer, share_moistures=True))
+    run_study(shared, executor=fakes.InlineExecutor(slots=2))
+    got_ref, _ = trial_table(shared.storage_url)
+    assert [t[3] for t in got_ref if t[1] < 3] == [t[3] for t in got_a if t[1] < 3]  # the same initial design
+    assert [t[3] for t in got_ref if t[1] >= 3] != [t[3] for t in got_a if t[1] >= 3]
+    own = tau(tmp_path / "own", False)  # without share_moistures: each moisture's own trials only
+    run_study(own, executor=fakes.InlineExecutor(slots=2))
+    got_own, _ = trial_table(own.storage_url)
+    assert len(got_own) == len(got_a) and [t[3] for t in got_own if t[1] >= 3] != [t[3] for t in got_a if t[1] >= 3]
+
+
 def test_shared_samples_deposit_once_per_replicate_for_every_moisture(tmp_path):
     study = make_study(tmp_path, budget=3, moistures=(11.2, 18.7, 28.2), options={"seed_noise_kpa": 1.0},
                        backend={"replicates": 2, "seed": 4, "shared_samples_moisture_pct": 18.70})

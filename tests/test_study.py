@@ -416,6 +416,7 @@ MALFORMED = [
     ("peak-statistic", _set("peak", {"statistic": "mean"}), ["peak.statistic must be one of max, smoothed"]),
     ("validation-zero", _set("validation", {"samples": 0}), ["validation.samples must be >= 1, got 0"]),
     ("share-text", _set("optimizer.share_moistures", "yes"), ["optimizer.share_moistures must be"]),
+    ("surrogate-choice", _set("optimizer.surrogate", "taus"), ["optimizer.surrogate must be one of objective, tau, got 'taus'"]),
     ("refine-same-box", _set("optimizer.refine", {"fidelity": "quick", "trials": 2}),
      ["optimizer.refine.fidelity has box_scale 0.35, not larger than backend.fidelity's 0.35"]),
     ("refine-smaller-box", _set("optimizer.refine", {"fidelity": "smoke", "trials": 2}),
@@ -608,6 +609,18 @@ def test_defaults_of_replicates_and_peak_leave_the_spec_hash_of_older_studies(wo
     assert load_study(write(workdir, data)).spec_hash() == plain.spec_hash()
     data["backend"]["replicates"] = 2
     assert load_study(write(workdir, data)).spec_hash() != plain.spec_hash()
+
+
+def test_the_default_surrogate_leaves_the_spec_hash_of_older_studies(workdir: Path, base: dict) -> None:
+    base["optimizer"].pop("surrogate", None)
+    plain = load_study(write(workdir, base))
+    assert plain.optimizer.surrogate == "objective" and "surrogate" not in plain.spec()["optimizer"]
+    data = copy.deepcopy(base)
+    data["optimizer"]["surrogate"] = "objective"
+    assert load_study(write(workdir, data)).spec_hash() == plain.spec_hash()
+    data["optimizer"]["surrogate"] = "tau"
+    tau = load_study(write(workdir, data))
+    assert tau.optimizer.surrogate == "tau" and tau.spec_hash() != plain.spec_hash()
 
 
 def test_effect_fields_added_later_leave_the_spec_hash_of_older_studies(workdir: Path, base: dict) -> None:

@@ -184,6 +184,8 @@ class Study:
         # the refine section only when present (a study without one keeps its spec hash), and of it only the
         # fidelity: like the budget, more refine trials continue the same sequence
         optimizer.pop("refine")
+        if self.optimizer.surrogate == "objective":  # the default: a study from before it keeps its spec hash
+            optimizer.pop("surrogate")
         if self.optimizer.refine is not None:
             optimizer["refine"] = {"fidelity": self.refine_study().fidelity.to_dict()}
         return {

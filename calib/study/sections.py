@@ -32,6 +32,7 @@ from calib.study.specs import (
     INITIAL_POINT_GENERATORS,
     PEAK_STATISTICS,
     SCALES,
+    SURROGATES,
     THREADS_AUTO,
     VALIDATION_SEED_OFFSET,
     TIMESTEP_SOURCES,
@@ -112,6 +113,9 @@ OPTIMIZER_FIELDS = (
     Field("share_moistures", "boolean", "after its initial design, each moisture content's proposals come from one "
           "surrogate over moisture x parameters fitted on every moisture's settled trials (the parameters move "
           "smoothly with moisture); proposal k waits until every moisture has settled trials 0 .. k - batch_size"),
+    Field("surrogate", "choice", "what the Gaussian process models after the initial design: objective (the "
+          "objective itself, skopt's acquisition) or tau (tau at each load, the objective's expected improvement "
+          "computed through it; with share_moistures over every moisture's trials)", choices=SURROGATES),
 )
 OPTIMIZER_OWN = ("refine",)  # read by _parse_refine
 REFINE_FIELDS = (

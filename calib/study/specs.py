@@ -16,6 +16,8 @@ ACQUISITIONS = ("gp_hedge", "EI", "LCB", "PI")
 #: skopt initial point generators that continue their sequence when an
 #: optimiser is rebuilt from stored trials ("random" does not, so it is refused)
 INITIAL_POINT_GENERATORS = ("lhs", "sobol", "halton", "hammersly", "grid")
+#: what the optimiser's Gaussian process models after the initial design (see calib.optimizer)
+SURROGATES = ("objective", "tau")
 EXECUTORS = ("local", "dask")
 SCALES = ("log", "linear")
 TIMESTEP_SOURCES = ("lab", "fidelity")
@@ -138,6 +140,7 @@ class OptimizerSpec:
     batch_size: int = 1
     initial_point_generator: str = "lhs"
     share_moistures: bool = False  # one surrogate over moisture x parameters (see calib.optimizer)
+    surrogate: str = "objective"  # objective: a GP of the objective; tau: a GP of tau per load (calib.tau_surrogate)
     refine: RefineSpec | None = None  # multi-fidelity refine after the budget (see calib.refine)
 
 

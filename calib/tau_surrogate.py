@@ -1,0 +1,253 @@
+"""A surrogate of tau per load, and the expected improvement of the objective computed through it.
+
+The objective of a trial (Eq. 25's relative errors, reduced by mean / max /
+rms) is a kinked function (``|x|``) of a few smooth responses: the simulated
+tau at each lab load. A Gaussian process fitted to the objective itself has
+to learn the kinks from a handful of trials; one fitted to the responses only
+has to learn how tau moves with the parameters, which is smooth and nearly
+monotone (tau grows with sigma_coh and with eta). This module does the second
+("Bayesian optimisation of composite functions", Astudillo & Frazier 2019):
+
+* **Model.** One GP over (parameters in the search scale mapped to [0, 1],
+  moisture mapped to [0, 1], log normal stress mapped to [0, 1]) for
+  ``log tau``: every load of every trial of every moisture it is given is one
+  row. Kernel ``amplitude * Matern52(one length scale per input) + white
+  noise``, hyper-parameters by maximum marginal likelihood (one restart,
+  seeded); a row's known standard error over replicate samples enters the
+  diagonal as ``(se / tau)^2`` on the log scale.
+* **Acquisition.** At each candidate, the joint posterior of the latent
+  ``log tau`` at this moisture's lab loads (the loads of one candidate are
+  correlated through the load input) is sampled with fixed normal draws
+  (common random numbers across candidates, so the choice is a function of
+  the data alone), each draw is scored exactly as a trial is scored, and the
+  expected improvement over the incumbent is their mean. The incumbent is the
+  best objective of this moisture's trials *as the model smooths them* (the
+  objective of the posterior mean at each trial): with noisy trials the best
+  raw objective is biased low, and EI against it stops exploring too early.
+* **Pending and failed trials.** A trial still running enters as believed
+  data (the posterior mean at it, with no noise: "kriging believer"), so a
+  batch does not propose the same point twice; a failed trial has no tau and
+  keeps candidates within :data:`FAILED_EXCLUSION` of it out.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from calib.envelope import objective as reduce_errors
+
+#: Monte Carlo draws of the posterior per candidate
+DRAWS = 128
+#: candidates closer than this (unit-cube distance) to a failed trial of the moisture are not proposed
+FAILED_EXCLUSION = 0.03
+#: rows (trial x load) the GP is fitted on at most: the proposing moisture's rows first, then the other
+#: moistures' nearest in moisture (O(rows^3) per fit)
+MAX_ROWS = 600
+#: local candidates drawn around the most promising ones (unit-cube standard deviation)
+LOCAL_POINTS = 300
+LOCAL_SD = 0.04
+
+_AMPLITUDE_BOUNDS = (0.01, 1000.0)
+_LENGTH_SCALE_BOUNDS = (0.01, 100.0)
+_NOISE_BOUNDS = (1e-6, 1.0)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One trial's tau at one load: inputs in [0, 1] and the response."""
+
+    x: tuple[float, ...]  # parameters (unit scale), moisture (unit), log load (unit)
+    log_tau: float
+    var: float  # known noise variance of log_tau (0: unknown, the fitted white noise covers it)
+
+
+def load_feature(load_kpa: float, load_range_kpa: tuple[float, float]) -> float:
+    """log normal stress mapped to [0, 1] over the study's loads."""
+    lo, hi = (math.log(v) for v in load_range_kpa)
+    return 0.0 if hi <= lo else (math.log(load_kpa) - lo) / (hi - lo)
+
+
+def rows_of(u_params: Sequence[float], u_moisture: float, loads_kpa: Sequence[float], tau_kpa: Sequence[float],
+            tau_se_kpa: Sequence[float] | None, load_range_kpa: tuple[float, float]) -> list[Row]:
+    """The rows of one finished trial (loads whose tau is not a positive finite number are skipped)."""
+    out = []
+    for i, (s, t) in enumerate(zip(loads_kpa, tau_kpa)):
+        if not (t is not None and math.isfinite(t) and t > 0 and s > 0):
+            continue
+        se = None if tau_se_kpa is None else tau_se_kpa[i]
+        var = (se / t) ** 2 if se is not None and math.isfinite(se) and se > 0 else 0.0
+        out.append(Row(tuple(float(v) for v in u_params) + (float(u_moisture), load_feature(s, load_range_kpa)),
+                       math.log(t), var))
+    return out
+
+
+def _kernel(dim: int, start=None):
+    from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+    if start is not None:
+        return start
+    return ConstantKernel(1.0, _AMPLITUDE_BOUNDS) * Matern(length_scale=np.ones(dim), length_scale_bounds=[
+        _LENGTH_SCALE_BOUNDS] * dim, nu=2.5) + WhiteKernel(1e-3, _NOISE_BOUNDS)
+
+
+class TauModel:
+    """The fitted GP of log tau (see the module docstring)."""
+
+    def __init__(self, rows: Sequence[Row], random_state: int) -> None:
+        from sklearn.gaussian_process import GaussianProcessRegressor
+
+        if not rows:
+            raise ValueError("a tau model needs at least one row")
+        self.X = np.array([r.x for r in rows], dtype=float)
+        y = np.array([r.log_tau for r in rows], dtype=float)
+        var = np.array([r.var for r in rows], dtype=float)
+        sd = float(np.std(y)) if len(y) > 1 and np.std(y) > 0 else 1.0
+        self.gp = GaussianProcessRegressor(kernel=_kernel(self.X.shape[1]), alpha=np.maximum(var / sd**2, 1e-10),
+                                           normalize_y=True, n_restarts_optimizer=1, random_state=random_state)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # ConvergenceWarning at a bound
+            self.gp.fit(self.X, y)
+        self._y, self._alpha = y, np.maximum(var / sd**2, 1e-10)
+
+    def believe(self, X_pending: np.ndarray) -> "TauModel":
+        """This model with rows at ``X_pending`` told their own posterior mean, without noise (kernel kept)."""
+        from sklearn.gaussian_process import GaussianProcessRegressor
+
+        if len(X_pending) == 0:
+            return self
+        mean = self.mean(X_pending)
+        twin = object.__new__(TauModel)
+        twin.X = np.vstack([self.X, X_pending])
+        twin._y = np.concatenate([self._y, mean])
+        twin._alpha = np.concatenate([self._alpha, np.full(len(X_pending), 1e-10)])
+        twin.gp = GaussianProcessRegressor(kernel=self.gp.kernel_, alpha=twin._alpha, normalize_y=True, optimizer=None)
+        twin.gp.fit(twin.X, twin._y)
+        return twin
+
+    @property
+    def _latent(self):
+        """The fitted kernel without its white noise: the covariance of the noise-free response."""
+        return self.gp.kernel_.k1
+
+    def mean(self, X: np.ndarray) -> np.ndarray:
+        gp = self.gp
+        k = self._latent(X, gp.X_train_)
+        return gp._y_train_std * (k @ gp.alpha_) + gp._y_train_mean
+
+    def joint(self, X: np.ndarray, per: int) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior of the latent log tau at ``X``, grouped in consecutive blocks of ``per`` rows.
+
+        Returns (mean (C, per), covariance (C, per, per)): each block is one
+        candidate at each of its loads.
+        """
+        from scipy.linalg import solve_triangular
+
+        gp = self.gp
+        k = self._latent(X, gp.X_train_)
+        mean = gp._y_train_std * (k @ gp.alpha_) + gp._y_train_mean
+        v = solve_triangular(gp.L_, k.T, lower=True, check_finite=False)  # (n, C * per)
+        c = X.shape[0] // per
+        vb = v.T.reshape(c, per, -1)
+        prior = np.stack([self._latent(X[b * per:(b + 1) * per]) for b in range(c)])
+        cov = (prior - np.einsum("cin,cjn->cij", vb, vb)) * gp._y_train_std**2
+        return mean.reshape(c, per), cov
+
+
+def scores(log_tau: np.ndarray, tau_lab_kpa: np.ndarray, kind: str) -> np.ndarray:
+    """The objective of each draw: ``log_tau`` (..., loads) -> (...,), as :func:`calib.envelope.objective`."""
+    e = np.abs(np.exp(log_tau) - tau_lab_kpa) / tau_lab_kpa * 100.0
+    if kind == "mean":
+        return e.mean(axis=-1)
+    if kind == "max":
+        return e.max(axis=-1)
+    if kind == "rms":
+        return np.sqrt((e * e).mean(axis=-1))
+    return np.apply_along_axis(lambda r: reduce_errors(r, kind), -1, e)
+
+
+def _cholesky(cov: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factors of a stack of small covariance blocks, with jitter where needed."""
+    per = cov.shape[-1]
+    scale = np.maximum(np.einsum("cii->c", cov) / per, 1e-12)
+    eye = np.eye(per)
+    for jitter in (1e-10, 1e-8, 1e-6, 1e-4):
+        try:
+            return np.linalg.cholesky(cov + (jitter * scale)[:, None, None] * eye)
+        except np.linalg.LinAlgError:
+            continue
+    # a block that is still not positive definite: its diagonal only
+    return np.sqrt(np.maximum(np.einsum("cii->ci", cov), 0.0))[..., None] * eye
+
+
+def expected_improvement(model: TauModel, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray,
+                         tau_lab_kpa: np.ndarray, kind: str, incumbent: float, draws: np.ndarray) -> np.ndarray:
+    """EI of each candidate (rows of ``cand_u``, parameters in [0, 1]) at this moisture's lab loads."""
+    per = len(lab_features)
+    X = _grid(cand_u, u_moisture, lab_features)
+    mean, cov = model.joint(X, per)
+    chol = _cholesky(cov)
+    samples = mean[:, None, :] + np.einsum("cij,sj->csi", chol, draws)  # (C, S, loads)
+    f = scores(samples, tau_lab_kpa, kind)
+    return np.maximum(incumbent - f, 0.0).mean(axis=1)
+
+
+def predicted_objective(model: TauModel, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray,
+                        tau_lab_kpa: np.ndarray, kind: str) -> np.ndarray:
+    """The objective of the posterior mean of tau at each candidate."""
+    per = len(lab_features)
+    m = model.mean(_grid(cand_u, u_moisture, lab_features)).reshape(len(cand_u), per)
+    return scores(m, tau_lab_kpa, kind)
+
+
+def _grid(cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray) -> np.ndarray:
+    """Each candidate at each lab load: rows (candidate-major) of parameters, moisture, load."""
+    c, per = len(cand_u), len(lab_features)
+    rep = np.repeat(np.asarray(cand_u, dtype=float), per, axis=0)
+    return np.column_stack([rep, np.full(c * per, u_moisture), np.tile(lab_features, c)])
+
+
+def propose_unit(rows: Sequence[Row], pending_u: np.ndarray, failed_u: np.ndarray, own_u: np.ndarray,
+                 cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray, tau_lab_kpa: np.ndarray, kind: str,
+                 random_state: int) -> np.ndarray:
+    """The next trial's parameters in [0, 1] (see the module docstring).
+
+    ``rows``: the finished trials' rows (at most :data:`MAX_ROWS` are used,
+    in the order given: put the proposing moisture's first); ``pending_u``:
+    this moisture's trials still running; ``failed_u``: its failed trials;
+    ``own_u``: its finished trials (the incumbent's places); ``cand_u``: random
+    candidates in [0, 1]. Local candidates around the five most promising are
+    added (seeded by ``random_state``).
+    """
+    rng = np.random.default_rng(random_state)
+    model = TauModel(list(rows)[:MAX_ROWS], random_state)
+    per = len(lab_features)
+    if len(pending_u):
+        model = model.believe(_grid(np.asarray(pending_u, dtype=float), u_moisture, lab_features))
+    if len(own_u):
+        incumbent = float(np.min(predicted_objective(model, np.asarray(own_u, dtype=float), u_moisture, lab_features,
+                                                     tau_lab_kpa, kind)))
+    else:
+        incumbent = float(np.min(predicted_objective(model, cand_u, u_moisture, lab_features, tau_lab_kpa, kind)))
+    pred = predicted_objective(model, cand_u, u_moisture, lab_features, tau_lab_kpa, kind)
+    centres = np.asarray(cand_u)[np.argsort(pred, kind="stable")[:5]]
+    if len(own_u):
+        own_pred = predicted_objective(model, np.asarray(own_u, dtype=float), u_moisture, lab_features, tau_lab_kpa, kind)
+        centres = np.vstack([centres, np.asarray(own_u, dtype=float)[[int(np.argmin(own_pred))]]])
+    local = np.clip(np.repeat(centres, LOCAL_POINTS // len(centres) + 1, axis=0)[:LOCAL_POINTS]
+                    + rng.normal(0.0, LOCAL_SD, (LOCAL_POINTS, cand_u.shape[1])), 0.0, 1.0)
+    allc = np.vstack([cand_u, local])
+    if len(failed_u):
+        d = np.sqrt(((allc[:, None, :] - np.asarray(failed_u, dtype=float)[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
+        keep = d >= FAILED_EXCLUSION
+        if keep.any():
+            allc = allc[keep]
+    draws = rng.standard_normal((DRAWS, per))
+    ei = expected_improvement(model, allc, u_moisture, lab_features, tau_lab_kpa, kind, incumbent, draws)
+    if not np.any(ei > 0):  # nothing expected to improve: the lowest predicted objective
+        ei = -predicted_objective(model, allc, u_moisture, lab_features, tau_lab_kpa, kind)
+    return allc[int(np.argmax(ei))]
