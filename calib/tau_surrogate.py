@@ -48,6 +48,9 @@ FAILED_EXCLUSION = 0.03
 #: rows (trial x load) the GP is fitted on at most: the proposing moisture's rows first, then the other
 #: moistures' nearest in moisture (O(rows^3) per fit)
 MAX_ROWS = 600
+#: rows the kernel's hyper-parameters are fitted on at most (every k-th row of those given); the posterior then
+#: conditions on all rows with that kernel fixed: one O(rows^3) factorisation instead of one per likelihood step
+FIT_ROWS = 240
 #: local candidates drawn around the most promising ones (unit-cube standard deviation)
 LOCAL_POINTS = 300
 LOCAL_SD = 0.04
@@ -107,12 +110,19 @@ class TauModel:
         y = np.array([r.log_tau for r in rows], dtype=float)
         var = np.array([r.var for r in rows], dtype=float)
         sd = float(np.std(y)) if len(y) > 1 and np.std(y) > 0 else 1.0
-        self.gp = GaussianProcessRegressor(kernel=_kernel(self.X.shape[1]), alpha=np.maximum(var / sd**2, 1e-10),
-                                           normalize_y=True, n_restarts_optimizer=1, random_state=random_state)
+        alpha = np.maximum(var / sd**2, 1e-10)
+        step = -(-len(y) // FIT_ROWS)  # ceil: every step-th row enters the hyper-parameter fit
+        fit = GaussianProcessRegressor(kernel=_kernel(self.X.shape[1]), alpha=alpha[::step], normalize_y=True,
+                                       n_restarts_optimizer=1, random_state=random_state)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # ConvergenceWarning at a bound
+            fit.fit(self.X[::step], y[::step])
+        if step == 1:
+            self.gp = fit
+        else:  # the fitted kernel, conditioned on every row
+            self.gp = GaussianProcessRegressor(kernel=fit.kernel_, alpha=alpha, normalize_y=True, optimizer=None)
             self.gp.fit(self.X, y)
-        self._y, self._alpha = y, np.maximum(var / sd**2, 1e-10)
+        self._y, self._alpha = y, alpha
 
     def believe(self, X_pending: np.ndarray) -> "TauModel":
         """This model with rows at ``X_pending`` told their own posterior mean, without noise (kernel kept)."""

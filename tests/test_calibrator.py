@@ -294,6 +294,21 @@ def test_the_smoothed_peak_scores_the_windowed_curve(tmp_path):
         assert tau < r.tau_max_kpa  # the double's curve rises to a plateau: the window averages in the rise
 
 
+def _trials_resumed_alike(tmp_path, make):
+    """The trials of study ``make(path)`` run whole on two slots, checked equal to those of a run interrupted
+    after 20 results and resumed on one slot; returns them."""
+    a = make(tmp_path / "a")
+    run_study(a, executor=fakes.InlineExecutor(slots=2))
+    b = make(tmp_path / "b")
+    with pytest.raises(Interrupted):
+        run_study(b, executor=_Interrupting(after=20, slots=2))
+    run_study(b, executor=fakes.InlineExecutor(slots=1), require_existing=True)
+    got_a, _ = trial_table(a.storage_url)
+    got_b, _ = trial_table(b.storage_url)
+    assert got_a == got_b  # the same trials whatever the slots and the interruption
+    return got_a
+
+
 def test_shared_moistures_propose_from_one_surrogate_and_resume_exactly(tmp_path):
     import dataclasses
 
@@ -303,15 +318,7 @@ def test_shared_moistures_propose_from_one_surrogate_and_resume_exactly(tmp_path
         st = make_study(path, budget=6)
         return dataclasses.replace(st, optimizer=dataclasses.replace(st.optimizer, share_moistures=True))
 
-    a = shared(tmp_path / "a")
-    run_study(a, executor=fakes.InlineExecutor(slots=2))
-    b = shared(tmp_path / "b")
-    with pytest.raises(Interrupted):
-        run_study(b, executor=_Interrupting(after=20, slots=2))
-    run_study(b, executor=fakes.InlineExecutor(slots=1), require_existing=True)
-    got_a, _ = trial_table(a.storage_url)
-    got_b, _ = trial_table(b.storage_url)
-    assert got_a == got_b  # the same trials whatever the slots and the interruption
+    got_a = _trials_resumed_alike(tmp_path, shared)
     # and they differ from separate surrogates after the initial design
     run_study(ref, executor=fakes.InlineExecutor(slots=2))
     got_ref, _ = trial_table(ref.storage_url)
@@ -326,15 +333,7 @@ def test_the_tau_surrogate_proposes_from_stored_taus_and_resumes_exactly(tmp_pat
         st = make_study(path, budget=6)
         return dataclasses.replace(st, optimizer=dataclasses.replace(st.optimizer, surrogate="tau", share_moistures=share))
 
-    a = tau(tmp_path / "a", True)
-    run_study(a, executor=fakes.InlineExecutor(slots=2))
-    b = tau(tmp_path / "b", True)
-    with pytest.raises(Interrupted):
-        run_study(b, executor=_Interrupting(after=20, slots=2))
-    run_study(b, executor=fakes.InlineExecutor(slots=1), require_existing=True)
-    got_a, _ = trial_table(a.storage_url)
-    got_b, _ = trial_table(b.storage_url)
-    assert got_a == got_b  # the same trials whatever the slots and the interruption
+    got_a = _trials_resumed_alike(tmp_path, lambda path: tau(path, True))
     shared = make_study(tmp_path / "ref", budget=6)
     shared = dataclasses.replace(shared, optimizer=dataclasses.replace(shared.optimizer, share_moistures=True))
     run_study(shared, executor=fakes.InlineExecutor(slots=2))

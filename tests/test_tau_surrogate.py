@@ -156,3 +156,19 @@ def test_scores_reduce_the_draws_as_a_trial_is_scored():
 def test_needs_the_lab_points():
     with pytest.raises(ValueError, match="lab"):
         CandidateOptimizer(SPACE, TAU, 18.7)
+
+
+def test_a_long_history_fits_its_kernel_on_a_subset_and_conditions_on_every_row():
+    rng = np.random.default_rng(3)
+    rows = []
+    for _ in range(110):  # 330 rows, more than FIT_ROWS
+        v = {"cohesion_pa": float(np.exp(rng.uniform(math.log(2e3), math.log(2e5)))), "eta": float(rng.uniform(0, 0.15))}
+        u = [math.log(v["cohesion_pa"] / 2e3) / math.log(100), v["eta"] / 0.15]
+        rows += ts.rows_of(u, 0.5, LOADS, [envelope_tau(v, s) for s in LOADS], None, (12.0, 30.0))
+    assert len(rows) > ts.FIT_ROWS
+    model = ts.TauModel(rows, 0)
+    assert model.gp.X_train_.shape[0] == len(rows)  # the posterior sees every row
+    probe = {"cohesion_pa": 3.3e4, "eta": 0.09}
+    features = np.array([ts.load_feature(s, (12.0, 30.0)) for s in LOADS])
+    mean, _ = model.joint(ts._grid(np.array([[math.log(3.3e4 / 2e3) / math.log(100), 0.6]]), 0.5, features), 3)
+    np.testing.assert_allclose(np.exp(mean[0]), [envelope_tau(probe, s) for s in LOADS], rtol=0.01)
