@@ -111,11 +111,14 @@ def test_shipped_studies_hold_the_papers_tables(fname: str, preset: str, cohesio
 
 def test_quick_study_budget_and_fidelity() -> None:
     study = load_study(STUDIES / "quick.yaml")
-    assert (study.optimizer.initial_points, study.optimizer.budget) == (4, 8)
-    assert study.optimizer.share_moistures and study.backend.replicates == 4 and study.validation.samples == 3
+    assert (study.optimizer.initial_points, study.optimizer.budget) == (3, 6)
+    assert study.optimizer.share_moistures and study.optimizer.surrogate == "tau"
+    assert study.backend.replicates == 6 and study.validation.samples == 3
     # no apparatus speed/distance: the fidelity's own apply, deposited to 1e-2 (benchmarks/noise.txt), inertia
-    # scaled by 400 (benchmarks/mass_scale.txt)
-    assert study.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2, mass_scale=400.0)
+    # scaled by 400 (benchmarks/mass_scale.txt), the shear stepped at 0.8 x Eq. 23 and the deposition at 0.5
+    # (benchmarks/mass_scale-dt.txt)
+    assert study.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2, mass_scale=400.0,
+                                                 timestep_factor=0.8, deposit_timestep_factor=0.5)
 
 
 def test_paper_study_apparatus_matches_the_paper() -> None:
@@ -236,7 +239,8 @@ def test_fidelity_timestep_leaves_dt_to_the_engine() -> None:
     study = load_study(STUDIES / "quick.yaml")
     test = study.shear_test(study.moistures[0], 11.96, {"cohesion_pa": 1e4, "eta": 0.1})
     assert test.timestep_s is None
-    assert test.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2, mass_scale=400.0)
+    assert test.fidelity == dataclasses.replace(PRESETS["quick"], name="quick+custom", deposit_unbalanced=1e-2, mass_scale=400.0,
+                                                timestep_factor=0.8, deposit_timestep_factor=0.5)
 
 
 def test_untied_parameters(workdir: Path, base: dict) -> None:
@@ -471,7 +475,7 @@ def test_not_a_study_file(tmp_path: Path, text: str, fragment: str) -> None:
 
 
 def test_duplicate_key_is_refused(workdir: Path) -> None:
-    text = (STUDIES / "quick.yaml").read_text().replace("  budget: 8\n", "  budget: 8\n  budget: 20\n")
+    text = (STUDIES / "quick.yaml").read_text().replace("  budget: 6\n", "  budget: 6\n  budget: 20\n")
     path = write(workdir, text)
     with pytest.raises(StudyError) as err:
         load_study(path)
@@ -484,7 +488,7 @@ def test_yaml_numbers_without_a_dot_and_fidelity_overrides(workdir: Path) -> Non
     # PyYAML reads 1e6 (no dot) as a string; the loader takes it as the number it means
     text = (STUDIES / "quick.yaml").read_text()
     text = text.replace("{low: 2.0e3, high: 2.0e5, scale: log}", "{low: 1e3, high: 1e6, scale: log}")
-    fid = "fidelity: {preset: quick, deposit_unbalanced: 1.0e-2, mass_scale: 400}"
+    fid = "fidelity: {preset: quick, deposit_unbalanced: 1.0e-2, mass_scale: 400, timestep_factor: 0.8, deposit_timestep_factor: 0.5}"
     assert fid in text
     text = text.replace(fid, "fidelity: {preset: quick, box_scale: 0.4}")
     study = load_study(write(workdir, text))
