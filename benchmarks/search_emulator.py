@@ -51,6 +51,7 @@ sys.path.insert(0, str(HERE.parent))
 
 from benchstats import end_meta, footer, mean_se, run_meta  # noqa: E402
 
+from calib.envelope import objective, relative_errors_pct  # noqa: E402
 from calib.optimizer import CandidateOptimizer, Observation  # noqa: E402
 from calib.study import Dimension, OptimizerSpec, ParameterSpace  # noqa: E402
 
@@ -112,7 +113,8 @@ class Surface:
 
 
 def relative_error(tau: np.ndarray, lab: np.ndarray) -> float:
-    return float(np.mean(np.abs(tau - lab) / lab * 100))
+    """A trial's objective as the main job scores it (Eq. 25, mean over the loads)."""
+    return objective(relative_errors_pct(tau, lab), "mean")
 
 
 def run_one(args: tuple) -> dict:

@@ -463,16 +463,16 @@ class CandidateOptimizer:
                 done_u.append(unit(h))
             elif h.objective is None or not math.isfinite(h.objective):
                 failed_u.append(unit(h))
-        theirs = sorted(((abs(m - self.moisture_pct), m, h) for m, h in others if known(h)), key=lambda t: t[0])
-        for _, m, h in theirs:
-            rows += ts.rows_of(unit(h), self._moisture_feature(m), h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa,
+        theirs = sorted(((abs(m - self.moisture_pct), m, unit(h), h) for m, h in others if known(h)), key=lambda t: t[0])
+        for _, m, u, h in theirs:
+            rows += ts.rows_of(u, self._moisture_feature(m), h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa,
                                self.load_range_kpa)
         if not rows:
             return None
         seed = int(self.random_state + 7919 * k) & 0x7FFFFFFF
         cand = np.asarray(space.transform(space.rvs(ACQ_POINTS, random_state=seed)), dtype=float)
         if theirs:
-            cand = np.vstack([cand, np.array([unit(h) for _, _, h in theirs], dtype=float)])
+            cand = np.vstack([cand, np.array([u for _, _, u, _ in theirs], dtype=float)])
         loads = np.array([s for s, _ in self.lab], dtype=float)
         features = np.array([ts.load_feature(s, self.load_range_kpa) for s in loads])
         dim = len(names)

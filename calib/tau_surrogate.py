@@ -39,7 +39,7 @@ from typing import Sequence
 
 import numpy as np
 
-from calib.envelope import objective as reduce_errors
+from calib.envelope import OBJECTIVES
 
 #: Monte Carlo draws of the posterior per candidate
 DRAWS = 128
@@ -89,11 +89,9 @@ def rows_of(u_params: Sequence[float], u_moisture: float, loads_kpa: Sequence[fl
     return out
 
 
-def _kernel(dim: int, start=None):
+def _kernel(dim: int):
     from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 
-    if start is not None:
-        return start
     return ConstantKernel(1.0, _AMPLITUDE_BOUNDS) * Matern(length_scale=np.ones(dim), length_scale_bounds=[
         _LENGTH_SCALE_BOUNDS] * dim, nu=2.5) + WhiteKernel(1e-3, _NOISE_BOUNDS)
 
@@ -102,8 +100,6 @@ class TauModel:
     """The fitted GP of log tau (see the module docstring)."""
 
     def __init__(self, rows: Sequence[Row], random_state: int) -> None:
-        from sklearn.gaussian_process import GaussianProcessRegressor
-
         if not rows:
             raise ValueError("a tau model needs at least one row")
         self.X = np.array([r.x for r in rows], dtype=float)
@@ -112,31 +108,26 @@ class TauModel:
         sd = float(np.std(y)) if len(y) > 1 and np.std(y) > 0 else 1.0
         alpha = np.maximum(var / sd**2, 1e-10)
         step = -(-len(y) // FIT_ROWS)  # ceil: every step-th row enters the hyper-parameter fit
+        from sklearn.gaussian_process import GaussianProcessRegressor
+
         fit = GaussianProcessRegressor(kernel=_kernel(self.X.shape[1]), alpha=alpha[::step], normalize_y=True,
                                        n_restarts_optimizer=1, random_state=random_state)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # ConvergenceWarning at a bound
             fit.fit(self.X[::step], y[::step])
-        if step == 1:
-            self.gp = fit
-        else:  # the fitted kernel, conditioned on every row
-            self.gp = GaussianProcessRegressor(kernel=fit.kernel_, alpha=alpha, normalize_y=True, optimizer=None)
-            self.gp.fit(self.X, y)
+        # step 1: the fit itself; else the fitted kernel, conditioned on every row
+        self.gp = fit if step == 1 else _conditioned(fit.kernel_, self.X, y, alpha)
         self._y, self._alpha = y, alpha
 
     def believe(self, X_pending: np.ndarray) -> "TauModel":
         """This model with rows at ``X_pending`` told their own posterior mean, without noise (kernel kept)."""
-        from sklearn.gaussian_process import GaussianProcessRegressor
-
         if len(X_pending) == 0:
             return self
-        mean = self.mean(X_pending)
         twin = object.__new__(TauModel)
         twin.X = np.vstack([self.X, X_pending])
-        twin._y = np.concatenate([self._y, mean])
+        twin._y = np.concatenate([self._y, self.mean(X_pending)])
         twin._alpha = np.concatenate([self._alpha, np.full(len(X_pending), 1e-10)])
-        twin.gp = GaussianProcessRegressor(kernel=self.gp.kernel_, alpha=twin._alpha, normalize_y=True, optimizer=None)
-        twin.gp.fit(twin.X, twin._y)
+        twin.gp = _conditioned(self.gp.kernel_, twin.X, twin._y, twin._alpha)
         return twin
 
     @property
@@ -145,27 +136,39 @@ class TauModel:
         return self.gp.kernel_.k1
 
     def mean(self, X: np.ndarray) -> np.ndarray:
-        gp = self.gp
-        k = self._latent(X, gp.X_train_)
-        return gp._y_train_std * (k @ gp.alpha_) + gp._y_train_mean
+        return self._mean_of(self._latent(X, self.gp.X_train_))
 
-    def joint(self, X: np.ndarray, per: int) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior of the latent log tau at ``X``, grouped in consecutive blocks of ``per`` rows.
+    def _mean_of(self, k: np.ndarray) -> np.ndarray:
+        """The posterior mean from the latent covariances ``k`` of the points with the training rows."""
+        return self.gp._y_train_std * (k @ self.gp.alpha_) + self.gp._y_train_mean
 
-        Returns (mean (C, per), covariance (C, per, per)): each block is one
-        candidate at each of its loads.
+    def joint(self, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior of the latent log tau of each candidate at each lab load.
+
+        Returns (mean (C, loads), covariance (C, loads, loads)). The prior
+        block is the same for every candidate: its rows differ only in the
+        load input, by the same amounts for all, and the kernel is
+        stationary; so it is computed once.
         """
         from scipy.linalg import solve_triangular
 
         gp = self.gp
+        c, per = len(cand_u), len(lab_features)
+        X = _grid(cand_u, u_moisture, lab_features)
         k = self._latent(X, gp.X_train_)
-        mean = gp._y_train_std * (k @ gp.alpha_) + gp._y_train_mean
         v = solve_triangular(gp.L_, k.T, lower=True, check_finite=False)  # (n, C * per)
-        c = X.shape[0] // per
         vb = v.T.reshape(c, per, -1)
-        prior = np.stack([self._latent(X[b * per:(b + 1) * per]) for b in range(c)])
-        cov = (prior - np.einsum("cin,cjn->cij", vb, vb)) * gp._y_train_std**2
-        return mean.reshape(c, per), cov
+        prior = self._latent(X[:per])
+        cov = (prior[None, :, :] - np.einsum("cin,cjn->cij", vb, vb)) * gp._y_train_std**2
+        return self._mean_of(k).reshape(c, per), cov
+
+
+def _conditioned(kernel, X: np.ndarray, y: np.ndarray, alpha: np.ndarray):
+    """A GP with ``kernel`` held fixed, conditioned on (X, y) with noise ``alpha``: one factorisation."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    gp = GaussianProcessRegressor(kernel=kernel, alpha=alpha, normalize_y=True, optimizer=None)
+    return gp.fit(X, y)
 
 
 def scores(log_tau: np.ndarray, tau_lab_kpa: np.ndarray, kind: str) -> np.ndarray:
@@ -177,7 +180,7 @@ def scores(log_tau: np.ndarray, tau_lab_kpa: np.ndarray, kind: str) -> np.ndarra
         return e.max(axis=-1)
     if kind == "rms":
         return np.sqrt((e * e).mean(axis=-1))
-    return np.apply_along_axis(lambda r: reduce_errors(r, kind), -1, e)
+    raise ValueError(f"objective kind must be one of {', '.join(OBJECTIVES)}, got {kind!r}")
 
 
 def _cholesky(cov: np.ndarray) -> np.ndarray:
@@ -197,9 +200,7 @@ def _cholesky(cov: np.ndarray) -> np.ndarray:
 def expected_improvement(model: TauModel, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray,
                          tau_lab_kpa: np.ndarray, kind: str, incumbent: float, draws: np.ndarray) -> np.ndarray:
     """EI of each candidate (rows of ``cand_u``, parameters in [0, 1]) at this moisture's lab loads."""
-    per = len(lab_features)
-    X = _grid(cand_u, u_moisture, lab_features)
-    mean, cov = model.joint(X, per)
+    mean, cov = model.joint(cand_u, u_moisture, lab_features)
     chol = _cholesky(cov)
     samples = mean[:, None, :] + np.einsum("cij,sj->csi", chol, draws)  # (C, S, loads)
     f = scores(samples, tau_lab_kpa, kind)
@@ -238,16 +239,15 @@ def propose_unit(rows: Sequence[Row], pending_u: np.ndarray, failed_u: np.ndarra
     per = len(lab_features)
     if len(pending_u):
         model = model.believe(_grid(np.asarray(pending_u, dtype=float), u_moisture, lab_features))
-    if len(own_u):
-        incumbent = float(np.min(predicted_objective(model, np.asarray(own_u, dtype=float), u_moisture, lab_features,
-                                                     tau_lab_kpa, kind)))
-    else:
-        incumbent = float(np.min(predicted_objective(model, cand_u, u_moisture, lab_features, tau_lab_kpa, kind)))
     pred = predicted_objective(model, cand_u, u_moisture, lab_features, tau_lab_kpa, kind)
     centres = np.asarray(cand_u)[np.argsort(pred, kind="stable")[:5]]
     if len(own_u):
-        own_pred = predicted_objective(model, np.asarray(own_u, dtype=float), u_moisture, lab_features, tau_lab_kpa, kind)
-        centres = np.vstack([centres, np.asarray(own_u, dtype=float)[[int(np.argmin(own_pred))]]])
+        own = np.asarray(own_u, dtype=float)
+        own_pred = predicted_objective(model, own, u_moisture, lab_features, tau_lab_kpa, kind)
+        incumbent = float(np.min(own_pred))
+        centres = np.vstack([centres, own[[int(np.argmin(own_pred))]]])
+    else:
+        incumbent = float(np.min(pred))
     local = np.clip(np.repeat(centres, LOCAL_POINTS // len(centres) + 1, axis=0)[:LOCAL_POINTS]
                     + rng.normal(0.0, LOCAL_SD, (LOCAL_POINTS, cand_u.shape[1])), 0.0, 1.0)
     allc = np.vstack([cand_u, local])

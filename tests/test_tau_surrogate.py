@@ -117,14 +117,13 @@ def test_the_joint_posterior_of_a_candidate_s_loads_is_a_covariance():
             for r in ts.rows_of([math.log(h.values["cohesion_pa"] / 2e3) / math.log(100), h.values["eta"] / 0.15], 0.5,
                                 h.normal_stress_kpa, h.tau_kpa, None, (12.0, 30.0))]
     model = ts.TauModel(rows, 0)
-    X = ts._grid(np.array([[0.3, 0.4], [0.9, 0.1]]), 0.5, np.array([0.0, 0.5, 1.0]))
-    mean, cov = model.joint(X, 3)
+    mean, cov = model.joint(np.array([[0.3, 0.4], [0.9, 0.1]]), 0.5, np.array([0.0, 0.5, 1.0]))
     assert mean.shape == (2, 3) and cov.shape == (2, 3, 3)
     np.testing.assert_allclose(cov, np.transpose(cov, (0, 2, 1)), atol=1e-12)
     assert np.all(np.linalg.eigvalsh(cov) > -1e-9)
     # at a trial's own point the latent mean reproduces its (noise-free) taus closely
     x0 = np.array([rows[0].x[:2]])
-    m0, _ = model.joint(ts._grid(x0, 0.5, np.array([r.x[3] for r in rows[:3]])), 3)
+    m0, _ = model.joint(x0, 0.5, np.array([r.x[3] for r in rows[:3]]))
     np.testing.assert_allclose(m0[0], [r.log_tau for r in rows[:3]], atol=0.05)
 
 
@@ -136,9 +135,9 @@ def test_known_standard_errors_widen_the_posterior_where_the_data_are_noisy():
             [math.log(h.values["cohesion_pa"] / 2e3) / math.log(100), h.values["eta"] / 0.15], 0.5, h.normal_stress_kpa,
             h.tau_kpa, [t * se_frac for t in h.tau_kpa], (12.0, 30.0))]
 
-    x = ts._grid(np.array([rows(0.0)[0].x[:2]]), 0.5, np.array([0.0, 0.5, 1.0]))
-    _, quiet = ts.TauModel(rows(1e-4), 0).joint(x, 3)
-    _, noisy = ts.TauModel(rows(0.2), 0).joint(x, 3)
+    x = np.array([rows(0.0)[0].x[:2]])
+    _, quiet = ts.TauModel(rows(1e-4), 0).joint(x, 0.5, np.array([0.0, 0.5, 1.0]))
+    _, noisy = ts.TauModel(rows(0.2), 0).joint(x, 0.5, np.array([0.0, 0.5, 1.0]))
     assert np.trace(noisy[0]) > np.trace(quiet[0])
 
 
@@ -170,5 +169,5 @@ def test_a_long_history_fits_its_kernel_on_a_subset_and_conditions_on_every_row(
     assert model.gp.X_train_.shape[0] == len(rows)  # the posterior sees every row
     probe = {"cohesion_pa": 3.3e4, "eta": 0.09}
     features = np.array([ts.load_feature(s, (12.0, 30.0)) for s in LOADS])
-    mean, _ = model.joint(ts._grid(np.array([[math.log(3.3e4 / 2e3) / math.log(100), 0.6]]), 0.5, features), 3)
+    mean, _ = model.joint(np.array([[math.log(3.3e4 / 2e3) / math.log(100), 0.6]]), 0.5, features)
     np.testing.assert_allclose(np.exp(mean[0]), [envelope_tau(probe, s) for s in LOADS], rtol=0.01)
