@@ -5,12 +5,16 @@ of the five other moistures told as ``others``) are drawn at random in the
 main job's range and scored on the emulator of ``search_emulator.py`` (its
 response surface, no noise); then proposal N is timed, each surrogate on the
 same history, in one process on one BLAS thread (as the calibrator proposes),
-after one warm-up proposal (the objective GP keeps its kernel fits at
-checkpoints between proposals, as in a running study; the tau surrogate fits
-afresh every time). Printed: CPU seconds per proposal, the median of
-``--repeats`` timings.
+as a running study pays for it: each timing on a fresh optimiser that has
+first proposed on the history one trial shorter (every moisture's), so that
+what a study carries from proposal N - 1 to N is there and nothing else.
+Both surrogates keep the kernel fitted at a checkpoint of a long history
+(24, 32, 48, 64, 96, 128, 192, ... trials: ``calib.optimizer.checkpoint``)
+for every proposal until the next one, and fit afresh on short histories; a
+proposal at a checkpoint (192 here) pays for the fit. Printed: CPU seconds
+per proposal, the median of ``--repeats`` timings.
 
-Run:  python benchmarks/proposal_cost.py [--trials 24 48 100 200] [--shared] [--repeats 3]
+Run:  python benchmarks/proposal_cost.py [--trials 24 48 100 192 200] [--shared] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def history(surface: Surface, lab: dict, m: float, n: int, rng: np.random.Genera
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--trials", type=int, nargs="+", default=[24, 48, 100, 200])
+    ap.add_argument("--trials", type=int, nargs="+", default=[24, 48, 100, 192, 200])
     ap.add_argument("--shared", action="store_true", help="the other five moistures' trials told too (share_moistures)")
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
@@ -64,18 +68,22 @@ def main() -> None:
     for n in a.trials:
         rng = np.random.default_rng(n)
         own = history(surface, lab, m, n, rng)
-        others = [(o, h) for o in moistures if o != m for h in history(surface, lab, o, n, rng)] if a.shared else []
+        theirs = {o: history(surface, lab, o, n, rng) for o in moistures if o != m} if a.shared else {}
+
+        def others(k: int) -> list:
+            return [(o, h) for o, hs in theirs.items() for h in hs[:k]]
+
         cost = {}
         for surrogate in ("objective", "tau"):
             spec = OptimizerSpec(initial_points=4, budget=n + 1, seed=0, batch_size=1, share_moistures=a.shared,
                                  surrogate=surrogate)
-            opt = CandidateOptimizer(SPACE, spec, m, (moistures[0], moistures[-1]), lab=sorted(lab[m].items()),
-                                     objective="mean", load_range_kpa=(min(every), max(every)))
-            opt.propose(own, others)  # warm: the objective GP's checkpoint fits are cached, as in a running study
             times = []
             for _ in range(a.repeats):
+                opt = CandidateOptimizer(SPACE, spec, m, (moistures[0], moistures[-1]), lab=sorted(lab[m].items()),
+                                         objective="mean", load_range_kpa=(min(every), max(every)))
+                opt.propose(own[:-1], others(n - 1))  # proposal N - 1, as a running study made it before
                 t0 = time.process_time()
-                opt.propose(own, others)
+                opt.propose(own, others(n))
                 times.append(time.process_time() - t0)
             cost[surrogate] = float(np.median(times))
         rows_tau = min(3 * n * (6 if a.shared else 1), 600)

@@ -275,6 +275,7 @@ class CandidateOptimizer:
         self._pristine = None  # skopt Optimizer with its initial design drawn, copied per proposal
         # checkpoint fits, keyed by the exact data they were fitted on (a cache, never a source of truth)
         self._fits: OrderedDict[bytes, Hyperparameters] = OrderedDict()
+        self._tau_kernels: OrderedDict[bytes, object] = OrderedDict()  # the tau surrogate's, likewise
 
     # ------------------------------------------------------------------ the rule
     def ready(self, history: Sequence[Observation]) -> bool:
@@ -435,7 +436,10 @@ class CandidateOptimizer:
         ``share_moistures``, the other moistures' settled trials, every load a
         row; this moisture's later trials (the batch window) are believed at the
         model's mean, its failed ones keep candidates away. Candidates as in
-        :meth:`_propose_pooled`. None when no settled trial knows its taus (a
+        :meth:`_propose_pooled`. Beyond ``FIT_ROWS`` rows the kernel is fitted
+        on the trials before :func:`checkpoint` of the settled count (each
+        moisture's first ones, seeded by the checkpoint) and kept in
+        ``self._tau_kernels`` until the next checkpoint. None when no settled trial knows its taus (a
         study whose trials predate them): the caller falls back to the
         objective's surrogate.
         """
@@ -446,39 +450,56 @@ class CandidateOptimizer:
         k = len(history)
         settled = self.settled(k)
 
-        def unit(h: Observation) -> list[float]:
-            return space.transform([[float(h.values[n]) for n in names]])[0].tolist()
+        def units(hs: Sequence[Observation]) -> list[list[float]]:  # in one call: skopt's transform costs per call
+            return [list(map(float, u)) for u in space.transform([[float(h.values[n]) for n in names] for h in hs])] if hs else []
 
         def known(h: Observation) -> bool:
             return h.finished and h.tau_kpa is not None and h.normal_stress_kpa is not None
 
         own_u = self._moisture_feature(self.moisture_pct)
         rows: list[ts.Row] = []
+        early: list[bool] = []  # per row: its trial is among its moisture's first `c` (the kernel's checkpoint)
+        c = checkpoint(settled)
         done_u, pending_u, failed_u = [], [], []
-        for i, h in enumerate(history):
+        for i, (h, u) in enumerate(zip(history, units(history))):
             if i >= settled:
-                pending_u.append(unit(h))
+                pending_u.append(u)
             elif known(h):
-                rows += ts.rows_of(unit(h), own_u, h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa, self.load_range_kpa)
-                done_u.append(unit(h))
+                new = ts.rows_of(u, own_u, h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa, self.load_range_kpa)
+                rows += new
+                early += [i < c] * len(new)
+                done_u.append(u)
             elif h.objective is None or not math.isfinite(h.objective):
-                failed_u.append(unit(h))
-        theirs = sorted(((abs(m - self.moisture_pct), m, unit(h), h) for m, h in others if known(h)), key=lambda t: t[0])
-        for _, m, u, h in theirs:
-            rows += ts.rows_of(u, self._moisture_feature(m), h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa,
-                               self.load_range_kpa)
+                failed_u.append(u)
+        index: dict[float, int] = {}  # trials of each other moisture seen so far, in the order given
+        numbered = []
+        for m, h in others:
+            numbered.append((m, h, index.get(m, 0)))
+            index[m] = index.get(m, 0) + 1
+        numbered = [t for t in numbered if known(t[1])]
+        theirs = sorted(((abs(m - self.moisture_pct), m, u, h, j) for (m, h, j), u in zip(numbered, units([t[1] for t in numbered]))),
+                        key=lambda t: t[0])
+        for _, m, u, h, j in theirs:
+            new = ts.rows_of(u, self._moisture_feature(m), h.normal_stress_kpa, h.tau_kpa, h.tau_se_kpa,
+                             self.load_range_kpa)
+            rows += new
+            early += [j < c] * len(new)
+        # a long history fits the kernel on the trials before the checkpoint only, so that the fit is reused
+        # (self._tau_kernels) by every proposal until the next checkpoint; a short one on every row, every time
+        fit_rows = [r for r, e in zip(rows, early) if e] if len(rows) > ts.FIT_ROWS else None
         if not rows:
             return None
         seed = int(self.random_state + 7919 * k) & 0x7FFFFFFF
         cand = np.asarray(space.transform(space.rvs(ACQ_POINTS, random_state=seed)), dtype=float)
         if theirs:
-            cand = np.vstack([cand, np.array([u for _, _, u, _ in theirs], dtype=float)])
+            cand = np.vstack([cand, np.array([t[2] for t in theirs], dtype=float)])
         loads = np.array([s for s, _ in self.lab], dtype=float)
         features = np.array([ts.load_feature(s, self.load_range_kpa) for s in loads])
         dim = len(names)
         best = ts.propose_unit(rows, np.array(pending_u, dtype=float).reshape(-1, dim),
                                np.array(failed_u, dtype=float).reshape(-1, dim), np.array(done_u, dtype=float).reshape(-1, dim),
-                               cand, own_u, features, np.array([t for _, t in self.lab], dtype=float), self.objective, seed)
+                               cand, own_u, features, np.array([t for _, t in self.lab], dtype=float), self.objective, seed,
+                               fit_rows, int(self.random_state + 7919 * c) & 0x7FFFFFFF, self._tau_kernels)
         values = space.inverse_transform(np.asarray(best, dtype=float).reshape(1, -1))[0]
         return {n: float(v) for n, v in zip(names, values)}
 

@@ -14,7 +14,13 @@ monotone (tau grows with sigma_coh and with eta). This module does the second
   row. Kernel ``amplitude * Matern52(one length scale per input) + white
   noise``, hyper-parameters by maximum marginal likelihood (one restart,
   seeded); a row's known standard error over replicate samples enters the
-  diagonal as ``(se / tau)^2`` on the log scale.
+  diagonal as ``(se / tau)^2`` on the log scale. A short history (at most
+  :data:`FIT_ROWS` rows) is fitted afresh at every proposal; a longer one
+  fits the kernel on every k-th row of the trials before a checkpoint
+  (``calib.optimizer.checkpoint`` of each moisture's trial count: 24, 32,
+  48, 64, 96, ...) and reuses that fit, cached under its exact data, until
+  the next checkpoint, conditioning on every row each time: the fit, not the
+  posterior, was most of a long history's proposal.
 * **Acquisition.** At each candidate, the joint posterior of the latent
   ``log tau`` at this moisture's lab loads (the loads of one candidate are
   correlated through the load input) is sampled with fixed normal draws
@@ -32,8 +38,10 @@ monotone (tau grows with sigma_coh and with eta). This module does the second
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -51,6 +59,8 @@ MAX_ROWS = 600
 #: rows the kernel's hyper-parameters are fitted on at most (every k-th row of those given); the posterior then
 #: conditions on all rows with that kernel fixed: one O(rows^3) factorisation instead of one per likelihood step
 FIT_ROWS = 240
+#: fitted kernels kept in memory per optimiser (the newest ones)
+KERNEL_CACHE_SIZE = 8
 #: local candidates drawn around the most promising ones (unit-cube standard deviation)
 LOCAL_POINTS = 300
 LOCAL_SD = 0.04
@@ -97,26 +107,49 @@ def _kernel(dim: int):
 
 
 class TauModel:
-    """The fitted GP of log tau (see the module docstring)."""
+    """The fitted GP of log tau (see the module docstring).
 
-    def __init__(self, rows: Sequence[Row], random_state: int) -> None:
+    ``fit_rows``: the rows the kernel's hyper-parameters are fitted on (every
+    k-th of them, at most :data:`FIT_ROWS`; default ``rows``); the posterior
+    conditions on every row of ``rows`` with that kernel. ``kernels``: a cache
+    of fitted kernels keyed by the exact data of their fit (a cache, never a
+    source of truth: a fit is a function of its rows and ``random_state``).
+    """
+
+    def __init__(self, rows: Sequence[Row], random_state: int, fit_rows: Sequence[Row] | None = None,
+                 kernels: "OrderedDict[bytes, object] | None" = None) -> None:
         if not rows:
             raise ValueError("a tau model needs at least one row")
-        self.X = np.array([r.x for r in rows], dtype=float)
-        y = np.array([r.log_tau for r in rows], dtype=float)
-        var = np.array([r.var for r in rows], dtype=float)
-        sd = float(np.std(y)) if len(y) > 1 and np.std(y) > 0 else 1.0
+        self.X, y, var = _arrays(rows)
+        sd = _sd(y)
         alpha = np.maximum(var / sd**2, 1e-10)
-        step = -(-len(y) // FIT_ROWS)  # ceil: every step-th row enters the hyper-parameter fit
-        from sklearn.gaussian_process import GaussianProcessRegressor
+        if fit_rows is None:
+            step = -(-len(y) // FIT_ROWS)  # ceil: every step-th row enters the hyper-parameter fit
+            fx, fy, fa = self.X[::step], y[::step], alpha[::step]
+        else:
+            fx, fy, fvar = _arrays(fit_rows)
+            step = -(-len(fy) // FIT_ROWS)
+            fx, fy, fvar = fx[::step], fy[::step], fvar[::step]
+            fa = np.maximum(fvar / _sd(fy) ** 2, 1e-10)
+        key = hashlib.sha256(np.int64(random_state).tobytes() + fx.tobytes() + fy.tobytes() + fa.tobytes()).digest()
+        kernel = None if kernels is None else kernels.get(key)
+        if kernel is None:
+            from sklearn.gaussian_process import GaussianProcessRegressor
 
-        fit = GaussianProcessRegressor(kernel=_kernel(self.X.shape[1]), alpha=alpha[::step], normalize_y=True,
-                                       n_restarts_optimizer=1, random_state=random_state)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # ConvergenceWarning at a bound
-            fit.fit(self.X[::step], y[::step])
-        # step 1: the fit itself; else the fitted kernel, conditioned on every row
-        self.gp = fit if step == 1 else _conditioned(fit.kernel_, self.X, y, alpha)
+            fit = GaussianProcessRegressor(kernel=_kernel(self.X.shape[1]), alpha=fa, normalize_y=True,
+                                           n_restarts_optimizer=1, random_state=random_state)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # ConvergenceWarning at a bound
+                fit.fit(fx, fy)
+            kernel = fit.kernel_
+            if kernels is not None:
+                kernels[key] = kernel
+                while len(kernels) > KERNEL_CACHE_SIZE:
+                    kernels.popitem(last=False)
+            if fit_rows is None and step == 1:  # the fit itself is the posterior on every row
+                self.gp = fit
+        if not hasattr(self, "gp"):
+            self.gp = _conditioned(kernel, self.X, y, alpha)
         self._y, self._alpha = y, alpha
 
     def believe(self, X_pending: np.ndarray) -> "TauModel":
@@ -136,31 +169,49 @@ class TauModel:
         return self.gp.kernel_.k1
 
     def mean(self, X: np.ndarray) -> np.ndarray:
-        return self._mean_of(self._latent(X, self.gp.X_train_))
+        return self._mean_of(self.cross(X))
+
+    def cross(self, X: np.ndarray) -> np.ndarray:
+        """The latent covariances of the points ``X`` with the training rows."""
+        return self._latent(X, self.gp.X_train_)
 
     def _mean_of(self, k: np.ndarray) -> np.ndarray:
         """The posterior mean from the latent covariances ``k`` of the points with the training rows."""
         return self.gp._y_train_std * (k @ self.gp.alpha_) + self.gp._y_train_mean
 
-    def joint(self, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def joint(self, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray,
+              k: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Posterior of the latent log tau of each candidate at each lab load.
 
         Returns (mean (C, loads), covariance (C, loads, loads)). The prior
         block is the same for every candidate: its rows differ only in the
         load input, by the same amounts for all, and the kernel is
-        stationary; so it is computed once.
+        stationary; so it is computed once. ``k``: the candidates' grid's
+        :meth:`cross` if the caller has it already.
         """
         from scipy.linalg import solve_triangular
 
         gp = self.gp
         c, per = len(cand_u), len(lab_features)
         X = _grid(cand_u, u_moisture, lab_features)
-        k = self._latent(X, gp.X_train_)
+        if k is None:
+            k = self.cross(X)
         v = solve_triangular(gp.L_, k.T, lower=True, check_finite=False)  # (n, C * per)
         vb = v.T.reshape(c, per, -1)
         prior = self._latent(X[:per])
         cov = (prior[None, :, :] - np.einsum("cin,cjn->cij", vb, vb)) * gp._y_train_std**2
         return self._mean_of(k).reshape(c, per), cov
+
+
+def _arrays(rows: Sequence[Row]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inputs, log tau, known variance) of rows."""
+    return (np.array([r.x for r in rows], dtype=float), np.array([r.log_tau for r in rows], dtype=float),
+            np.array([r.var for r in rows], dtype=float))
+
+
+def _sd(y: np.ndarray) -> float:
+    """The spread that scales the known variances into the GP's normalised units (1 when there is none)."""
+    return float(np.std(y)) if len(y) > 1 and np.std(y) > 0 else 1.0
 
 
 def _conditioned(kernel, X: np.ndarray, y: np.ndarray, alpha: np.ndarray):
@@ -198,9 +249,11 @@ def _cholesky(cov: np.ndarray) -> np.ndarray:
 
 
 def expected_improvement(model: TauModel, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray,
-                         tau_lab_kpa: np.ndarray, kind: str, incumbent: float, draws: np.ndarray) -> np.ndarray:
-    """EI of each candidate (rows of ``cand_u``, parameters in [0, 1]) at this moisture's lab loads."""
-    mean, cov = model.joint(cand_u, u_moisture, lab_features)
+                         tau_lab_kpa: np.ndarray, kind: str, incumbent: float, draws: np.ndarray,
+                         k: np.ndarray | None = None) -> np.ndarray:
+    """EI of each candidate (rows of ``cand_u``, parameters in [0, 1]) at this moisture's lab loads (``k``: see
+    :meth:`TauModel.joint`)."""
+    mean, cov = model.joint(cand_u, u_moisture, lab_features, k)
     chol = _cholesky(cov)
     samples = mean[:, None, :] + np.einsum("cij,sj->csi", chol, draws)  # (C, S, loads)
     f = scores(samples, tau_lab_kpa, kind)
@@ -208,11 +261,12 @@ def expected_improvement(model: TauModel, cand_u: np.ndarray, u_moisture: float,
 
 
 def predicted_objective(model: TauModel, cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray,
-                        tau_lab_kpa: np.ndarray, kind: str) -> np.ndarray:
-    """The objective of the posterior mean of tau at each candidate."""
+                        tau_lab_kpa: np.ndarray, kind: str, k: np.ndarray | None = None) -> np.ndarray:
+    """The objective of the posterior mean of tau at each candidate (``k``: see :meth:`TauModel.joint`)."""
     per = len(lab_features)
-    m = model.mean(_grid(cand_u, u_moisture, lab_features)).reshape(len(cand_u), per)
-    return scores(m, tau_lab_kpa, kind)
+    if k is None:
+        k = model.cross(_grid(cand_u, u_moisture, lab_features))
+    return scores(model._mean_of(k).reshape(len(cand_u), per), tau_lab_kpa, kind)
 
 
 def _grid(cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray) -> np.ndarray:
@@ -224,7 +278,8 @@ def _grid(cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray) -> np
 
 def propose_unit(rows: Sequence[Row], pending_u: np.ndarray, failed_u: np.ndarray, own_u: np.ndarray,
                  cand_u: np.ndarray, u_moisture: float, lab_features: np.ndarray, tau_lab_kpa: np.ndarray, kind: str,
-                 random_state: int) -> np.ndarray:
+                 random_state: int, fit_rows: Sequence[Row] | None = None, fit_seed: int | None = None,
+                 kernels: "OrderedDict[bytes, object] | None" = None) -> np.ndarray:
     """The next trial's parameters in [0, 1] (see the module docstring).
 
     ``rows``: the finished trials' rows (at most :data:`MAX_ROWS` are used,
@@ -232,14 +287,18 @@ def propose_unit(rows: Sequence[Row], pending_u: np.ndarray, failed_u: np.ndarra
     this moisture's trials still running; ``failed_u``: its failed trials;
     ``own_u``: its finished trials (the incumbent's places); ``cand_u``: random
     candidates in [0, 1]. Local candidates around the five most promising are
-    added (seeded by ``random_state``).
+    added (seeded by ``random_state``). ``fit_rows``, ``kernels``: see
+    :class:`TauModel` (``fit_rows`` at most :data:`MAX_ROWS` as well); the
+    kernel's fit is seeded by ``fit_seed`` (default ``random_state``).
     """
     rng = np.random.default_rng(random_state)
-    model = TauModel(list(rows)[:MAX_ROWS], random_state)
+    model = TauModel(list(rows)[:MAX_ROWS], random_state if fit_seed is None else fit_seed,
+                     None if fit_rows is None else list(fit_rows)[:MAX_ROWS], kernels)
     per = len(lab_features)
     if len(pending_u):
         model = model.believe(_grid(np.asarray(pending_u, dtype=float), u_moisture, lab_features))
-    pred = predicted_objective(model, cand_u, u_moisture, lab_features, tau_lab_kpa, kind)
+    k_rand = model.cross(_grid(cand_u, u_moisture, lab_features))  # computed once: the ranking below and the EI use it
+    pred = predicted_objective(model, cand_u, u_moisture, lab_features, tau_lab_kpa, kind, k_rand)
     centres = np.asarray(cand_u)[np.argsort(pred, kind="stable")[:5]]
     if len(own_u):
         own = np.asarray(own_u, dtype=float)
@@ -251,13 +310,15 @@ def propose_unit(rows: Sequence[Row], pending_u: np.ndarray, failed_u: np.ndarra
     local = np.clip(np.repeat(centres, LOCAL_POINTS // len(centres) + 1, axis=0)[:LOCAL_POINTS]
                     + rng.normal(0.0, LOCAL_SD, (LOCAL_POINTS, cand_u.shape[1])), 0.0, 1.0)
     allc = np.vstack([cand_u, local])
+    k = np.vstack([k_rand, model.cross(_grid(local, u_moisture, lab_features))])
     if len(failed_u):
         d = np.sqrt(((allc[:, None, :] - np.asarray(failed_u, dtype=float)[None, :, :]) ** 2).sum(axis=-1)).min(axis=1)
         keep = d >= FAILED_EXCLUSION
         if keep.any():
             allc = allc[keep]
+            k = k[np.repeat(keep, per)]
     draws = rng.standard_normal((DRAWS, per))
-    ei = expected_improvement(model, allc, u_moisture, lab_features, tau_lab_kpa, kind, incumbent, draws)
+    ei = expected_improvement(model, allc, u_moisture, lab_features, tau_lab_kpa, kind, incumbent, draws, k)
     if not np.any(ei > 0):  # nothing expected to improve: the lowest predicted objective
-        ei = -predicted_objective(model, allc, u_moisture, lab_features, tau_lab_kpa, kind)
+        ei = -predicted_objective(model, allc, u_moisture, lab_features, tau_lab_kpa, kind, k)
     return allc[int(np.argmax(ei))]

@@ -171,3 +171,18 @@ def test_a_long_history_fits_its_kernel_on_a_subset_and_conditions_on_every_row(
     features = np.array([ts.load_feature(s, (12.0, 30.0)) for s in LOADS])
     mean, _ = model.joint(np.array([[math.log(3.3e4 / 2e3) / math.log(100), 0.6]]), 0.5, features)
     np.testing.assert_allclose(np.exp(mean[0]), [envelope_tau(probe, s) for s in LOADS], rtol=0.01)
+
+
+def test_a_long_history_reuses_its_checkpoint_kernel_and_a_resumed_optimiser_agrees():
+    rng = np.random.default_rng(5)
+    history = [observe({"cohesion_pa": float(np.exp(rng.uniform(math.log(2e3), math.log(2e5)))), "eta": float(rng.uniform(0, 0.15))})
+               for _ in range(100)]  # 300 rows, more than FIT_ROWS
+    spec = OptimizerSpec(initial_points=4, budget=200, seed=3, surrogate="tau")
+    warm = optimizer(spec)
+    warm.propose(history[:99])
+    fitted = list(warm._tau_kernels)
+    carried = warm.propose(history)
+    assert list(warm._tau_kernels) == fitted  # trials 99 and 100 share the kernel fitted at checkpoint 96
+    assert optimizer(spec).propose(history) == carried  # a resumed study (nothing cached) proposes the same
+    warm.propose(history + [observe(TRUE)] * 28)  # 128: the next checkpoint fits anew
+    assert len(warm._tau_kernels) == len(fitted) + 1
