@@ -28,9 +28,16 @@ is written to box_size.json after each run; a rerun resumes from it. With
 scale, extrapolated) deposition time would carry past the deadline; what is
 skipped is reported as not run, with the estimate that ruled it out.
 
-Run:  nice -n 10 python benchmarks/box_size.py [--scales 0.25,0.35,0.5,0.7,1.0] [--seeds 4]
-          [--loads 11.96,19.61,29.42] [--moisture 18.7] [--deadline 21:00] [--report-only]
-Writes benchmarks/box_size.txt, box_size.json and box_size.png (beside this file).
+With --physics main the ladder runs at the main job's physics instead: the
+fidelity of studies/quick.yaml (the quick preset with its deposition target,
+mass scaling, shear time step and deposition time step overridden), again with
+only ``box_scale`` changed; it writes box_size-main.* so that the two ladders
+stay apart. --workers N runs N samples at a time, each in its own process (one
+thread each); the report gives every run's own wall and CPU seconds.
+
+Run:  nice -n 10 python benchmarks/box_size.py [--physics quick|main] [--scales 0.25,0.35,0.5,0.7,1.0]
+          [--seeds 4] [--loads 11.96,19.61,29.42] [--moisture 18.7] [--workers 1] [--deadline 21:00] [--report-only]
+Writes benchmarks/box_size.txt, box_size.json and box_size.png (beside this file; box_size-main.* with --physics main).
 """
 
 from __future__ import annotations
@@ -67,20 +74,30 @@ from calib.shear.keys import load_key
 from calib.study import load_study
 
 STUDY = ROOT / "studies" / "quick.yaml"
-JSON = HERE / "box_size.json"
-TXT = HERE / "box_size.txt"
-PNG = HERE / "box_size.png"
 DEFAULT_CACHE = Path(tempfile.gettempdir()) / "calib-box-size-packings"
+#: what each --physics is called in the report, and the suffix of its files
+PHYSICS = {"quick": ("the quick physics", ""), "main": ("the main job's physics (studies/quick.yaml's fidelity)", "-main")}
 
 
-def fidelity_at(scale: float):
-    """The quick preset with only the box scale changed."""
+def outputs(physics: str) -> tuple[Path, Path, Path]:
+    """(json, txt, png) of a ladder."""
+    tag = PHYSICS[physics][1]
+    return HERE / f"box_size{tag}.json", HERE / f"box_size{tag}.txt", HERE / f"box_size{tag}.png"
+
+
+
+
+def fidelity_at(scale: float, physics: str = "quick"):
+    """The quick preset (or the main job's fidelity) with only the box scale changed."""
+    if physics == "main":
+        base = load_study(str(STUDY)).backend.fidelity
+        return dataclasses.replace(base, name=f"{base.name}@{scale:g}", box_scale=scale)
     return resolve({"preset": "quick", "box_scale": scale})
 
 
-def tests_for(study, case, scale: float, seed: int, loads: list[float], values: dict):
+def tests_for(study, case, scale: float, seed: int, loads: list[float], values: dict, physics: str = "quick"):
     """(deposition test, {load key: shear test}) of one sample, built as the calibrator builds them."""
-    fid = fidelity_at(scale)
+    fid = fidelity_at(scale, physics)
     st = dataclasses.replace(study, backend=dataclasses.replace(study.backend, fidelity=fid))
     dep = deposit_test(st, case).replace(seed=seed)
     shear = {load_key(x): st.shear_test(case, x, values).replace(seed=seed) for x in loads}
@@ -122,72 +139,113 @@ def deposit_estimate_s(state: dict, scale: float, spheres_expected: int) -> tupl
     return float(rate * spheres_expected), f"extrapolated from scale {big:g} by sphere count"
 
 
-def run_ladder(a, state: dict, say) -> None:
+def one_sample(study, case, scale: float, seed: int, loads: list[float], todo: list[float], values: dict, physics: str,
+               cache_dir: Path, known: bool) -> tuple[dict | None, list[dict]]:
+    """Deposit (or load from the cache) one sample and shear it at the loads ``todo``: (its sample row or None, its run rows).
+
+    Runs in a worker process with --workers > 1; times are that process's own.
+    """
     from calib.backends.dem import DemBackend
+
+    backend = DemBackend(cache_dir=cache_dir)
+    dep, shear = tests_for(study, case, scale, seed, loads, values, physics)
+    w0, c0 = time.perf_counter(), time.process_time()
+    packing = backend.deposit(dep)
+    w1, c1 = time.perf_counter(), time.process_time()
+    sample = None
+    if not known:
+        fresh = (w1 - w0) > 0.5 * packing.meta.get("wall_s", 0.0)
+        sample = {
+            "box_scale": scale, "seed": seed, "spheres": len(packing.radii_mm),
+            "deposit_s": (w1 - w0) if fresh else packing.meta.get("wall_s"),
+            "deposit_cpu_s": (c1 - c0) if fresh else None, "from_cache": not fresh,
+            "deposit_steps": packing.meta.get("steps"), "unbalanced": packing.meta.get("unbalanced_force"),
+            "coordination": packing.meta.get("coordination"), "solid_fraction": packing.meta.get("solid_fraction"),
+            "key": packing.meta.get("key"), "finished_utc": time.strftime("%H:%M:%S", time.gmtime()),
+        }
+    runs = []
+    for k in todo:
+        test = shear[k].replace(packing=packing)
+        w0, c0 = time.perf_counter(), time.process_time()
+        r = backend.run(test)
+        w1, c1 = time.perf_counter(), time.process_time()
+        d = np.asarray(r.displacement_mm)
+        t = np.asarray(r.shear_stress_kpa)
+        runs.append({
+            "box_scale": scale, "seed": seed, "load_kpa": k, "spheres": r.counts["spheres"],
+            "tau_max_kpa": r.tau_max_kpa, "displacement_at_peak_mm": r.displacement_at_peak_mm,
+            "peak_at_end": bool(r.displacement_at_peak_mm >= d[-1] - 1e-9), "tau_end_kpa": float(t[-1]),
+            "run_s": w1 - w0, "run_cpu_s": c1 - c0, "steps_shear": r.steps.get("shear"),
+            "inertial_number": r.diagnostics.get("inertial_number"), "dt_s": r.diagnostics.get("dt_s"),
+            "bonds_broken": r.counts.get("bonds_broken"),
+            "displacement_mm": d.tolist(), "shear_stress_kpa": t.tolist(),
+        })
+    return sample, runs
+
+
+def run_ladder(a, state: dict, say) -> None:
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
     from calib.backends.dem.sample import sphere_count
 
     study = load_study(str(STUDY)).with_own_samples()  # one moisture's own samples
     case = study.moisture(a.moisture)
     values = {"cohesion_pa": a.cohesion_pa, "eta": a.eta}
-    backend = DemBackend(cache_dir=a.cache_dir)
     deadline = None
     if a.deadline:
         hh, mm = (int(x) for x in a.deadline.split(":"))
         deadline = datetime.now(UTC).replace(hour=hh, minute=mm, second=0, microsecond=0).timestamp()
     state["skipped"] = []
+    jobs = []  # (scale, seed, loads to run, sample known), cheapest first
     for scale in a.scales:
         for seed in range(1, a.seeds + 1):
-            dep, shear = tests_for(study, case, scale, seed, a.loads, values)
-            todo = [k for k in shear if find(state["runs"], box_scale=scale, seed=seed, load_kpa=k) is None]
-            if not todo:
-                continue
-            sample = find(state["samples"], box_scale=scale, seed=seed)
-            if sample is None and deadline is not None:
-                est, how = deposit_estimate_s(state, scale, sphere_count(dep))
-                left = deadline - time.time()
-                if est > left:
-                    state["skipped"].append({"box_scale": scale, "seed": seed, "estimate_s": est, "how": how, "left_s": left})
-                    say(f"# skip scale {scale:g} seed {seed}: deposition {how} {est / 60:.0f} min > {max(left, 0) / 60:.0f} min left")
-                    save_state(a.json, state)
-                    continue
-            w0, c0 = time.perf_counter(), time.process_time()
-            packing = backend.deposit(dep)
-            w1, c1 = time.perf_counter(), time.process_time()
-            if sample is None:
-                fresh = (w1 - w0) > 0.5 * packing.meta.get("wall_s", 0.0)
-                sample = {
-                    "box_scale": scale, "seed": seed, "spheres": len(packing.radii_mm),
-                    "deposit_s": (w1 - w0) if fresh else packing.meta.get("wall_s"),
-                    "deposit_cpu_s": (c1 - c0) if fresh else None, "from_cache": not fresh,
-                    "deposit_steps": packing.meta.get("steps"), "unbalanced": packing.meta.get("unbalanced_force"),
-                    "coordination": packing.meta.get("coordination"), "solid_fraction": packing.meta.get("solid_fraction"),
-                    "key": packing.meta.get("key"), "finished_utc": time.strftime("%H:%M:%S", time.gmtime()),
-                }
-                state["samples"].append(sample)
-                save_state(a.json, state)
-                say(f"# scale {scale:g} seed {seed}: {sample['spheres']} spheres, deposit {sample['deposit_s']:.0f} s wall"
-                    + (f", {sample['deposit_cpu_s']:.0f} s CPU" if sample["deposit_cpu_s"] else " (cached)"))
-            for k in todo:
-                test = shear[k].replace(packing=packing)
-                w0, c0 = time.perf_counter(), time.process_time()
-                r = backend.run(test)
-                w1, c1 = time.perf_counter(), time.process_time()
-                d = np.asarray(r.displacement_mm)
-                t = np.asarray(r.shear_stress_kpa)
-                run = {
-                    "box_scale": scale, "seed": seed, "load_kpa": k, "spheres": r.counts["spheres"],
-                    "tau_max_kpa": r.tau_max_kpa, "displacement_at_peak_mm": r.displacement_at_peak_mm,
-                    "peak_at_end": bool(r.displacement_at_peak_mm >= d[-1] - 1e-9), "tau_end_kpa": float(t[-1]),
-                    "run_s": w1 - w0, "run_cpu_s": c1 - c0, "steps_shear": r.steps.get("shear"),
-                    "inertial_number": r.diagnostics.get("inertial_number"), "dt_s": r.diagnostics.get("dt_s"),
-                    "bonds_broken": r.counts.get("bonds_broken"),
-                    "displacement_mm": d.tolist(), "shear_stress_kpa": t.tolist(),
-                }
-                state["runs"].append(run)
-                save_state(a.json, state)
-                say(f"#   {k:g} kPa: tau_max {r.tau_max_kpa:.2f} kPa at {r.displacement_at_peak_mm:.2f} mm, "
-                    f"{w1 - w0:.0f} s wall, {c1 - c0:.0f} s CPU")
-            TXT.write_text(report(a, state))
+            todo = [k for k in a.loads if find(state["runs"], box_scale=scale, seed=seed, load_kpa=k) is None]
+            if todo:
+                jobs.append((scale, seed, todo, find(state["samples"], box_scale=scale, seed=seed) is not None))
+
+    def record(sample: dict | None, runs: list[dict]) -> None:
+        if sample is not None:
+            state["samples"].append(sample)
+            say(f"# scale {sample['box_scale']:g} seed {sample['seed']}: {sample['spheres']} spheres, deposit {sample['deposit_s']:.0f} s wall"
+                + (f", {sample['deposit_cpu_s']:.0f} s CPU" if sample["deposit_cpu_s"] else " (cached)"))
+        for r in runs:
+            state["runs"].append(r)
+            say(f"#   scale {r['box_scale']:g} seed {r['seed']} {r['load_kpa']:g} kPa: tau_max {r['tau_max_kpa']:.2f} kPa at "
+                f"{r['displacement_at_peak_mm']:.2f} mm, {r['run_s']:.0f} s wall, {r['run_cpu_s']:.0f} s CPU")
+        save_state(a.json, state)
+        a.txt.write_text(report(a, state))
+
+    def startable(scale: float, seed: int, known: bool) -> bool:
+        if known or deadline is None:
+            return True
+        dep, _ = tests_for(study, case, scale, seed, a.loads[:1], values, a.physics)
+        est, how = deposit_estimate_s(state, scale, sphere_count(dep))
+        left = deadline - time.time()
+        if est <= left:
+            return True
+        state["skipped"].append({"box_scale": scale, "seed": seed, "estimate_s": est, "how": how, "left_s": left})
+        say(f"# skip scale {scale:g} seed {seed}: deposition {how} {est / 60:.0f} min > {max(left, 0) / 60:.0f} min left")
+        save_state(a.json, state)
+        return False
+
+    if a.workers <= 1:
+        for scale, seed, todo, known in jobs:
+            if startable(scale, seed, known):
+                record(*one_sample(study, case, scale, seed, a.loads, todo, values, a.physics, a.cache_dir, known))
+        return
+    with ProcessPoolExecutor(max_workers=a.workers) as pool:
+        running = set()
+        queue = list(jobs)
+        while queue or running:
+            while queue and len(running) < a.workers:
+                scale, seed, todo, known = queue.pop(0)
+                if startable(scale, seed, known):
+                    running.add(pool.submit(one_sample, study, case, scale, seed, a.loads, todo, values, a.physics, a.cache_dir, known))
+            if not running:
+                break
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for f in done:
+                record(*f.result())
 
 
 class Lines:
@@ -208,17 +266,20 @@ def report(a, state: dict) -> str:
     s0 = state["sessions"]
     scales = sorted({s["box_scale"] for s in state["samples"]})
     loads = [x for x in a.loads]
-    fid = fidelity_at(scales[0] if scales else 0.35)
-    out(f"# benchmarks/box_size.py: tau_max against box scale at the quick physics "
+    fid = fidelity_at(scales[0] if scales else 0.35, a.physics)
+    out(f"# benchmarks/box_size.py{' --physics main' if a.physics == 'main' else ''}: tau_max against box scale at {PHYSICS[a.physics][0]} "
         f"(mass_scale {fid.mass_scale:g}, {fid.shear_speed_mm_s:g} mm/s, {fid.shear_distance_mm:g} mm of shear, "
-        f"timestep factor {fid.timestep_factor:g}); only box_scale changes")
+        f"timestep factor {fid.timestep_factor:g}, deposited to an unbalanced force of {fid.deposit_unbalanced:g}"
+        + (f" at a time step factor {fid.deposit_timestep_factor:g}" if getattr(fid, "deposit_timestep_factor", None) else "")
+        + "); only box_scale changes")
     out(f"# studies/quick.yaml at {a.moisture:g} % moisture, sigma_coh = tau_coh = {a.cohesion_pa:g} Pa, eta_r = eta_tw = {a.eta:g}; "
         "the paper's contact model; one sample per scale and seed (seeds 1..n, n in the table), sheared at each load")
     for s in s0:
         out(f"# session {s['start_utc']}..{s.get('end_utc', '?')} UTC: load average (1, 5, 15 min) at start "
             f"{'/'.join(f'{x:.1f}' for x in s['load_start'])}, at end {'/'.join(f'{x:.1f}' for x in s.get('load_end', [float('nan')] * 3))}; "
             f"CPU share of this process {s.get('cpu_share', float('nan')):.0%} ({s.get('cpu_s', 0):.0f} s CPU in {s.get('wall_s', 0):.0f} s wall); "
-            f"one process, nice {s.get('nice', '?')}, one thread, on {s.get('cpus', '?')} shared cores")
+            + ("one process, " if s.get("workers", 1) <= 1 else f"{s['workers']} worker processes (the CPU share above: the main process's), ")
+            + f"nice {s.get('nice', '?')}, one thread each, on {s.get('cpus', '?')} shared cores")
     out("# tau_max: mean +- standard error over seeds (n); sd: seed-to-seed SD in % of the mean; ratio: to the largest scale "
         "with >= 2 seeds at that load, +- the error propagated from both standard errors;")
     out("# d_peak: mean displacement at the peak; at end: runs whose peak is the last sample; deposit/shear: wall (CPU) seconds per run")
@@ -353,7 +414,7 @@ def report(a, state: dict) -> str:
             out("# deposition speed: " + "; ".join(
                 f"{sc:g}: {np.mean([s['spheres'] * s['deposit_steps'] / s['deposit_cpu_s'] for s in fresh if s['box_scale'] == sc]) / 1e6:.1f} M "
                 "particle-steps per CPU second" for sc in sorted({s['box_scale'] for s in fresh})))
-    plot(state, loads, stats, scales)
+    plot(state, loads, stats, scales, a)
     return out.text()
 
 
@@ -380,7 +441,7 @@ def plateau(stats: dict[float, tuple[float, float, int]], unit: str) -> str:
     return f"{verdict}; steps {steps}{(' ' + unit) if unit else ''}"
 
 
-def plot(state: dict, loads: list[float], stats: dict, scales: list[float]) -> None:
+def plot(state: dict, loads: list[float], stats: dict, scales: list[float], a) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -399,17 +460,20 @@ def plot(state: dict, loads: list[float], stats: dict, scales: list[float]) -> N
                 ax.plot(r["box_scale"], r["tau_max_kpa"], ".", color=line[0].get_color(), alpha=0.35)
     ax.set_xlabel("box scale (1.0 = the paper's 60 x 60 x 30 mm box)")
     ax.set_ylabel("tau_max [kPa] (mean +- se; dots: single runs)")
-    ax.set_title("tau_max against box size at the quick physics")
+    ax.set_title(f"tau_max against box size at {PHYSICS[a.physics][0].split(' (')[0]}")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(PNG, dpi=110)
+    fig.savefig(a.png, dpi=110)
     plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--physics", choices=sorted(PHYSICS), default="quick",
+                    help="quick: the quick preset; main: the main job's fidelity (studies/quick.yaml); only box_scale changes")
     ap.add_argument("--scales", default="0.25,0.35,0.5,0.7,1.0")
+    ap.add_argument("--workers", type=int, default=1, help="samples at a time, one process (one thread) each")
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--loads", default=",".join(f"{x:g}" for x in LOADS_KPA))
     ap.add_argument("--moisture", type=float, default=18.7)
@@ -422,13 +486,13 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     a.scales = [float(x) for x in a.scales.split(",")]
     a.loads = [load_key(float(x)) for x in a.loads.split(",")]
-    a.json = JSON
-    state = load_state(JSON)
+    a.json, a.txt, a.png = outputs(a.physics)
+    state = load_state(a.json)
     state.setdefault("notes", []).extend(a.note)
     if not a.report_only:
         say = Tee()
         session = {"start_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()), "load_start": list(os.getloadavg()),
-                   "nice": os.nice(0), "cpus": os.cpu_count(), "python": platform.python_version(),
+                   "nice": os.nice(0), "cpus": os.cpu_count(), "python": platform.python_version(), "workers": a.workers,
                    "command": "python benchmarks/box_size.py " + " ".join(argv if argv is not None else sys.argv[1:])}
         state["sessions"].append(session)
         say(f"# start {session['start_utc']} UTC, load average {os.getloadavg()}")
@@ -440,12 +504,12 @@ def main(argv: list[str] | None = None) -> int:
             wall, cpu = time.perf_counter() - w0, time.process_time() - c0
             session.update({"end_utc": time.strftime("%H:%M", time.gmtime()), "load_end": list(os.getloadavg()),
                             "wall_s": wall, "cpu_s": cpu, "cpu_share": cpu / wall if wall > 0 else float("nan")})
-            save_state(JSON, state)
-            TXT.write_text(report(a, state))
+            save_state(a.json, state)
+            a.txt.write_text(report(a, state))
     if a.report_only and a.note:
-        save_state(JSON, state)
+        save_state(a.json, state)
     text = report(a, state)
-    TXT.write_text(text)
+    a.txt.write_text(text)
     print(text)
     return 0
 
