@@ -499,7 +499,8 @@ class CandidateOptimizer:
         best = ts.propose_unit(rows, np.array(pending_u, dtype=float).reshape(-1, dim),
                                np.array(failed_u, dtype=float).reshape(-1, dim), np.array(done_u, dtype=float).reshape(-1, dim),
                                cand, own_u, features, np.array([t for _, t in self.lab], dtype=float), self.objective, seed,
-                               fit_rows, int(self.random_state + 7919 * c) & 0x7FFFFFFF, self._tau_kernels)
+                               fit_rows, None if fit_rows is None else int(self.random_state + 7919 * c) & 0x7FFFFFFF,
+                               self._tau_kernels)
         values = space.inverse_transform(np.asarray(best, dtype=float).reshape(1, -1))[0]
         return {n: float(v) for n, v in zip(names, values)}
 

@@ -133,6 +133,7 @@ class TauModel:
             fa = np.maximum(fvar / _sd(fy) ** 2, 1e-10)
         key = hashlib.sha256(np.int64(random_state).tobytes() + fx.tobytes() + fy.tobytes() + fa.tobytes()).digest()
         kernel = None if kernels is None else kernels.get(key)
+        gp = None
         if kernel is None:
             from sklearn.gaussian_process import GaussianProcessRegressor
 
@@ -147,9 +148,8 @@ class TauModel:
                 while len(kernels) > KERNEL_CACHE_SIZE:
                     kernels.popitem(last=False)
             if fit_rows is None and step == 1:  # the fit itself is the posterior on every row
-                self.gp = fit
-        if not hasattr(self, "gp"):
-            self.gp = _conditioned(kernel, self.X, y, alpha)
+                gp = fit
+        self.gp = gp if gp is not None else _conditioned(kernel, self.X, y, alpha)
         self._y, self._alpha = y, alpha
 
     def believe(self, X_pending: np.ndarray) -> "TauModel":
