@@ -5,10 +5,10 @@
 # through the tau surrogate; then three refine trials run on two samples of the
 # 1.0 box at the same physics, and correct the quick result by output space
 # mapping (calib/refine.py). benchmarks/box_size-main.txt measures tau_max/sigma
-# on the quick box 1.17 +- 0.10 x the 1.0 box's at equal parameters (18.7 %,
-# 10 kPa, eta 0.05). A 1.0-box sample takes about an hour of CPU to deposit; the
+# on the quick box 1.15 +- 0.09 x the 1.0 box's at equal parameters (18.7 %,
+# 10 kPa, eta 0.05). A 1.0-box sample takes 45-63 min of CPU to deposit; the
 # two used here are seeds 3 and 4 of that ladder (the same deposition tests), kept
-# by content in backend.cache_dir, so a run that finds them there shears only.
+# by content in backend.options.cache_dir, so a run that finds them there shears only.
 # Results: benchmarks/refine_large.txt.
 name: refine_large
 description: Hulled millet at 18.7 % moisture, 6 trials at the main job's fidelity, then 3 refine trials on the paper's 60 mm box at the same physics.
