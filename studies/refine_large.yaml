@@ -83,4 +83,4 @@ executor:
   workers: 2
 
 validation:
-  samples: 3                # `calib validate`: three fresh samples of the 1.0 box (3 more hours of deposition)
+  samples: 3                # `calib validate`: three fresh samples of the 1.0 box (45-63 min of CPU each to deposit)
