@@ -191,6 +191,7 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
         row["strength"], row["interval"] = r["strength"], r["interval"]
         b, e = fits["base"], fits.get(named)
         row["confirmed"] = res["answer"].get("confirmed")
+        row["not_told_apart_from"] = res["answer"].get("not_told_apart_from")
         if e and e.get("common_chi2"):
             cc = e["common_chi2"]
             row["chi2_base"], row["chi2_effect"], row["points"] = cc["base"], cc["effect"], cc["points"]
@@ -250,11 +251,25 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
               f"of {n}, null twins with an effect screened {sum(r.get('screened') is not None for r in nulls)} of {len(nulls)}",
               f"fitted strength within +-50 % of the true one: {sum(strength_ok)} of {len(strength_ok)} "
               f"(switches: the fraction of the switch's signature, true 1)",
+              not_told_apart(rows),
               "by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "
                                         f"{sum(r['engine'] == e for r in rows)} correct" for e in ("dem", "yade"))]
     lines += expected_against_seen(rows)
     lines += calibration_against_truth(rows)
     return "\n".join(lines) + "\n"
+
+
+def not_told_apart(rows: list[dict]) -> str:
+    """How many named twins were named "this effect or those" (the refits of near twins confirm alike)."""
+    have = [r for r in rows if r["named"] is not None and r.get("not_told_apart_from") is not None]
+    if not have:
+        return "not told apart from another confirmed effect: not recorded (rows from before the field)"
+    alike = [r for r in have if r["not_told_apart_from"]]
+    wrong = [r for r in alike if r["named"] != r["effect"] and r["effect"] in r["not_told_apart_from"]]
+    which = ", ".join(f"twin {r['index']}: {r['named']} or {' or '.join(r['not_told_apart_from'])}" for r in alike)
+    return (f"named, but not told apart from another confirmed effect: {len(alike)} of {len(have)} named twins"
+            + (f" ({which})" if alike else "")
+            + f"; of the wrongly named, the true effect among those not told apart: {len(wrong)}")
 
 
 def calibration_against_truth(rows: list[dict]) -> list[str]:

@@ -150,13 +150,34 @@ def test_a_refit_gain_that_the_fresh_samples_do_not_repeat_names_nothing(fresh, 
                 "interval": [0.5, 1.5]}]
     # the base model's refit: X2 50 in sample and on the fresh samples; the effect's: 30 in sample (a gain of 20)
     refits = [_refit("base", 50.0, None if fresh is None else 45.0), _refit("a", 30.0, fresh)]
-    effect, confirmed, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
+    effect, confirmed, alike, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
+    assert alike == []
     assert effect == named and confirmed is (named is not None)
     assert refits[1]["chi2_gain"] == pytest.approx(20.0)
     if fresh is not None:
         assert refits[1]["fresh_chi2_gain"] == pytest.approx(45.0 - fresh)
     if named is None:
         assert why.startswith("no effect confirmed")
+
+
+@pytest.mark.parametrize("b_in,b_fresh,alike", [
+    (26.5, 42.0, ["b"]),  # b's in-sample gain 23.5 within 3.84 of a's 25
+    (35.0, 36.0, ["b"]),  # b gains less in sample (15 against 25) but more on the fresh samples (9 against 7)
+    (35.0, 42.0, []),  # a beats b by 10 in sample and by 4 on the fresh samples: told apart
+    (35.0, 46.0, []),  # b's refit is vetoed by the fresh samples (it raises X2 there): not a confirmed rival
+])
+def test_two_confirmed_candidates_that_fit_alike_are_reported_as_not_told_apart(b_in, b_fresh, alike):
+    from calib.diagnose import analysis
+
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.full(3, 10.0), np.zeros(3))
+    ranking = [{"effect": e, "significant": True, "score_stat": 12.0, "p": 0.0005, "strength": 1.0, "unit": "on",
+                "interval": [0.5, 1.5]} for e in ("a", "b")]
+    # the base model's refit: X2 50 in sample, 45 on the fresh samples; a's: 25 (a gain of 25) and 38 (7)
+    refits = [_refit("base", 50.0, 45.0), _refit("a", 25.0, 38.0), _refit("b", b_in, b_fresh)]
+    effect, confirmed, got, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
+    assert effect == "a" and confirmed is True
+    assert got == alike
+    assert ("not told apart from b" in why) is bool(alike)
 
 
 @pytest.mark.parametrize("in_chi2,every,named", [(30.0, False, None), (30.0, True, "a"), (44.0, True, None)])
@@ -169,7 +190,8 @@ def test_with_every_candidate_refitted_the_refit_alone_names_at_the_bonferroni_p
     ranking = [{"effect": "a", "significant": False, "score_stat": 2.0, "p": 0.08, "strength": 1.0, "unit": "on",
                 "interval": [0.0, 1.5]}]
     refits = [_refit("base", 50.0, 45.0), _refit("a", in_chi2, 40.0)]
-    effect, confirmed, why = analysis.answer(ranking, refits, lay, 0.05 / 8, every=every)
+    effect, confirmed, alike, why = analysis.answer(ranking, refits, lay, 0.05 / 8, every=every)
+    assert alike == []
     assert effect == named, why
     assert confirmed is (True if named else (False if every else None))
 

@@ -53,11 +53,15 @@ def test_a_twin_with_moments_on_unbonded_contacts_is_not_diagnosed_as_another_ef
     # the twin's curves differ from host to host, and the same commit named the effect on one host and no
     # effect on another (best bond_reformation, p = 0.026 against 0.017 needed). How often the diagnosis
     # names the right effect is measured over many twins in benchmarks/diagnose_twins.py, not here.
+    # Bond re-formation is the near twin of this effect (signatures with a cosine near 0.9): where both refits
+    # confirm and fit alike, the answer is "one or the other" (not_told_apart_from), which is not a wrong name;
+    # naming bond re-formation over it decisively is.
     res = diagnosed_twin(tmp_path, "rolling_resistance_unbonded", executor)
-    named = res["answer"]["effect"]
-    assert named in ("rolling_resistance_unbonded", None), res["answer"]["why"]
-    if named is not None:
-        assert res["answer"]["confirmed"] is True, res["answer"]["why"]
+    a = res["answer"]
+    assert a["effect"] in ("rolling_resistance_unbonded", None) or "rolling_resistance_unbonded" in a["not_told_apart_from"], \
+        a["why"]
+    if a["effect"] is not None:
+        assert a["confirmed"] is True, a["why"]
 
 
 def test_a_null_twin_of_the_engine_names_no_effect(tmp_path, executor):

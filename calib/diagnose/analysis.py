@@ -496,7 +496,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
             "notes": r.notes,
             **sensitivity["by_effect"][r.name],
         })
-    effect, confirmed, why = answer(ranking, refits, lay, scr.threshold_p, every=d.opts.refit == "all")
+    effect, confirmed, alike, why = answer(ranking, refits, lay, scr.threshold_p, every=d.opts.refit == "all")
     top = ranking[0] if ranking else None
     gap = p_gap is not None and p_gap < 0.05
     return {
@@ -519,7 +519,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         "ranking": ranking,
         "detectability": {k: v for k, v in sensitivity.items() if k != "by_effect"},
         "refits": refits,
-        "answer": {"gap_beyond_noise": gap, "effect": effect, "confirmed": confirmed,
+        "answer": {"gap_beyond_noise": gap, "effect": effect, "confirmed": confirmed, "not_told_apart_from": alike,
                    "screened": top["effect"] if top is not None and top["significant"] else None, "why": why},
     }
 
@@ -544,10 +544,23 @@ def refit_gains(refits: list[dict[str, Any]], lay: st.Layout) -> None:
                 f[key] = both[0] - both[1]
 
 
+def not_told_apart(effect: str, gains: dict[str, float], held: dict[str, float | None]) -> list[str]:
+    """The other confirmed candidates (``gains``: their refits' X2 gains in sample; ``held``: on the fresh
+    samples) that the named ``effect`` is not told apart from: its in-sample gain beats theirs by no more than
+    CONFIRM_GAIN (two models of one strength each fitted to the same runs: the same price the effect pays against
+    the base model), or the fresh samples gain at least as much from theirs. Both then explain the gap, and these
+    data cannot say which (the two switches acting on unbonded contacts, whose signatures have a cosine near 0.9,
+    are the usual pair)."""
+    mine, mine_held = gains[effect], held.get(effect)
+    return sorted(k for k, g in gains.items() if k != effect and (
+        mine - g <= CONFIRM_GAIN or (mine_held is not None and held.get(k) is not None and held[k] >= mine_held)))
+
+
 def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.Layout,
-           threshold_p: float, every: bool = False) -> tuple[str | None, bool | None, str]:
-    """(the effect named or None, whether a refit confirmed it, why), from the ranked screening (summarise's
-    entries) and the refits (:func:`refit_summary`'s, their gains added by :func:`refit_gains`).
+           threshold_p: float, every: bool = False) -> tuple[str | None, bool | None, list[str], str]:
+    """(the effect named or None, whether a refit confirmed it, the confirmed candidates it is not told apart
+    from (:func:`not_told_apart`), why), from the ranked screening (summarise's entries) and the refits
+    (:func:`refit_summary`'s, their gains added by :func:`refit_gains`).
 
     Screening first (the score test, calibrated against the scatter, its own runs' too), then the refit confirms
     on real runs: a significant candidate is named when its refit lowers X2 (one yardstick for both, see
@@ -555,7 +568,8 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
     samples, and does not raise it on the H fresh ones (held out: the screening chose the candidate on the K
     samples' residual, so their gain is biased upwards, the fresh samples' is not; it is also far noisier, so it
     vetoes, it does not rank); of those, the one whose refit lowers X2 most is named. The screening's linear
-    model only ranks them.
+    model only ranks them. The other confirmed candidates that the named one is not told apart from are listed
+    beside it (and in ``why``): the answer is then "this one or those", not a coin toss between near twins.
 
     ``every`` (every candidate refitted, `--refit all`): the screening's significance is not asked for; a
     candidate's refit must lower X2 by more than chi-square 1's point at the screening's Bonferroni level
@@ -567,7 +581,7 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
     base_refit = next((f for f in refits if f["model"] == "base"), None)
     top = ranking[0] if ranking else None
     if top is None:
-        return None, None, ""
+        return None, None, [], ""
     price = float(sps.chi2.isf(threshold_p, 1)) if every else CONFIRM_GAIN
     tried = {f["model"] for f in refits if f["model"] != "base" and f.get("chi2_gain") is not None}
     if not top["significant"] and not (every and tried):
@@ -578,7 +592,7 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
             why += (f"; this diagnosis would have found (with probability {DETECT_POWER:.0%}) "
                     + ", ".join(f"{r['effect']} from |strength| {r['detectable_strength']:.3g} {r['unit']}"
                                 for r in seen))
-        return None, None, why
+        return None, None, [], why
     eligible = tried if every else {r["effect"] for r in ranking if r["significant"]}
     gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in eligible and f.get("chi2_gain") is not None}
     held = {f["model"]: f.get("fresh_chi2_gain") for f in refits if f["model"] in gains}
@@ -608,17 +622,22 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
         if len(gains) > 1:
             why += (f"; of the {'candidates' if every else 'significant candidates'} refitted (X2 lower by {table()}) "
                     f"its refit fits best")
-        return effect, True, why
+        alike = not_told_apart(effect, passed, held)
+        if alike:
+            why += (f"; but not told apart from {', '.join(alike)}, whose refit also confirms (its X2 gain within "
+                    f"{CONFIRM_GAIN:.2f} of this one's in sample, or at least as large on the fresh samples): both "
+                    f"explain the gap and these data cannot say which")
+        return effect, True, alike, why
     if gains:
         best = max(gains, key=gains.get)
-        return None, False, (
+        return None, False, [], (
             f"no effect confirmed: the screening's best, {screened(top)}, but no "
             f"{'' if every else 'significant '}candidate's refit on "
             f"real runs lowers X2 by more than {price:.2f} on the diagnosis samples without raising it on "
             f"the fresh ones (X2 lower by {table()}; {best}: {shrink(best)}): the screening's linear model, the "
             f"runs' scatter or a gain the fresh samples do not repeat; more samples (--replicates, --fresh) or "
             f"refit steps (--budget) would tell")
-    return top["effect"], False, (f"{screened(top)}; screening only, not confirmed by a refit (--budget 0, or its "
+    return top["effect"], False, [], (f"{screened(top)}; screening only, not confirmed by a refit (--budget 0, or its "
                                   f"refit runs failed)")
 
 

@@ -63,7 +63,8 @@ def table(result: dict[str, Any]) -> list[str]:
                         f"{_f(f.get('fresh_chi2_gain'), '.1f')} on the fresh samples"))
     a = result["answer"]
     named = "no effect named" if not a["effect"] else (
-        f"effect {a['effect']}" + ("" if a.get("confirmed") else " (screening only, not confirmed by a refit)"))
+        f"effect {a['effect']}" + ("" if a.get("confirmed") else " (screening only, not confirmed by a refit)")
+        + (f" or {' or '.join(a['not_told_apart_from'])} (not told apart)" if a.get("not_told_apart_from") else ""))
     lines.append(f"answer: {named}. {a['why']}")
     return lines
 
