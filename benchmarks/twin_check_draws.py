@@ -1,0 +1,153 @@
+"""How often does the reduced twin check of the tests come out the same on another draw of its samples?
+
+The check in tests/test_diagnose_twins.py is one small twin (two of the paper's moisture contents, its three
+loads, two lab tests per load as curves, calibrated at smoke fidelity with 6 trials, diagnosed with 3 samples,
+1 fresh one and three candidates). The engine is compiled for the host's CPU, so another host gives it other
+curves from the same seeds: another draw. This script makes that draw on purpose, on other seeds (the study's
+backend.seed for its search, diagnosis and fresh samples; two lab seeds), for
+
+* ``test``: the check's own twin (moments on unbonded contacts; sigma_coh 15 / 20 kPa, eta 0.06 / 0.10),
+* ``high-eta``: the same effect at eta 0.13 / 0.14 (its signature grows with eta),
+* ``null``: the check's null twin (no effect, its parameters),
+* ``null-high-eta``: no effect, at eta 0.13 / 0.14,
+* ``consolidation-3``: consolidation cohesion at c = 3 (the top of its range), the check's parameters,
+
+and prints, per draw, what the diagnosis named, what it could not tell it apart from, and the screening's top.
+
+Run:  python benchmarks/twin_check_draws.py [--variants test,high-eta] [--draws 0-7] [--workers 2]
+      python benchmarks/twin_check_draws.py --report-only     (the table from benchmarks/twin_check_draws.json)
+Each draw's store is kept under benchmarks/.cache/twin_check_draws/ (git-ignored); a rerun of a draw whose
+diagnosis.json exists re-diagnoses it from its stored runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from calib.calibrator import run_study  # noqa: E402
+from calib.diagnose import Options, diagnose_study  # noqa: E402
+from calib.diagnose.twins import PAPER_MOISTURES, lab_curves, study_doc, write_curves  # noqa: E402
+from calib.executors import make_executor  # noqa: E402
+from calib.study import study_from_dict  # noqa: E402
+
+LOADS = (11.96, 19.61, 29.42)
+MOISTURES = {m: PAPER_MOISTURES[m] for m in (11.2, 28.2)}
+TEST = {11.2: {"cohesion_pa": 1.5e4, "eta": 0.06}, 28.2: {"cohesion_pa": 2.0e4, "eta": 0.10}}
+HIGH_ETA = {11.2: {"cohesion_pa": 1.5e4, "eta": 0.13}, 28.2: {"cohesion_pa": 2.0e4, "eta": 0.14}}
+SWITCHES = ("rolling_resistance_unbonded", "bond_reformation", "wall_friction")
+#: variant -> (effect, strength, parameters, candidates)
+VARIANTS = {
+    "test": ("rolling_resistance_unbonded", 1.0, TEST, SWITCHES),
+    "high-eta": ("rolling_resistance_unbonded", 1.0, HIGH_ETA, SWITCHES),
+    "null": (None, 0.0, TEST, SWITCHES),
+    "null-high-eta": (None, 0.0, HIGH_ETA, SWITCHES),
+    "consolidation-3": ("consolidation_cohesion", 3.0, TEST, ("consolidation_cohesion", "bond_reformation", "wall_friction")),
+}
+
+
+def draw(k: int) -> tuple[int, tuple[int, int]]:
+    """Draw k's study seed and lab seeds (draw 0 is the check's own: seed 0, lab 5 000 001-2)."""
+    return (0 if k == 0 else 6 * k + 1), (5_000_001 + 10 * k, 5_000_002 + 10 * k)
+
+
+def run_draw(variant: str, k: int, ex, work: Path) -> dict:
+    effect, strength, params, candidates = VARIANTS[variant]
+    seed, labs = draw(k)
+    folder = work / f"{variant}-{k}"
+    folder.mkdir(parents=True, exist_ok=True)
+    storage = f"sqlite:///{folder / 'twin.db'}"
+    t0 = time.monotonic()
+    if not (folder / "curves.csv").exists():
+        points = [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]
+        base = study_from_dict(study_doc("twin", MOISTURES, {"points": points}, storage, budget=6, seed=seed),
+                               base_dir=folder, source="base.yaml")
+        write_curves(folder / "curves.csv", [lab_curves(base, params, effect, strength, s, ex) for s in labs])
+    study = study_from_dict(study_doc("twin", MOISTURES, {"curves": "curves.csv"}, storage, budget=6, seed=seed),
+                            base_dir=folder, source="twin.yaml")
+    run_study(study, executor=ex)
+    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1), folder / "diagnosis",
+                         executor=ex, say=lambda m: None)
+    a = res["answer"]
+    return {"variant": variant, "draw": k, "seed": seed, "lab_seeds": list(labs), "effect": effect,
+            "strength": strength, "named": a["effect"], "confirmed": a["confirmed"],
+            "not_told_apart_from": a.get("not_told_apart_from", []), "gap_p": res["gap"]["p"],
+            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"], "wall_s": round(time.monotonic() - t0)}
+
+
+def verdict(r: dict) -> str:
+    """right / right, not told apart / wrong, not told apart from the truth / wrong / none."""
+    alike = r.get("not_told_apart_from") or []
+    if r["named"] is None:
+        return "none"
+    if r["named"] == r["effect"]:
+        return "right, not told apart" if alike else "right"
+    return "wrong, not told apart from the truth" if r["effect"] in alike else "wrong"
+
+
+def report(rows: list[dict]) -> str:
+    lines = [f"{'variant':16s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
+             f"{'p(top)':>8s} {'gap p':>8s}  verdict"]
+    for r in rows:
+        lines.append(f"{r['variant']:16s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
+                     f"{', '.join(r.get('not_told_apart_from') or []) or '-':28s} {r['top']:28s} {r['top_p']:8.2g} "
+                     f"{r['gap_p']:8.2g}  {verdict(r)}")
+    lines.append("")
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        mine = [verdict(r) for r in rows if r["variant"] == v]
+        counts = {k: mine.count(k) for k in dict.fromkeys(mine)}
+        fails = sum(x == "wrong" for x in mine) if VARIANTS[v][0] is not None else sum(x != "none" for x in mine)
+        lines.append(f"{v}: {len(mine)} draws; " + ", ".join(f"{k} {n}" for k, n in counts.items())
+                     + f"; the check's assertion fails on {fails} of {len(mine)}")
+    return "\n".join(lines) + "\n"
+
+
+def draws(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(x) for x in text.split(",")]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default="test,null")
+    ap.add_argument("--draws", default="0-2", help="draws to make: '0-7', or '3,4,5'")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args(argv)
+    out = HERE / "twin_check_draws.json"
+    if args.report_only:
+        rows = json.loads(out.read_text())
+    else:
+        work = HERE / ".cache" / "twin_check_draws"
+        ex = make_executor("local", workers=args.workers)
+        rows = []
+        try:
+            for v in args.variants.split(","):
+                for k in draws(args.draws):
+                    rows.append(run_draw(v, k, ex, work))
+                    print(json.dumps(rows[-1]), flush=True)
+        finally:
+            ex.close()
+        # merged into the committed draws: a draw made again replaces its row
+        made = {(r["variant"], r["draw"]) for r in rows}
+        kept = [r for r in (json.loads(out.read_text()) if out.exists() else []) if (r["variant"], r["draw"]) not in made]
+        order = list(VARIANTS)
+        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"]), r["draw"]))
+        out.write_text(json.dumps(rows, indent=1) + "\n")
+    text = report(rows)
+    print(text, end="")
+    if not args.report_only:
+        (HERE / "twin_check_draws.txt").write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
