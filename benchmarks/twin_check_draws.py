@@ -38,6 +38,8 @@ from calib.executors import make_executor  # noqa: E402
 from calib.study import study_from_dict  # noqa: E402
 
 LOADS = (11.96, 19.61, 29.42)
+#: the calibration's trials in the check (4 of them a Latin hypercube)
+BUDGET = 6
 MOISTURES = {m: PAPER_MOISTURES[m] for m in (11.2, 28.2)}
 TEST = {11.2: {"cohesion_pa": 1.5e4, "eta": 0.06}, 28.2: {"cohesion_pa": 2.0e4, "eta": 0.10}}
 HIGH_ETA = {11.2: {"cohesion_pa": 1.5e4, "eta": 0.13}, 28.2: {"cohesion_pa": 2.0e4, "eta": 0.14}}
@@ -57,10 +59,10 @@ def draw(k: int) -> tuple[int, tuple[int, int]]:
     return (0 if k == 0 else 6 * k + 1), (5_000_001 + 10 * k, 5_000_002 + 10 * k)
 
 
-def run_draw(variant: str, k: int, ex, work: Path) -> dict:
+def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET) -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
     seed, labs = draw(k)
-    folder = work / f"{variant}-{k}"
+    folder = work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
     folder.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{folder / 'twin.db'}"
     t0 = time.monotonic()
@@ -69,16 +71,17 @@ def run_draw(variant: str, k: int, ex, work: Path) -> dict:
         base = study_from_dict(study_doc("twin", MOISTURES, {"points": points}, storage, budget=6, seed=seed),
                                base_dir=folder, source="base.yaml")
         write_curves(folder / "curves.csv", [lab_curves(base, params, effect, strength, s, ex) for s in labs])
-    study = study_from_dict(study_doc("twin", MOISTURES, {"curves": "curves.csv"}, storage, budget=6, seed=seed),
+    study = study_from_dict(study_doc("twin", MOISTURES, {"curves": "curves.csv"}, storage, budget=budget, seed=seed),
                             base_dir=folder, source="twin.yaml")
     run_study(study, executor=ex)
     res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1), folder / "diagnosis",
                          executor=ex, say=lambda m: None)
     a = res["answer"]
-    return {"variant": variant, "draw": k, "seed": seed, "lab_seeds": list(labs), "effect": effect,
+    return {"variant": variant if budget == BUDGET else f"{variant}, {budget} trials", "draw": k, "budget": budget, "seed": seed, "lab_seeds": list(labs), "effect": effect,
             "strength": strength, "named": a["effect"], "confirmed": a["confirmed"],
             "not_told_apart_from": a.get("not_told_apart_from", []), "gap_p": res["gap"]["p"],
-            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"], "wall_s": round(time.monotonic() - t0)}
+            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"], "wall_s": round(time.monotonic() - t0),
+            "calibrated": res["calibrated"]}
 
 
 def verdict(r: dict) -> str:
@@ -91,18 +94,28 @@ def verdict(r: dict) -> str:
     return "wrong, not told apart from the truth" if r["effect"] in alike else "wrong"
 
 
+def calibrated_against_truth(r: dict) -> str:
+    """sigma_coh calibrated / true at each moisture (the calibration with the effect withheld), or '-'."""
+    cal = r.get("calibrated")
+    if not cal:
+        return "-"
+    truth = VARIANTS[r["variant"].split(",")[0]][2]
+    return " ".join(f"{cal[str(m)]['cohesion_pa'] / p['cohesion_pa']:.1f}" for m, p in truth.items() if str(m) in cal)
+
+
 def report(rows: list[dict]) -> str:
-    lines = [f"{'variant':16s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
-             f"{'p(top)':>8s} {'gap p':>8s}  verdict"]
+    lines = [f"{'variant':20s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
+             f"{'p(top)':>8s} {'gap p':>8s} {'sigma_coh cal/true':>18s}  verdict"]
     for r in rows:
-        lines.append(f"{r['variant']:16s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
+        lines.append(f"{r['variant']:20s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
                      f"{', '.join(r.get('not_told_apart_from') or []) or '-':28s} {r['top']:28s} {r['top_p']:8.2g} "
-                     f"{r['gap_p']:8.2g}  {verdict(r)}")
+                     f"{r['gap_p']:8.2g} {calibrated_against_truth(r):>18s}  {verdict(r)}")
     lines.append("")
     for v in dict.fromkeys(r["variant"] for r in rows):
         mine = [verdict(r) for r in rows if r["variant"] == v]
         counts = {k: mine.count(k) for k in dict.fromkeys(mine)}
-        fails = sum(x == "wrong" for x in mine) if VARIANTS[v][0] is not None else sum(x != "none" for x in mine)
+        null = next(r["effect"] for r in rows if r["variant"] == v) is None
+        fails = sum(x != "none" for x in mine) if null else sum(x == "wrong" for x in mine)
         lines.append(f"{v}: {len(mine)} draws; " + ", ".join(f"{k} {n}" for k, n in counts.items())
                      + f"; the check's assertion fails on {fails} of {len(mine)}")
     return "\n".join(lines) + "\n"
@@ -120,6 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="test,null")
     ap.add_argument("--draws", default="0-2", help="draws to make: '0-7', or '3,4,5'")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--budget", type=int, default=BUDGET, help="the calibration's trials (the check's: 6)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args(argv)
     out = HERE / "twin_check_draws.json"
@@ -132,7 +146,7 @@ def main(argv=None) -> int:
         try:
             for v in args.variants.split(","):
                 for k in draws(args.draws):
-                    rows.append(run_draw(v, k, ex, work))
+                    rows.append(run_draw(v, k, ex, work, args.budget))
                     print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()
@@ -140,7 +154,7 @@ def main(argv=None) -> int:
         made = {(r["variant"], r["draw"]) for r in rows}
         kept = [r for r in (json.loads(out.read_text()) if out.exists() else []) if (r["variant"], r["draw"]) not in made]
         order = list(VARIANTS)
-        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"]), r["draw"]))
+        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"].split(",")[0]), r.get("budget", BUDGET), r["draw"]))
         out.write_text(json.dumps(rows, indent=1) + "\n")
     text = report(rows)
     print(text, end="")
