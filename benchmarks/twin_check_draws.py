@@ -59,7 +59,7 @@ def draw(k: int) -> tuple[int, tuple[int, int]]:
     return (0 if k == 0 else 6 * k + 1), (5_000_001 + 10 * k, 5_000_002 + 10 * k)
 
 
-def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET) -> dict:
+def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1) -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
     seed, labs = draw(k)
     folder = work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
@@ -74,10 +74,12 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET) -> dict
     study = study_from_dict(study_doc("twin", MOISTURES, {"curves": "curves.csv"}, storage, budget=budget, seed=seed),
                             base_dir=folder, source="twin.yaml")
     run_study(study, executor=ex)
-    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1), folder / "diagnosis",
+    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget),
+                         folder / ("diagnosis" if refit_budget == 1 else f"diagnosis-budget{refit_budget}"),
                          executor=ex, say=lambda m: None)
     a = res["answer"]
-    return {"variant": variant if budget == BUDGET else f"{variant}, {budget} trials", "draw": k, "budget": budget, "seed": seed, "lab_seeds": list(labs), "effect": effect,
+    label = variant + ("" if budget == BUDGET else f", {budget} trials") + ("" if refit_budget == 1 else f", {refit_budget} refit steps")
+    return {"variant": label, "draw": k, "budget": budget, "refit_budget": refit_budget, "seed": seed, "lab_seeds": list(labs), "effect": effect,
             "strength": strength, "named": a["effect"], "confirmed": a["confirmed"],
             "not_told_apart_from": a.get("not_told_apart_from", []), "gap_p": res["gap"]["p"],
             "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"], "wall_s": round(time.monotonic() - t0),
@@ -134,6 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", default="0-2", help="draws to make: '0-7', or '3,4,5'")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--budget", type=int, default=BUDGET, help="the calibration's trials (the check's: 6)")
+    ap.add_argument("--refit-budget", type=int, default=1, help="the diagnosis's refit steps (--budget of calib diagnose; the check's: 1)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args(argv)
     out = HERE / "twin_check_draws.json"
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
         try:
             for v in args.variants.split(","):
                 for k in draws(args.draws):
-                    rows.append(run_draw(v, k, ex, work, args.budget))
+                    rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget))
                     print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()
@@ -154,12 +157,15 @@ def main(argv=None) -> int:
         made = {(r["variant"], r["draw"]) for r in rows}
         kept = [r for r in (json.loads(out.read_text()) if out.exists() else []) if (r["variant"], r["draw"]) not in made]
         order = list(VARIANTS)
-        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"].split(",")[0]), r.get("budget", BUDGET), r["draw"]))
+        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"].split(",")[0]), r.get("budget", BUDGET), r.get("refit_budget", 1), r["draw"]))
         out.write_text(json.dumps(rows, indent=1) + "\n")
     text = report(rows)
     print(text, end="")
     if not args.report_only:
-        (HERE / "twin_check_draws.txt").write_text(text)
+        # the by-hand notes (lines from "#") of the committed file are kept below the new report
+        txt = HERE / "twin_check_draws.txt"
+        notes = [ln for ln in (txt.read_text().splitlines() if txt.exists() else []) if ln.startswith("#")]
+        txt.write_text(text + ("\n" + "\n".join(notes) + "\n" if notes else ""))
     return 0
 
 
