@@ -6,7 +6,8 @@ loads, two lab tests per load as curves, calibrated at smoke fidelity with 6 tri
 curves from the same seeds: another draw. This script makes that draw on purpose, on other seeds (the study's
 backend.seed for its search, diagnosis and fresh samples; two lab seeds), for
 
-* ``test``: the check's own twin (moments on unbonded contacts; sigma_coh 15 / 20 kPa, eta 0.06 / 0.10),
+* ``test``: the check's own twin (moments on unbonded contacts; sigma_coh 15 / 20 kPa, eta 0.06 / 0.10: the
+  check's MOISTURES, PARAMS, LAB_SEEDS and EFFECTS, repeated here; keep them alike),
 * ``high-eta``: the same effect at eta 0.13 / 0.14 (its signature grows with eta),
 * ``null``: the check's null twin (no effect, its parameters),
 * ``null-high-eta``: no effect, at eta 0.13 / 0.14,
@@ -31,13 +32,10 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from calib.calibrator import run_study  # noqa: E402
 from calib.diagnose import Options, diagnose_study  # noqa: E402
-from calib.diagnose.twins import PAPER_MOISTURES, lab_curves, study_doc, write_curves  # noqa: E402
+from calib.diagnose.twins import PAPER_MOISTURES, calibrated_twin  # noqa: E402
 from calib.executors import make_executor  # noqa: E402
-from calib.study import study_from_dict  # noqa: E402
 
-LOADS = (11.96, 19.61, 29.42)
 #: the calibration's trials in the check (4 of them a Latin hypercube)
 BUDGET = 6
 MOISTURES = {m: PAPER_MOISTURES[m] for m in (11.2, 28.2)}
@@ -64,26 +62,27 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
     seed, labs = draw(k)
     folder = work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
     folder.mkdir(parents=True, exist_ok=True)
-    storage = f"sqlite:///{folder / 'twin.db'}"
     t0 = time.monotonic()
-    if not (folder / "curves.csv").exists():
-        points = [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]
-        base = study_from_dict(study_doc("twin", MOISTURES, {"points": points}, storage, budget=6, seed=seed),
-                               base_dir=folder, source="base.yaml")
-        write_curves(folder / "curves.csv", [lab_curves(base, params, effect, strength, s, ex) for s in labs])
-    study = study_from_dict(study_doc("twin", MOISTURES, {"curves": "curves.csv"}, storage, budget=budget, seed=seed),
-                            base_dir=folder, source="twin.yaml")
-    run_study(study, executor=ex)
+    study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget)
     res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget),
                          folder / ("diagnosis" if refit_budget == 1 else f"diagnosis-budget{refit_budget}"),
                          executor=ex, say=lambda m: None)
     a = res["answer"]
-    label = variant + ("" if budget == BUDGET else f", {budget} trials") + ("" if refit_budget == 1 else f", {refit_budget} refit steps")
-    return {"variant": label, "draw": k, "budget": budget, "refit_budget": refit_budget, "seed": seed, "lab_seeds": list(labs), "effect": effect,
-            "strength": strength, "named": a["effect"], "confirmed": a["confirmed"],
-            "not_told_apart_from": a.get("not_told_apart_from", []), "gap_p": res["gap"]["p"],
-            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"], "wall_s": round(time.monotonic() - t0),
-            "calibrated": res["calibrated"]}
+    return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "seed": seed,
+            "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
+            "confirmed": a["confirmed"], "not_told_apart_from": a.get("not_told_apart_from", []),
+            "gap_p": res["gap"]["p"], "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
+            "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"]}
+
+
+def design(r: dict) -> tuple[str, int, int]:
+    """A row's design: variant, calibration trials, refit steps."""
+    return r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1)
+
+
+def label(r: dict) -> str:
+    v, budget, steps = design(r)
+    return v + ("" if budget == BUDGET else f", {budget} trials") + ("" if steps == 1 else f", {steps} refit steps")
 
 
 def verdict(r: dict) -> str:
@@ -101,7 +100,7 @@ def calibrated_against_truth(r: dict) -> str:
     cal = r.get("calibrated")
     if not cal:
         return "-"
-    truth = VARIANTS[r["variant"].split(",")[0]][2]
+    truth = VARIANTS[r["variant"]][2]
     return " ".join(f"{cal[str(m)]['cohesion_pa'] / p['cohesion_pa']:.1f}" for m, p in truth.items() if str(m) in cal)
 
 
@@ -109,16 +108,16 @@ def report(rows: list[dict]) -> str:
     lines = [f"{'variant':20s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
              f"{'p(top)':>8s} {'gap p':>8s} {'sigma_coh cal/true':>18s}  verdict"]
     for r in rows:
-        lines.append(f"{r['variant']:20s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
+        lines.append(f"{label(r):20s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
                      f"{', '.join(r.get('not_told_apart_from') or []) or '-':28s} {r['top']:28s} {r['top_p']:8.2g} "
                      f"{r['gap_p']:8.2g} {calibrated_against_truth(r):>18s}  {verdict(r)}")
     lines.append("")
-    for v in dict.fromkeys(r["variant"] for r in rows):
-        mine = [verdict(r) for r in rows if r["variant"] == v]
+    for des in dict.fromkeys(design(r) for r in rows):
+        same = [r for r in rows if design(r) == des]
+        mine = [verdict(r) for r in same]
         counts = {k: mine.count(k) for k in dict.fromkeys(mine)}
-        null = next(r["effect"] for r in rows if r["variant"] == v) is None
-        fails = sum(x != "none" for x in mine) if null else sum(x == "wrong" for x in mine)
-        lines.append(f"{v}: {len(mine)} draws; " + ", ".join(f"{k} {n}" for k, n in counts.items())
+        fails = sum(x != "none" for x in mine) if VARIANTS[des[0]][0] is None else sum(x == "wrong" for x in mine)
+        lines.append(f"{label(same[0])}: {len(mine)} draws; " + ", ".join(f"{k} {n}" for k, n in counts.items())
                      + f"; the check's assertion fails on {fails} of {len(mine)}")
     return "\n".join(lines) + "\n"
 
@@ -154,10 +153,10 @@ def main(argv=None) -> int:
         finally:
             ex.close()
         # merged into the committed draws: a draw made again replaces its row
-        made = {(r["variant"], r["draw"]) for r in rows}
-        kept = [r for r in (json.loads(out.read_text()) if out.exists() else []) if (r["variant"], r["draw"]) not in made]
+        made = {(design(r), r["draw"]) for r in rows}
+        kept = [r for r in (json.loads(out.read_text()) if out.exists() else []) if (design(r), r["draw"]) not in made]
         order = list(VARIANTS)
-        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"].split(",")[0]), r.get("budget", BUDGET), r.get("refit_budget", 1), r["draw"]))
+        rows = sorted(kept + rows, key=lambda r: (order.index(r["variant"]), *design(r)[1:], r["draw"]))
         out.write_text(json.dumps(rows, indent=1) + "\n")
     text = report(rows)
     print(text, end="")

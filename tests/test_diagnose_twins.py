@@ -11,31 +11,20 @@ from __future__ import annotations
 
 import pytest
 
-from calib.calibrator import run_study
 from calib.diagnose import Options, diagnose_study
-from calib.diagnose.twins import PAPER_MOISTURES, lab_curves, study_doc, write_curves
+from calib.diagnose.twins import PAPER_MOISTURES, calibrated_twin
 from calib.executors import make_executor
-from calib.study import study_from_dict
 
 pytestmark = pytest.mark.slow
 
 MOISTURES = {m: PAPER_MOISTURES[m] for m in (11.2, 28.2)}
-LOADS = (11.96, 19.61, 29.42)
 PARAMS = {11.2: {"cohesion_pa": 1.5e4, "eta": 0.06}, 28.2: {"cohesion_pa": 2.0e4, "eta": 0.10}}
 LAB_SEEDS = (5_000_001, 5_000_002)
 EFFECTS = ("rolling_resistance_unbonded", "bond_reformation", "wall_friction")
 
 
 def diagnosed_twin(tmp_path, effect: str | None, ex) -> dict:
-    storage = f"sqlite:///{tmp_path / 'twin.db'}"
-    points = [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]
-    base = study_from_dict(study_doc("twin", MOISTURES, {"points": points}, storage, budget=6), base_dir=tmp_path,
-                           source="base.yaml")
-    tests = [lab_curves(base, PARAMS, effect, 1.0, seed, ex) for seed in LAB_SEEDS]
-    write_curves(tmp_path / "curves.csv", tests)
-    study = study_from_dict(study_doc("twin", MOISTURES, {"curves": "curves.csv"}, storage, budget=6),
-                            base_dir=tmp_path, source="twin.yaml")
-    run_study(study, executor=ex)
+    study = calibrated_twin(tmp_path, MOISTURES, PARAMS, effect, 1.0, LAB_SEEDS, ex, budget=6)
     return diagnose_study(study, Options(effects=EFFECTS, replicates=3, fresh=1), tmp_path / "diagnosis",
                           executor=ex, say=lambda m: None)
 

@@ -17,13 +17,16 @@ from typing import Any, Mapping
 import numpy as np
 
 from calib import jobs
-from calib.calibrator import deposit_test
+from calib.calibrator import deposit_test, run_study
 from calib.diagnose.library import candidate
 from calib.shear import Packing, ShearResult
+from calib.study import study_from_dict
 
 
 #: three of the paper's moisture contents [%]: particle density [kg/m3], particle friction angle [deg], time step [us]
 PAPER_MOISTURES = {11.2: (1379, 42.2, 4.7), 18.7: (1393, 41.6, 4.8), 28.2: (1410, 37.5, 5.0)}
+#: the paper's three normal loads [kPa]
+PAPER_LOADS_KPA = (11.96, 19.61, 29.42)
 
 
 def study_doc(name: str, moistures: Mapping[float, tuple[float, float, float]], lab: Mapping[str, Any], storage: str,
@@ -122,6 +125,26 @@ def lab_curves(base, params: Mapping[float, Mapping[str, float]], effect: str | 
     return out
 
 
+def calibrated_twin(folder: Path, moistures: Mapping[float, tuple[float, float, float]],
+                    params: Mapping[float, Mapping[str, float]], effect: str | None, strength: float,
+                    lab_seeds, executor, *, seed: int = 0, budget: int = 8):
+    """A twin study in ``folder``, calibrated as a user would: its lab curves (every load of the paper on each of
+    ``lab_seeds``, made at ``params`` with ``effect`` at ``strength``: :func:`lab_curves`), kept in
+    ``folder``/curves.csv and made only where that file is missing, then `calib run` with the effect withheld
+    (``budget`` trials, backend.seed ``seed``; its store is ``folder``/twin.db). Returns the Study."""
+    folder = Path(folder)
+    storage = f"sqlite:///{folder / 'twin.db'}"
+    if not (folder / "curves.csv").exists():
+        points = [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in PAPER_LOADS_KPA]
+        base = study_from_dict(study_doc("twin", moistures, {"points": points}, storage, budget=budget, seed=seed),
+                               base_dir=folder, source="base.yaml")
+        write_curves(folder / "curves.csv", [lab_curves(base, params, effect, strength, s, executor) for s in lab_seeds])
+    study = study_from_dict(study_doc("twin", moistures, {"curves": "curves.csv"}, storage, budget=budget, seed=seed),
+                            base_dir=folder, source="twin.yaml")
+    run_study(study, executor=executor)
+    return study
+
+
 def mean_curves(tests: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
     """The mean curve of each test over repeated lab tests (lists from :func:`lab_curves` on different samples), on
     the first one's displacement grid: a lab that reports only the mean of repeated tests. (Its shape is not the
@@ -156,4 +179,5 @@ def write_curves(path: Path, curves: list[dict[str, Any]] | list[list[dict[str, 
                                + [f"{h:.6f}", f"{tau:.6f}", f"{z:.6f}"])
 
 
-__all__ = ["PAPER_MOISTURES", "lab_curves", "mean_curves", "study_doc", "write_curves"]
+__all__ = ["PAPER_LOADS_KPA", "PAPER_MOISTURES", "calibrated_twin", "lab_curves", "mean_curves", "study_doc",
+           "write_curves"]
