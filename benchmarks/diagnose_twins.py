@@ -159,8 +159,9 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     t1 = time.monotonic()
     # with the repeats' curves the diagnosis counts the lab's samples itself (one per repeat)
     res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, budget=args.budget, refit=args.refit,
-                                        lab_samples=args.lab_samples if args.mean_curve else 0.0),
-                         folder / ("diagnosis" if args.refit == "significant" else f"diagnosis-{args.refit}"),
+                                        search=args.search, lab_samples=args.lab_samples if args.mean_curve else 0.0),
+                         folder / (("diagnosis" if args.refit == "significant" else f"diagnosis-{args.refit}")
+                                   + ("" if args.search == 0 else f"-search{args.search}")),
                          executor=ex, say=lambda m: None)
     t2 = time.monotonic()
     fits = {f["model"]: f for f in res["refits"]}
@@ -211,7 +212,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
     lines = [f"benchmarks/diagnose_twins.py --twins {args.twins} --fidelity {args.fidelity} --yade {args.yade} "
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
-             + f" --budget {args.budget} --refit {args.refit}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
+             + f" --budget {args.budget} --search {args.search} --refit {args.refit}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
              + (" --stored-only" if args.stored_only else "")
              + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
@@ -352,6 +353,8 @@ def main() -> None:
                          "2 x --lab-samples seeds, so the twins are not independent draws of the sample noise")
     ap.add_argument("--budget", type=int, default=Options().budget,
                     help="refit steps per refitted model (calib diagnose --budget)")
+    ap.add_argument("--search", type=int, default=Options().search,
+                    help="search rounds per refitted model (calib diagnose --search)")
     ap.add_argument("--refit", default=Options().refit, help="calib diagnose --refit: significant or all")
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices, in this order")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))

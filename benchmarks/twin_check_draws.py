@@ -57,32 +57,43 @@ def draw(k: int) -> tuple[int, tuple[int, int]]:
     return (0 if k == 0 else 6 * k + 1), (5_000_001 + 10 * k, 5_000_002 + 10 * k)
 
 
-def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1) -> dict:
+def draw_folder(work: Path, variant: str, k: int, budget: int = BUDGET) -> Path:
+    """Where draw ``k`` of ``variant`` (calibrated with ``budget`` trials) keeps its store."""
+    return work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
+
+
+def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0) -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
     seed, labs = draw(k)
-    folder = work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
+    folder = draw_folder(work, variant, k, budget)
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget)
-    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget),
-                         folder / ("diagnosis" if refit_budget == 1 else f"diagnosis-budget{refit_budget}"),
+    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget, search=search),
+                         folder / ("diagnosis" + ("" if refit_budget == 1 else f"-budget{refit_budget}")
+                                   + ("" if search == 0 else f"-search{search}")),
                          executor=ex, say=lambda m: None)
     a = res["answer"]
-    return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "seed": seed,
+    refit = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
+    return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search, "seed": seed,
             "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
             "confirmed": a["confirmed"], "not_told_apart_from": a.get("not_told_apart_from", []),
             "gap_p": res["gap"]["p"], "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
-            "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"]}
+            "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"],
+            "true_refit": {"chi2_gain": refit.get("chi2_gain"), "fresh_chi2_gain": refit.get("fresh_chi2_gain"),
+                           "params": refit.get("params")} if refit else None,
+            "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
 
 
-def design(r: dict) -> tuple[str, int, int]:
-    """A row's design: variant, calibration trials, refit steps."""
-    return r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1)
+def design(r: dict) -> tuple[str, int, int, int]:
+    """A row's design: variant, calibration trials, refit steps, search rounds."""
+    return r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1), r.get("search", 0)
 
 
 def label(r: dict) -> str:
-    v, budget, steps = design(r)
-    return v + ("" if budget == BUDGET else f", {budget} trials") + ("" if steps == 1 else f", {steps} refit steps")
+    v, budget, steps, rounds = design(r)
+    return (v + ("" if budget == BUDGET else f", {budget} trials") + ("" if steps == 1 else f", {steps} refit steps")
+            + ("" if rounds == 0 else f", search {rounds}"))
 
 
 def verdict(r: dict) -> str:
@@ -136,7 +147,12 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--budget", type=int, default=BUDGET, help="the calibration's trials (the check's: 6)")
     ap.add_argument("--refit-budget", type=int, default=1, help="the diagnosis's refit steps (--budget of calib diagnose; the check's: 1)")
+    ap.add_argument("--search", type=int, default=0, help="the diagnosis's search rounds (--search of calib diagnose)")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--rediagnose", action="store_true",
+                    help="diagnose every committed draw whose store is under benchmarks/.cache again from its stored "
+                         "runs (after a change to the analysis), the others kept as they are; --variants and --draws "
+                         "are ignored")
     args = ap.parse_args(argv)
     out = HERE / "twin_check_draws.json"
     if args.report_only:
@@ -146,10 +162,20 @@ def main(argv=None) -> int:
         ex = make_executor("local", workers=args.workers)
         rows = []
         try:
-            for v in args.variants.split(","):
-                for k in draws(args.draws):
-                    rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget))
-                    print(json.dumps(rows[-1]), flush=True)
+            if args.rediagnose:
+                for r in json.loads(out.read_text()) if out.exists() else []:
+                    v, budget, steps, rounds = design(r)
+                    if (draw_folder(work, v, r["draw"], budget) / "twin.db").exists():
+                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds),
+                                         wall_s=r["wall_s"]))  # the time of the live run that made its runs
+                        print(json.dumps(rows[-1]), flush=True)
+                    else:
+                        print(f"kept as it was (no store): {label(r)} draw {r['draw']}", flush=True)
+            else:
+                for v in args.variants.split(","):
+                    for k in draws(args.draws):
+                        rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search))
+                        print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()
         # merged into the committed draws: a draw made again replaces its row

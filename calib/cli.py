@@ -17,6 +17,9 @@ from typing import Sequence
 
 from calib.errors import CalibError, StudyError
 
+#: `calib diagnose --search`'s default (calib.diagnose.Options.search: the same number, checked by the tests)
+DIAGNOSE_SEARCH_ROUNDS = 0
+
 log = logging.getLogger("calib")
 
 EXIT_ERROR = 1
@@ -217,7 +220,7 @@ def cmd_diagnose(args) -> int:
     if args.effects is not None:
         effects = tuple(e.strip() for e in args.effects.split(",") if e.strip())
     opts = Options(effects=effects, replicates=args.replicates, fresh=args.fresh, budget=args.refit_budget,
-                   lab_cv_pct=args.lab_cv, lab_samples=args.lab_samples, refit=args.refit)
+                   search=DIAGNOSE_SEARCH_ROUNDS if args.search is None else args.search, lab_cv_pct=args.lab_cv, lab_samples=args.lab_samples, refit=args.refit)
     check_options(study, opts)  # bad options are refused before the store is opened
     probe, _ = open_results(study)  # read-only: no store, a changed spec or no study is refused before any work
     probe.close()
@@ -419,6 +422,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--fresh", type=int, default=2, help="further fresh samples for the refits' held-out check (default 2)")
     sp.add_argument("--budget", type=int, default=1, dest="refit_budget",
                     help="refit steps per refitted model (default 1; 0: screening only)")
+    sp.add_argument("--search", type=int, default=None, metavar="ROUNDS",
+                    help=f"then recalibrate every refitted model, the base model too, with ROUNDS rounds of the tau "
+                         f"surrogate's search per moisture, and confirm at each moisture's best point "
+                         f"(default {DIAGNOSE_SEARCH_ROUNDS}; 0: the refit steps alone)")
     sp.add_argument("--refit", default="significant", metavar="WHICH",
                     help="significant (default): refit the screening's top candidate and the next significant ones; "
                          "all: refit every candidate with its own sensitivities and name by the refits alone "

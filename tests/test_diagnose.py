@@ -180,6 +180,38 @@ def test_two_confirmed_candidates_that_fit_alike_are_reported_as_not_told_apart(
     assert ("not told apart from b" in why) is bool(alike)
 
 
+def test_two_rivals_far_apart_differ_by_chance_by_twice_their_distance():
+    # Vuong's statistic in closed form: y = lab + noise, two fits m_a, m_b; X2_b - X2_a has the standard deviation
+    # 2 |m_a - m_b| where both are equally far from the truth. Checked on draws, and on two rivals whose X2 differ
+    # by 4.75 (beyond CONFIRM_GAIN) at a distance of 6.4 standard errors: not told apart.
+    from calib.diagnose import analysis
+
+    lay = st.Layout(np.zeros(3, int), np.zeros(3), np.array(LOADS), (st.TAU,) * 3, np.full(3, 10.0), np.zeros(3))
+
+    def fit(offsets):
+        return {"tau_kpa": list(10.0 + np.asarray(offsets, float)), "se": [1.0] * 3}
+
+    a, b = fit([2.0, -2.0, 0.0]), fit([-2.5, 2.5, 0.5])
+    diff, sd = analysis.rival_difference(a, b, lay)
+    assert diff == pytest.approx(12.75 - 8.0) and sd == pytest.approx(2.0 * np.sqrt(4.5 ** 2 + 4.5 ** 2 + 0.5 ** 2))
+    rng = np.random.default_rng(5)
+    truth_a, truth_b = np.array([1.0, -1.0, 0.0]), np.array([-1.0, 1.0, 0.0])  # the truth halfway: 10 + 0
+    diffs = []
+    for _ in range(4000):
+        y = rng.standard_normal(3)
+        diffs.append(np.sum((y - truth_b) ** 2) - np.sum((y - truth_a) ** 2))
+    assert np.mean(diffs) == pytest.approx(0.0, abs=0.15)
+    assert np.std(diffs) == pytest.approx(analysis.rival_difference(fit(truth_a), fit(truth_b), lay)[1], rel=0.05)
+    base = {"model": "base", "in_sample": {"tau_kpa": [17.0] * 3, "se": [1.0] * 3, "deviance": 147.0, "mean_error_pct": 70.0},
+            "fresh": None}
+    refits = [base, {"model": "a", "in_sample": dict(a, deviance=8.0, mean_error_pct=1.0), "fresh": None},
+              {"model": "b", "in_sample": dict(b, deviance=12.75, mean_error_pct=1.0), "fresh": None}]
+    ranking = [{"effect": e, "significant": True, "score_stat": 12.0, "p": 0.0005, "strength": 1.0, "unit": "on",
+                "interval": [0.5, 1.5]} for e in ("a", "b")]
+    effect, confirmed, alike, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
+    assert effect == "a" and alike == ["b"], why
+
+
 @pytest.mark.parametrize("in_chi2,every,named", [(30.0, False, None), (30.0, True, "a"), (44.0, True, None)])
 def test_with_every_candidate_refitted_the_refit_alone_names_at_the_bonferroni_price(in_chi2, every, named):
     # a candidate the screening did not find significant: named only where every candidate is refitted, and then
@@ -290,6 +322,30 @@ def test_the_secant_update_answers_the_step_taken_and_keeps_the_other_directions
     assert np.array_equal(new[3:], J[3:])
 
 
+def test_the_search_judges_a_point_by_its_moistures_x2_with_a_fixed_yardstick():
+    from calib.diagnose import search
+
+    lay = st.Layout(np.repeat([0, 1], 3), np.repeat([11.2, 28.2], 3), np.tile(LOADS, 2), (st.TAU,) * 6,
+                    np.array([10.0, 12.0, 14.0, 20.0, 22.0, 24.0]), np.zeros(6))
+    Y = np.array([[11.0, 11.0], [12.0, 12.0], [13.0, 15.0], [20.0, 20.0], [22.0, 22.0], [24.0, np.nan]])
+    se = np.full(6, 0.5)
+    x2 = search.block_chi2(Y, lay, se)
+    assert x2[0] == pytest.approx((1.0 / 0.5) ** 2 + 0.0 + 0.0)  # the means 11, 12, 14 against 10, 12, 14
+    assert x2[1] == pytest.approx(0.0)  # a point with one sample of two: its mean is told
+    Y[5] = np.nan
+    assert np.isnan(search.block_chi2(Y, lay, se)[1])  # a point without a run: the moisture is not judged
+    cases = [type("Case", (), {"moisture_pct": m})() for m in (11.2, 28.2)]
+    p1 = {11.2: {"cohesion_pa": 1e4, "eta": 0.1}, 28.2: {"cohesion_pa": 2e4, "eta": 0.2}}
+    p2 = {11.2: {"cohesion_pa": 3e4, "eta": 0.1}, 28.2: {"cohesion_pa": 2e4, "eta": 0.2}}
+    good = np.array([[10.0, 10.0], [12.0, 12.0], [14.0, 14.0], [20.0, 20.0], [22.0, 22.0], [24.0, 24.0]])
+    points = search.told([(Y, p1), (good, p2), (good, p1)], cases, ["cohesion_pa", "eta"], lay, se)
+    assert [q.values for q in points[0]] == [(1e4, 0.1), (3e4, 0.1)]  # p1 once: a point told twice is told once
+    assert [q.values for q in points[1]] == [(2e4, 0.2)]  # 28.2 %: incomplete in the first set, then p2 (= p1)
+    assert points[0][0].tau_kpa == (11.0, 12.0, 14.0) and points[0][0].tau_se_kpa[2] == pytest.approx(1.0)
+    best = search.best(cases, ["cohesion_pa", "eta"], points, p1)
+    assert best[11.2]["cohesion_pa"] == 3e4 and best[28.2] == p1[28.2]
+
+
 # --------------------------------------------------------------------------- twins of the analytic double
 
 
@@ -382,6 +438,29 @@ def test_a_switch_is_refitted_with_its_own_sensitivities(tmp_path):
     with TrialStore(study.storage_url, create=False) as store:
         labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
     assert {"dc:rolling_resistance_unbonded:cohesion_pa", "dc:rolling_resistance_unbonded:eta"} <= labels
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_the_search_recalibrates_a_switch_that_one_step_leaves_short(tmp_path):
+    """One Gauss-Newton step with the switch's own sensitivities stops near eta 0.15 where the twin has 0.12
+    (the test above); the search from the switch's runs so far lands at the twin's eta, and the base model is
+    searched the same number of rounds from its own runs."""
+    study = calibrated_twin(tmp_path, 0.0, moments_unbonded=True)
+    res = diagnose_study(study, Options(effects=("rolling_resistance_unbonded",), replicates=4, budget=1, search=5,
+                                        lab_samples=LAB_SAMPLES), tmp_path / "d",
+                         executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    fits = {f["model"]: f for f in res["refits"]}
+    fit = fits["rolling_resistance_unbonded"]
+    assert fit["label"] == "refit:rolling_resistance_unbonded:best" and fits["base"]["label"] == "refit:base:best"
+    for m, (c, eta) in TRUE.items():
+        assert fit["params"][str(m)]["eta"] == pytest.approx(eta, abs=0.01)
+    assert fit["in_sample"]["mean_error_pct"] < 0.4 * fits["base"]["in_sample"]["mean_error_pct"]
+    assert fit["fresh"] is not None and fits["base"]["fresh"] is not None  # the best points ran on the fresh samples
+    assert res["answer"]["effect"] == "rolling_resistance_unbonded" and res["answer"]["confirmed"] is True
+    with TrialStore(study.storage_url, create=False) as store:
+        labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
+    for model in ("base", "rolling_resistance_unbonded"):
+        assert {f"search:{model}:{r}" for r in range(1, 6)} <= labels
 
 
 @pytest.mark.usefixtures("analytic_backend")
@@ -483,6 +562,7 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path):
         (("--effects", "wall_friction,wall_friction"), ["wall_friction named more than once"]),
         (("--effects", "consolidation_cohesion"), ["backend 'analytic' cannot model 'consolidation_cohesion'"]),
         (("--budget", "-1"), ["--budget -1"]),
+        (("--search", "-2"), ["--search -2", ">= 0"]),
         (("--refit", "everything"), ["--refit everything", "significant, all"]),
         (("--lab-cv", "nan"), ["--lab-cv"]),
         (("-o", str(tmp_path / "no" / "such")), ["-o", "does not exist"]),

@@ -13,7 +13,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
+from calib.diagnose.library import candidate
 from calib.diagnose.runner import Diagnoser, Options, check_options
+from calib.diagnose.search import SPREAD
 
 #: at most this many Gauss-Newton steps re-tune the base model before the screening
 MAX_CENTER_STEPS = 3
@@ -24,6 +26,43 @@ def default_out_dir(study) -> Path:
     if study.path is not None:
         return Path(study.path).parent / f"{Path(study.path).stem}-diagnosis"
     return Path.cwd() / f"{study.name}-diagnosis"
+
+
+def _search(d, scr, name: str, strength: float, sets, start, planned) -> dict[float, dict[str, float]]:
+    """The recalibration of model ``name`` (:mod:`calib.diagnose.search`): a Latin hypercube of SPREAD points and
+    ``d.opts.search`` rounds of the tau surrogate on the K samples, told the model's runs so far (``sets``,
+    appended to), then every moisture's best point on the K and
+    the H fresh samples too (label "refit:<name>:best"); returns those points."""
+    import zlib
+
+    from calib.diagnose import analysis, search
+
+    lay, se = scr.data.lay, scr.base.se
+    names = [dim.name for dim in d.study.parameters.dimensions]
+    seed = d.study.optimizer.seed + zlib.crc32(name.encode())
+
+    def points():
+        data = analysis.collect(d, planned, lay)
+        return search.told([(data.values[lbl], p) for lbl, p in sets if lbl in data.values], d.cases, names, lay, se)
+
+    cand = None if name == "base" else candidate(name)
+    for i, spread in enumerate(search.spread(d.study.parameters, d.cases, start, seed), start=1):
+        jobs = d.set_jobs(f"spread:{name}:{i}", spread, cand, strength)
+        planned += jobs
+        d.execute(jobs, f"search {name}: spread point {i}")
+        sets.append((f"spread:{name}:{i}", spread))
+    params = start
+    for r in range(1, d.opts.search + 1):
+        params = search.propose(d.study.parameters, d.cases, points(), lay, d.study.objective, params, r, seed)
+        jobs = d.set_jobs(f"search:{name}:{r}", params, cand, strength)
+        planned += jobs
+        d.execute(jobs, f"search {name} round {r}")
+        sets.append((f"search:{name}:{r}", params))
+    final = search.best(d.cases, names, points(), start)
+    jobs = d.refit_jobs(name, "best", final, strength)
+    planned += jobs
+    d.execute(jobs, f"refit {name} at its best points")
+    return final
 
 
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
@@ -50,7 +89,8 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         ndim = len(study.parameters.dimensions)
         every = opts.refit == "all"  # every candidate refitted with its own sensitivities
         top = len(d.candidates) if every else min(opts.top, len(d.candidates))
-        refit_runs = ((1 + top) * opts.budget * (k + h) * loads + top * ndim * per_set) if opts.budget else 0  # at most
+        searched = ((opts.search + SPREAD) * per_set + (k + h) * loads) if opts.search else 0  # per model
+        refit_runs = ((1 + top) * (opts.budget * (k + h) * loads + searched) + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
@@ -74,11 +114,13 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                              f"or give the lab's own scatter with --lab-cv PCT")
         center, center_params = "base", {c.moisture_pct: d.params(c) for c in d.cases}
         current = analysis.deviance_of(data, center)
+        centers = []  # every re-tuning step's set (label, parameters by moisture), kept or not
         for i in range(1, MAX_CENTER_STEPS + 1):
             nxt = analysis.center_step(d, data, J, center, center_params)
             jobs = d.set_jobs(f"center:{i}", nxt)
             planned += jobs
             d.execute(jobs, f"re-tuning step {i}")
+            centers.append((f"center:{i}", nxt))
             data, _ = analysis.sensitivities(d, planned)
             dev = analysis.deviance_of(data, f"center:{i}")
             say(f"  re-tuning step {i}: deviance {current:.1f} -> {dev:.1f}" + ("" if dev < current else " (not kept)"))
@@ -101,22 +143,35 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 rank = next((r for r in ranks if r.name == name), None)
                 strength = 0.0 if rank is None else analysis.refit_strength(rank)
                 J = scr.J
+                # the runs this model has made on the K samples so far (label, parameters by moisture): the search's
+                # first points
+                if name == "base":
+                    sets = [("base", {c.moisture_pct: d.params(c) for c in d.cases})] + d.step_sets("d") + centers
+                else:
+                    c = candidate(name)
+                    sets = [(f"probe:{name}", center_params)] if strength == c.probe else []
                 # the candidate's own sensitivities where its refit can name it (a significant candidate)
                 if rank is not None and (every or rank.profile.p_value < scr.threshold_p):
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")
                     J = analysis.candidate_jacobian(d, scr, name, strength, planned)
+                    if strength == candidate(name).probe:
+                        sets += d.step_sets(f"dc:{name}", center_params)
                 params = analysis.refit_point(d, scr, name, strength, J)
                 previous = center_params
                 for step in range(1, opts.budget + 1):
                     jobs = d.refit_jobs(name, step, params, strength)
                     planned += jobs
                     d.execute(jobs, f"refit {name} step {step}")
+                    sets.append((f"refit:{name}:{step}", params))
                     if step < opts.budget:
                         nxt, J = analysis.next_point(d, scr, name, step, params, strength, planned, J, previous)
                         previous, params = params, nxt
-                refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned))
+                label = f"refit:{name}:{opts.budget}"
+                if opts.search > 0:
+                    params, label = _search(d, scr, name, strength, sets, params, planned), f"refit:{name}:best"
+                refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned, label))
         result = analysis.summarise(d, scr, refits, planned)
         result["failed_runs"] = len(d.failures())
         out.mkdir(exist_ok=True)

@@ -544,16 +544,61 @@ def refit_gains(refits: list[dict[str, Any]], lay: st.Layout) -> None:
                 f[key] = both[0] - both[1]
 
 
-def not_told_apart(effect: str, gains: dict[str, float], held: dict[str, float | None]) -> list[str]:
+#: two confirmed candidates are told apart when their X2 differ by more than this many standard deviations of the
+#: difference (:func:`rival_difference`): two-sided, 5 %
+TOLD_APART_Z = float(sps.norm.ppf(0.975))
+
+
+def rival_difference(fa: dict[str, Any], fb: dict[str, Any], lay: st.Layout) -> tuple[float, float] | None:
+    """(X2 of fit ``fb`` less X2 of fit ``fa``, both on one yardstick (:func:`common_chi2`), and that difference's
+    standard deviation were the two models equally close to the truth), from two fits on the same samples.
+
+    Two models fitted to the same data, neither nested in the other (Vuong's test): with y the whitened data and
+    m_a, m_b the two fits' whitened means, X2_b - X2_a = 2 (m_a - m_b) . (y - (m_a + m_b) / 2), whose standard
+    deviation under y's unit scatter is 2 |m_a - m_b|. Two near twins that both move the model far from the base
+    model (the two switches acting on unbonded contacts) differ by a large X2 from the scatter alone: a fixed
+    margin would tell them apart by chance."""
+    both = common_chi2(fa, fb, lay)
+    if both is None:
+        return None
+
+    def arr(f, key):
+        return np.array([np.nan if v is None else v for v in f[key]], float)
+
+    ma, mb = arr(fa, "tau_kpa"), arr(fb, "tau_kpa")
+    common = np.sqrt((arr(fa, "se") ** 2 + arr(fb, "se") ** 2) / 2.0)
+    ok = np.isfinite(ma) & np.isfinite(mb) & np.isfinite(common) & (common > 0)
+    dist2 = 0.0
+    for rows in lay.blocks:
+        rows = rows[ok[rows]]
+        if rows.size:
+            w, _ = st.whitener(lay, rows, common)
+            dist2 += float(np.sum(w(ma[rows] - mb[rows]) ** 2))
+    return both[1] - both[0], 2.0 * math.sqrt(dist2)
+
+
+def not_told_apart(effect: str, gains: dict[str, float], held: dict[str, float | None],
+                   fits: dict[str, dict[str, Any]] | None = None, lay: st.Layout | None = None) -> list[str]:
     """The other confirmed candidates (``gains``: their refits' X2 gains in sample; ``held``: on the fresh
-    samples) that the named ``effect`` is not told apart from: its in-sample gain beats theirs by no more than
-    CONFIRM_GAIN (two models of one strength each fitted to the same runs: the same price the effect pays against
-    the base model), or the fresh samples gain at least as much from theirs. Both then explain the gap, and these
-    data cannot say which (the two switches acting on unbonded contacts, whose signatures have a cosine near 0.9,
-    are the usual pair)."""
+    samples; ``fits``: their refits' in-sample fits) that the named ``effect`` is not told apart from: its in-sample
+    X2 beats theirs by no more than CONFIRM_GAIN (two models of one strength each fitted to the same runs: the same
+    price the effect pays against the base model) nor by more than TOLD_APART_Z standard deviations of the
+    difference (:func:`rival_difference`), or the fresh samples gain at least as much from theirs. Both then explain
+    the gap, and these data cannot say which (the two switches acting on unbonded contacts, whose signatures have a
+    cosine near 0.9, are the usual pair)."""
     mine, mine_held = gains[effect], held.get(effect)
-    return sorted(k for k, g in gains.items() if k != effect and (
-        mine - g <= CONFIRM_GAIN or (mine_held is not None and held.get(k) is not None and held[k] >= mine_held)))
+    out = []
+    for k, g in gains.items():
+        if k == effect:
+            continue
+        margin = CONFIRM_GAIN
+        if fits is not None and lay is not None and effect in fits and k in fits:
+            diff = rival_difference(fits[effect], fits[k], lay)
+            if diff is not None:
+                margin = max(margin, TOLD_APART_Z * diff[1])
+        if mine - g <= margin or (mine_held is not None and held.get(k) is not None and held[k] >= mine_held):
+            out.append(k)
+    return sorted(out)
 
 
 def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.Layout,
@@ -622,11 +667,13 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
         if len(gains) > 1:
             why += (f"; of the {'candidates' if every else 'significant candidates'} refitted (X2 lower by {table()}) "
                     f"its refit fits best")
-        alike = not_told_apart(effect, passed, held)
+        fits = {f["model"]: f["in_sample"] for f in refits if f["model"] in passed and f.get("in_sample")}
+        alike = not_told_apart(effect, passed, held, fits, lay)
         if alike:
-            why += (f"; but not told apart from {', '.join(alike)}, whose refit also confirms (its X2 gain within "
-                    f"{CONFIRM_GAIN:.2f} of this one's in sample, or at least as large on the fresh samples): both "
-                    f"explain the gap and these data cannot say which")
+            why += (f"; but not told apart from {', '.join(alike)}, whose refit also confirms (its X2 within "
+                    f"{CONFIRM_GAIN:.2f} or {TOLD_APART_Z:.2f} standard deviations of the difference of this one's in "
+                    f"sample, or its gain at least as large on the fresh samples): both explain the gap and these data "
+                    f"cannot say which")
         return effect, True, alike, why
     if gains:
         best = max(gains, key=gains.get)
@@ -641,10 +688,13 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
                                   f"refit runs failed)")
 
 
-def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no: int, planned) -> dict[str, Any]:
+def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no: int, planned,
+                  label: str | None = None) -> dict[str, Any]:
+    """The refit of model ``name`` at ``params``: its runs ``label`` (default: those of step ``step_no``) on the K
+    and the H fresh samples against the lab, and the leave-one-load-out prediction."""
     lay = scr.data.lay
     data = collect(d, planned, lay)
-    label = f"refit:{name}:{step_no}"
+    label = label or f"refit:{name}:{step_no}"
     Y, F = data.values.get(label), data.fresh_values.get(label)
     if name == "base":
         lolo = st.leave_one_load_out(data.values[scr.center], None, 1.0, scr.J, lay, 0, 0)
@@ -655,7 +705,7 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
                                      fixed=1.0 if c.kind == "switch" else None)
     tau = lay.rows(st.TAU) & np.isfinite(lolo)
     return {
-        "model": name, "strength": strength, "step": step_no,
+        "model": name, "strength": strength, "step": step_no, "label": label,
         "params": {str(k): v for k, v in params.items()},
         "in_sample": _fit_stats(Y, lay),
         # the fresh samples are too few to estimate their own scatter (H may be 1): the K samples' scatter
@@ -665,5 +715,5 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     }
 
 
-__all__ = ["Screening", "answer", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
+__all__ = ["Screening", "answer", "rival_difference", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
            "refit_gains", "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]

@@ -21,7 +21,13 @@ whichever command ran it):
    re-tuned point with the candidate at its probe strength ("dc:<effect>:<name>",
    K samples): with moments on unbonded contacts, say, tau answers eta
    several times more strongly than in the base model, and a step with the
-   base model's sensitivities overshoots.
+   base model's sensitivities overshoots;
+5. *search* (``search`` > 0), for every refitted model, the base model too: a
+   Latin hypercube of every moisture's parameters ("spread:<model>:<i>") and
+   ``search`` rounds of the tau surrogate told the model's runs so far
+   ("search:<model>:<round>"), on the K samples; then each moisture's best
+   point on the K and the H fresh samples ("refit:<model>:best"), which the
+   answer reads instead of the last step (:mod:`calib.diagnose.search`).
 
 The analysis (:func:`calib.diagnose.analysis.analyse`) needs only the stored
 results, so an interrupted diagnosis continues where it stopped.
@@ -66,6 +72,9 @@ class Options:
     replicates: int = 4  # diagnosis samples per moisture content (K)
     fresh: int = 2  # further fresh samples for the refit's held-out check (H)
     budget: int = 1  # refit steps per refitted model
+    #: > 0: then recalibrate every refitted model with its effect on, this many rounds of a GP search per moisture
+    #: (:mod:`calib.diagnose.search`), and confirm at each moisture's best point
+    search: int = 0
     top: int = 3  # refit at most this many candidates (the top one, and the next ones where significant too)
     #: "significant": refit the screening's top candidates (``top``); "all": refit every candidate with its own
     #: sensitivities and name by the refits' likelihood-ratio test alone (the screening only orders them)
@@ -99,6 +108,8 @@ def check_options(study: Study, opts: Options) -> list[Candidate]:
         raise StudyError(f"--fresh {opts.fresh}: must be >= 0")
     if opts.refit not in REFIT_MODES:
         raise StudyError(f"--refit {opts.refit}: must be one of {', '.join(REFIT_MODES)}")
+    if opts.search < 0:
+        raise StudyError(f"--search {opts.search}: must be >= 0 (0: the refit's Gauss-Newton steps alone)")
     if opts.budget < 0:
         raise StudyError(f"--budget {opts.budget}: must be >= 0 (0: screening only)")
     if not (0 <= opts.lab_cv_pct < 100 and math.isfinite(opts.lab_cv_pct)):
@@ -204,6 +215,14 @@ class Diagnoser:
             out.append((d.name, q, h))
         return out
 
+    def step_sets(self, prefix: str, origin: Mapping[float, Mapping[str, float]] | None = None
+                  ) -> list[tuple[str, dict[float, dict[str, float]]]]:
+        """The sets of :meth:`steps` from ``origin`` (default: the calibrated parameters), as (label
+        "<prefix>:<parameter>", the parameters of every moisture)."""
+        by = {c.moisture_pct: self.steps(c, None if origin is None else origin[c.moisture_pct]) for c in self.cases}
+        return [(f"{prefix}:{d.name}", {m: s[k][1] for m, s in by.items()})
+                for k, d in enumerate(self.study.parameters.dimensions)]
+
     def sensitivity_jobs(self) -> list[Job]:
         """The calibrated parameters ("base") and each searched parameter stepped ("d:<name>"), on the K samples."""
         seeds, _ = self.seeds()
@@ -236,7 +255,7 @@ class Diagnoser:
                 for case in self.cases for n, q, _ in self.steps(case, params[case.moisture_pct])
                 for seed in seeds for pt in case.points]
 
-    def refit_jobs(self, name: str, step: int, params: Mapping[float, Mapping[str, float]], strength: float) -> list[Job]:
+    def refit_jobs(self, name: str, step: int | str, params: Mapping[float, Mapping[str, float]], strength: float) -> list[Job]:
         cand = None if name == "base" else candidate(name)
         return self.set_jobs(f"refit:{name}:{step}", params, cand, strength, fresh=True)
 
