@@ -210,6 +210,16 @@ def test_two_rivals_far_apart_differ_by_chance_by_twice_their_distance():
                 "interval": [0.5, 1.5]} for e in ("a", "b")]
     effect, confirmed, alike, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
     assert effect == "a" and alike == ["b"], why
+    # gains are measured against the base model on each pair's own yardstick: b, whose runs scatter three times as
+    # much, gains 28.5 against a's 145, yet compared directly the two fit alike (X2 0.4 against 0.9)
+    a2 = {"tau_kpa": [11.0, 9.0, 10.0], "se": [1.0] * 3, "deviance": 2.0, "mean_error_pct": 1.0}
+    b2 = {"tau_kpa": [11.5, 8.5, 10.0], "se": [3.0] * 3, "deviance": 4.5, "mean_error_pct": 1.0}
+    refits = [{"model": "base", "in_sample": {"tau_kpa": [17.0] * 3, "se": [1.0] * 3, "deviance": 147.0,
+                                              "mean_error_pct": 70.0}, "fresh": None},
+              {"model": "a", "in_sample": a2, "fresh": None}, {"model": "b", "in_sample": b2, "fresh": None}]
+    effect, confirmed, alike, why = analysis.answer(ranking, refits, lay, 0.05 / 8)
+    assert refits[1]["chi2_gain"] == pytest.approx(145.0) and refits[2]["chi2_gain"] == pytest.approx(28.5)
+    assert effect == "a" and alike == ["b"], why
 
 
 @pytest.mark.parametrize("in_chi2,every,named", [(30.0, False, None), (30.0, True, "a"), (44.0, True, None)])

@@ -581,9 +581,12 @@ def not_told_apart(effect: str, gains: dict[str, float], held: dict[str, float |
                    fits: dict[str, dict[str, Any]] | None = None, lay: st.Layout | None = None) -> list[str]:
     """The other confirmed candidates (``gains``: their refits' X2 gains in sample; ``held``: on the fresh
     samples; ``fits``: their refits' in-sample fits) that the named ``effect`` is not told apart from: its in-sample
-    X2 beats theirs by no more than CONFIRM_GAIN (two models of one strength each fitted to the same runs: the same
-    price the effect pays against the base model) nor by more than TOLD_APART_Z standard deviations of the
-    difference (:func:`rival_difference`), or the fresh samples gain at least as much from theirs. Both then explain
+    X2 beats theirs, the two compared directly on one yardstick (:func:`rival_difference`; without ``fits``, their
+    gains against the base model), by no more than CONFIRM_GAIN (two models of one strength each fitted to the
+    same runs: the same price the effect pays against the base model) nor by more than TOLD_APART_Z standard
+    deviations of the difference, or the fresh samples gain at least as much from theirs. Each gain is measured
+    against the base model on a yardstick of its own pair (:func:`common_chi2`), and two refits whose standard
+    errors differ (tau's scale with its mean) can rank one way by their gains and the other way directly. Both then explain
     the gap, and these data cannot say which (the two switches acting on unbonded contacts, whose signatures have a
     cosine near 0.9, are the usual pair)."""
     mine, mine_held = gains[effect], held.get(effect)
@@ -591,12 +594,12 @@ def not_told_apart(effect: str, gains: dict[str, float], held: dict[str, float |
     for k, g in gains.items():
         if k == effect:
             continue
-        margin = CONFIRM_GAIN
+        diff = None
         if fits is not None and lay is not None and effect in fits and k in fits:
             diff = rival_difference(fits[effect], fits[k], lay)
-            if diff is not None:
-                margin = max(margin, TOLD_APART_Z * diff[1])
-        if mine - g <= margin or (mine_held is not None and held.get(k) is not None and held[k] >= mine_held):
+        # the two refits compared directly, on their own yardstick, where their fits are given; else their gains
+        close = (mine - g <= CONFIRM_GAIN if diff is None else diff[0] <= max(CONFIRM_GAIN, TOLD_APART_Z * diff[1]))
+        if close or (mine_held is not None and held.get(k) is not None and held[k] >= mine_held):
             out.append(k)
     return sorted(out)
 
@@ -670,10 +673,10 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
         fits = {f["model"]: f["in_sample"] for f in refits if f["model"] in passed and f.get("in_sample")}
         alike = not_told_apart(effect, passed, held, fits, lay)
         if alike:
-            why += (f"; but not told apart from {', '.join(alike)}, whose refit also confirms (its X2 within "
-                    f"{CONFIRM_GAIN:.2f} or {TOLD_APART_Z:.2f} standard deviations of the difference of this one's in "
-                    f"sample, or its gain at least as large on the fresh samples): both explain the gap and these data "
-                    f"cannot say which")
+            why += (f"; but not told apart from {', '.join(alike)}, whose refit also confirms (its X2, compared "
+                    f"directly, within {CONFIRM_GAIN:.2f} or {TOLD_APART_Z:.2f} standard deviations of the difference of "
+                    f"this one's in sample, or its gain at least as large on the fresh samples): both explain the gap "
+                    f"and these data cannot say which")
         return effect, True, alike, why
     if gains:
         best = max(gains, key=gains.get)
