@@ -189,8 +189,10 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
                               "detectable_strength": r.get("detectable_strength"), "most_alike": r.get("most_alike")}
     if named is not None:
         r = next(r for r in res["ranking"] if r["effect"] == named)
-        row["strength"], row["interval"] = r["strength"], r["interval"]
         b, e = fits["base"], fits.get(named)
+        # the fitted strength: the search's where it searched the strength (--search), else the screening's
+        searched = e is not None and e.get("strength_interval") is not None
+        row["strength"], row["interval"] = (e["strength"], e["strength_interval"]) if searched else (r["strength"], r["interval"])
         row["confirmed"] = res["answer"].get("confirmed")
         row["not_told_apart_from"] = res["answer"].get("not_told_apart_from")
         if e and e.get("common_chi2"):

@@ -356,6 +356,40 @@ def test_the_search_judges_a_point_by_its_moistures_x2_with_a_fixed_yardstick():
     assert best[11.2]["cohesion_pa"] == 3e4 and best[28.2] == p1[28.2]
 
 
+def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
+    """A strength effect's strength is one for every moisture: the search keeps the strength whose moistures'
+    best points fit best together, even where one moisture alone would take another, and its interval holds
+    the tried strengths within chi2(1) 95 % of it."""
+    from calib.diagnose import search
+
+    def pt(values, x2, strength):
+        return search.Point(values, x2, (1.0,), (0.1,), strength)
+
+    cases = [type("Case", (), {"moisture_pct": m})() for m in (11.2, 28.2)]
+    p0 = {11.2: {"cohesion_pa": 1e3, "eta": 0.0}, 28.2: {"cohesion_pa": 1e3, "eta": 0.0}}
+    points = [[pt((1e4, 0.1), 5.0, -10.0), pt((2e4, 0.1), 1.0, -20.0), pt((5e4, 0.1), 0.5, 7.0)],
+              [pt((1e4, 0.2), 1.0, -10.0), pt((3e4, 0.2), 9.0, -20.0), pt((4e4, 0.2), 2.0, -10.0)]]
+    # 7 deg ran at 11.2 % only: not a strength of every moisture, not profiled
+    assert search.strength_profile(points) == [(-20.0, 10.0), (-10.0, 6.0)]
+    s, interval = search.shared_strength(points, 0.0)
+    assert s == -10.0 and interval == (-10.0, -10.0)  # 10 - 6 = 4 > 3.84: -20 deg is outside
+    best = search.best(cases, ["cohesion_pa", "eta"], points, p0, s)
+    assert best[11.2]["cohesion_pa"] == 1e4 and best[28.2]["cohesion_pa"] == 1e4  # each moisture's best at -10
+    points[1][1] = pt((3e4, 0.2), 7.0, -20.0)  # now 8 - 6 = 2 < 3.84
+    assert search.shared_strength(points, 0.0) == (-10.0, (-20.0, -10.0))
+    assert search.shared_strength([[], []], 3.0) == (3.0, None)  # nothing told: the fallback, no interval
+    # the same parameters at two strengths are two points
+    lay = st.Layout(np.repeat([0, 1], 3), np.repeat([11.2, 28.2], 3), np.tile(LOADS, 2), (st.TAU,) * 6,
+                    np.array([10.0, 12.0, 14.0, 20.0, 22.0, 24.0]), np.zeros(6))
+    Y = np.array([[10.0, 10.5], [12.0, 12.5], [14.0, 14.5], [20.0, 20.5], [22.0, 22.5], [24.0, 24.5]])
+    told = search.told([(Y, p0, -15.0), (Y, p0, 5.0), (Y, p0, 5.0)], cases, ["cohesion_pa", "eta"], lay,
+                       np.full(6, 0.5))
+    assert [q.strength for q in told[0]] == [-15.0, 5.0] and [q.strength for q in told[1]] == [-15.0, 5.0]
+    # the spread's strengths: one in each third of the range
+    s3 = search.spread_strengths(-40.0, 30.0, 7)
+    assert sorted(int((v + 40.0) // (70.0 / 3)) for v in s3) == [0, 1, 2]
+
+
 # --------------------------------------------------------------------------- twins of the analytic double
 
 
@@ -471,6 +505,32 @@ def test_the_search_recalibrates_a_switch_that_one_step_leaves_short(tmp_path):
         labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
     for model in ("base", "rolling_resistance_unbonded"):
         assert {f"search:{model}:{r}" for r in range(1, 6)} <= labels
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_the_search_finds_a_strength_the_screening_missed(tmp_path, monkeypatch):
+    """A strength effect's strength is searched, one for every moisture: the refit started at -5 deg where the
+    twin has -25 (a screening estimate that is off, as it is for an effect that is not linear in its strength:
+    the double's wall friction is, so the refit's start is set here), and the search lands within 2 deg of the
+    truth, each moisture at the twin's eta."""
+    import calib.diagnose.analysis as analysis
+
+    monkeypatch.setattr(analysis, "refit_strength", lambda rank: -5.0)
+    study = calibrated_twin(tmp_path, -25.0)
+    res = diagnose_study(study, Options(effects=("wall_friction",), replicates=4, budget=1, search=4,
+                                        lab_samples=LAB_SAMPLES), tmp_path / "d",
+                         executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    fits = {f["model"]: f for f in res["refits"]}
+    fit = fits["wall_friction"]
+    assert fit["label"] == "refit:wall_friction:best"
+    assert fit["strength"] == pytest.approx(-25.0, abs=2.0)
+    lo, hi = fit["strength_interval"]
+    assert lo <= fit["strength"] <= hi and -40.0 <= lo and hi <= 30.0
+    assert fits["base"]["strength_interval"] is None  # nothing to search in the base model
+    for m, (c, eta) in TRUE.items():
+        assert fit["params"][str(m)]["eta"] == pytest.approx(eta, abs=0.02)
+    assert fit["in_sample"]["mean_error_pct"] < 0.2 * fits["base"]["in_sample"]["mean_error_pct"]
+    assert fit["fresh"]["mean_error_pct"] < 0.2 * fits["base"]["fresh"]["mean_error_pct"]
 
 
 @pytest.mark.usefixtures("analytic_backend")

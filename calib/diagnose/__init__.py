@@ -28,11 +28,12 @@ def default_out_dir(study) -> Path:
     return Path.cwd() / f"{study.name}-diagnosis"
 
 
-def _search(d, scr, name: str, strength: float, sets, start, planned) -> dict[float, dict[str, float]]:
+def _search(d, scr, name: str, strength: float, sets, start, planned):
     """The recalibration of model ``name`` (:mod:`calib.diagnose.search`): a Latin hypercube of SPREAD points and
-    ``d.opts.search`` rounds of the tau surrogate on the K samples, told the model's runs so far (``sets``,
-    appended to), then every moisture's best point on the K and
-    the H fresh samples too (label "refit:<name>:best"); returns those points."""
+    ``d.opts.search`` rounds of the tau surrogate on the K samples, told the model's runs so far (``sets``: label,
+    parameters by moisture, strength; appended to), a strength effect's shared strength searched with them; then
+    every moisture's best point (at the best strength) on the K and the H fresh samples too (label
+    "refit:<name>:best"). Returns those points, the strength and its interval (None: not searched)."""
     import zlib
 
     from calib.diagnose import analysis, search
@@ -43,26 +44,36 @@ def _search(d, scr, name: str, strength: float, sets, start, planned) -> dict[fl
 
     def points():
         data = analysis.collect(d, planned, lay)
-        return search.told([(data.values[lbl], p) for lbl, p in sets if lbl in data.values], d.cases, names, lay, se)
+        return search.told([(data.values[lbl], p, s) for lbl, p, s in sets if lbl in data.values], d.cases, names,
+                           lay, se)
 
     cand = None if name == "base" else candidate(name)
-    for i, spread in enumerate(search.spread(d.study.parameters, d.cases, start, seed), start=1):
-        jobs = d.set_jobs(f"spread:{name}:{i}", spread, cand, strength)
+    shared = cand is not None and cand.kind == "strength"
+    spreads = search.spread(d.study.parameters, d.cases, start, seed)
+    strengths = search.spread_strengths(cand.low, cand.high, seed, len(spreads)) if shared else [strength] * len(spreads)
+    for i, (spread, s) in enumerate(zip(spreads, strengths), start=1):
+        jobs = d.set_jobs(f"spread:{name}:{i}", spread, cand, s)
         planned += jobs
-        d.execute(jobs, f"search {name}: spread point {i}")
-        sets.append((f"spread:{name}:{i}", spread))
-    params = start
+        d.execute(jobs, f"search {name}: spread point {i}" + (f" (strength {s:.3g} {cand.unit})" if shared else ""))
+        sets.append((f"spread:{name}:{i}", spread, s))
+    params, s = start, strength
     for r in range(1, d.opts.search + 1):
-        params = search.propose(d.study.parameters, d.cases, points(), lay, d.study.objective, params, r, seed)
-        jobs = d.set_jobs(f"search:{name}:{r}", params, cand, strength)
+        if shared:
+            params, s = search.propose_shared(d.study.parameters, d.cases, points(), lay, d.study.objective, params,
+                                              (cand.low, cand.high), s, r, seed)
+        else:
+            params = search.propose(d.study.parameters, d.cases, points(), lay, d.study.objective, params, r, seed)
+        jobs = d.set_jobs(f"search:{name}:{r}", params, cand, s)
         planned += jobs
-        d.execute(jobs, f"search {name} round {r}")
-        sets.append((f"search:{name}:{r}", params))
-    final = search.best(d.cases, names, points(), start)
-    jobs = d.refit_jobs(name, "best", final, strength)
+        d.execute(jobs, f"search {name} round {r}" + (f" (strength {s:.3g} {cand.unit})" if shared else ""))
+        sets.append((f"search:{name}:{r}", params, s))
+    told = points()
+    s, interval = search.shared_strength(told, strength) if shared else (strength, None)
+    final = search.best(d.cases, names, told, start, s)
+    jobs = d.refit_jobs(name, "best", final, s)
     planned += jobs
     d.execute(jobs, f"refit {name} at its best points")
-    return final
+    return final, s, interval
 
 
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
@@ -145,33 +156,35 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 J = scr.J
                 # the runs this model has made on the K samples so far (label, parameters by moisture): the search's
                 # first points
+                # (label, parameters by moisture, strength)
                 if name == "base":
-                    sets = [("base", {c.moisture_pct: d.params(c) for c in d.cases})] + d.step_sets("d") + centers
+                    sets = [(lbl, p, 0.0) for lbl, p in [("base", {c.moisture_pct: d.params(c) for c in d.cases})]
+                            + d.step_sets("d") + centers]
                 else:
-                    c = candidate(name)
-                    sets = [(f"probe:{name}", center_params)] if strength == c.probe else []
+                    sets = [(f"probe:{name}", center_params, candidate(name).probe)]
                 # the candidate's own sensitivities where its refit can name it (a significant candidate)
                 if rank is not None and (every or rank.profile.p_value < scr.threshold_p):
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")
                     J = analysis.candidate_jacobian(d, scr, name, strength, planned)
-                    if strength == candidate(name).probe:
-                        sets += d.step_sets(f"dc:{name}", center_params)
+                    sets += [(lbl, p, candidate(name).probe) for lbl, p in d.step_sets(f"dc:{name}", center_params)]
                 params = analysis.refit_point(d, scr, name, strength, J)
                 previous = center_params
                 for step in range(1, opts.budget + 1):
                     jobs = d.refit_jobs(name, step, params, strength)
                     planned += jobs
                     d.execute(jobs, f"refit {name} step {step}")
-                    sets.append((f"refit:{name}:{step}", params))
+                    sets.append((f"refit:{name}:{step}", params, strength))
                     if step < opts.budget:
                         nxt, J = analysis.next_point(d, scr, name, step, params, strength, planned, J, previous)
                         previous, params = params, nxt
-                label = f"refit:{name}:{opts.budget}"
+                label, interval = f"refit:{name}:{opts.budget}", None
                 if opts.search > 0:
-                    params, label = _search(d, scr, name, strength, sets, params, planned), f"refit:{name}:best"
-                refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned, label))
+                    params, strength, interval = _search(d, scr, name, strength, sets, params, planned)
+                    label = f"refit:{name}:best"
+                refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned, label,
+                                                     strength_interval=interval))
         result = analysis.summarise(d, scr, refits, planned)
         result["failed_runs"] = len(d.failures())
         out.mkdir(exist_ok=True)

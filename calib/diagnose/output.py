@@ -55,7 +55,10 @@ def table(result: dict[str, Any]) -> list[str]:
                      f"screening cannot tell them apart)")
     for f in result["refits"]:
         ins, fr, lo = f["in_sample"] or {}, f["fresh"] or {}, f["leave_one_load_out"]
-        lines.append(f"refit {f['model']} (strength {f['strength']:.3g}): in sample {_f(ins.get('mean_error_pct'))} % "
+        si = f.get("strength_interval")
+        lines.append(f"refit {f['model']} (strength {f['strength']:.3g}"
+                     + ("" if si is None else f", searched, tried strengths within {si[0]:.3g} to {si[1]:.3g}")
+                     + f"): in sample {_f(ins.get('mean_error_pct'))} % "
                      f"(X2 {_f(ins.get('chi2'), '.1f')}), fresh samples {_f(fr.get('mean_error_pct'))} % "
                      f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %"
                      + ("" if f.get("chi2_gain") is None else

@@ -19,6 +19,16 @@ mean over the K diagnosis samples against the lab, whitened with one fixed stand
 re-tuned base model's), so that a point is not better for merely scattering less. After the last round each
 moisture content keeps its point of lowest X2, which then also runs on the fresh samples.
 
+A strength effect's strength is searched too, one strength shared by every moisture content (the library's
+effects are not per moisture by nature): the spread's SPREAD sets each run at one strength of a Latin hypercube
+over the effect's range, the surrogate takes the strength as one more input (its runs at every strength in one
+model), and a round runs every moisture at the one strength whose expected improvement, each moisture's best
+candidate at it, summed over the moistures, is highest. After the last round the strength is the tried one
+whose moistures' best points give the lowest X2 summed over the moistures, and its interval the tried
+strengths within CHI2_95 of that (a profile over the strengths tried, each at its moistures' best points so
+far: a strength tried at few points is not profiled at its best, so the interval can be too narrow, never too
+wide for that reason). A switch runs on (strength 1) throughout.
+
 The base model is searched exactly as the candidates are (the same rounds, from its own runs), so that a
 candidate's gain is not the search's: keeping the best of several points on the K samples lowers their X2 for
 every model alike, and the fresh samples, which chose nothing, keep their veto.
@@ -27,15 +37,25 @@ every model alike, and the fresh samples, which chose nothing, keep their veto.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
+import scipy.stats as sps
 from skopt.space import Space
 
 from calib.diagnose import stats as st
 from calib.optimizer import ACQ_POINTS, _dimensions, _random_state
 
 Params = Mapping[float, Mapping[str, float]]
+
+#: a strength's interval: the strengths whose profiled X2 is within this of the best (chi2, 1 dof, 95 %)
+CHI2_95 = float(sps.chi2.ppf(0.95, 1))
+#: strengths on the unit grid the shared-strength proposal weighs (besides those tried, and STRENGTH_STEP and
+#: half of it on either side of the best tried so far, on the unit scale of the effect's range)
+STRENGTH_GRID = 21
+STRENGTH_STEP = 0.025
+#: random parameter candidates per moisture content and strength in the shared-strength proposal
+SHARED_CANDIDATES = 500
 
 
 def block_chi2(Y: np.ndarray, lay: st.Layout, se: np.ndarray) -> np.ndarray:
@@ -60,15 +80,20 @@ class Point:
     chi2: float  # its moisture's X2 (block_chi2)
     tau_kpa: tuple[float, ...]  # mean tau at each of its moisture's loads
     tau_se_kpa: tuple[float, ...]  # their standard errors over the samples
+    strength: float = 0.0  # the effect's shared strength it ran with (0: the base model)
 
 
-def told(sets: list[tuple[np.ndarray, Params]], cases, names: list[str], lay: st.Layout,
-         se: np.ndarray) -> list[list[Point]]:
+def _same(a: float, b: float) -> bool:
+    return abs(a - b) <= 1e-9 * max(abs(a), abs(b), 1.0)
+
+
+def told(sets: Sequence[tuple], cases, names: list[str], lay: st.Layout, se: np.ndarray) -> list[list[Point]]:
     """Per moisture content, the distinct points of the model's ``sets``: (runs on the K samples, the parameters
-    of every moisture content they ran at)."""
+    of every moisture content they ran at[, the effect's strength they ran with; default 0])."""
     out: list[list[Point]] = [[] for _ in cases]
     tau = lay.rows(st.TAU)
-    for Y, params in sets:
+    for Y, params, *rest in sets:
+        strength = float(rest[0]) if rest else 0.0
         x2 = block_chi2(Y, lay, se)
         res = st.residuals(Y, lay)
         n = np.sum(np.isfinite(Y), axis=1)
@@ -78,11 +103,11 @@ def told(sets: list[tuple[np.ndarray, Params]], cases, names: list[str], lay: st
             if p is None or not np.isfinite(x2[b]):
                 continue
             x = tuple(float(p[k]) for k in names)
-            if any(np.allclose(x, q.values, rtol=1e-9, atol=0.0) for q in out[b]):
+            if any(np.allclose(x, q.values, rtol=1e-9, atol=0.0) and _same(strength, q.strength) for q in out[b]):
                 continue
             r = rows[tau[rows]]
             out[b].append(Point(x, float(x2[b]), tuple(float(v) for v in res.mean[r]),
-                                tuple(float(v) for v in sd[r] / np.sqrt(np.maximum(n[r], 1)))))
+                                tuple(float(v) for v in sd[r] / np.sqrt(np.maximum(n[r], 1))), strength))
     return out
 
 
@@ -107,6 +132,41 @@ def spread(space, cases, current: Params, seed: int, n: int = SPREAD) -> list[di
     return out
 
 
+class _Frame:
+    """The surrogate's inputs for a model's points: the parameters, the moisture and the load on [0, 1]."""
+
+    def __init__(self, space, cases, lay: st.Layout) -> None:
+        from calib import tau_surrogate as ts
+
+        self.sk = Space(_dimensions(space))
+        tau = lay.rows(st.TAU)
+        loads_all = lay.load_kpa[tau]
+        self.load_range = (float(loads_all.min()), float(loads_all.max()))
+        self.ms = [c.moisture_pct for c in cases]
+        lo, hi = min(self.ms), max(self.ms)
+        self.u_m = [0.0 if hi <= lo else (m - lo) / (hi - lo) for m in self.ms]
+        self.rows = [lay.blocks[b][tau[lay.blocks[b]]] for b in range(len(cases))]  # each moisture's tau rows
+        self.loads = [lay.load_kpa[r] for r in self.rows]
+        self.features = [np.array([ts.load_feature(v, self.load_range) for v in ld]) for ld in self.loads]
+        self.lab = [lay.lab[r] for r in self.rows]
+
+    def unit(self, values: Sequence[float]) -> list[float]:
+        return [float(v) for v in self.sk.transform([list(values)])[0]]
+
+    def point_rows(self, b: int, q: Point, extra: Sequence[float] = ()) -> list:
+        from calib import tau_surrogate as ts
+
+        return ts.rows_of(self.unit(q.values) + list(extra), self.u_m[b], self.loads[b], q.tau_kpa, q.tau_se_kpa,
+                          self.load_range)
+
+    def params(self, space, current: Mapping[str, float], u: Sequence[float]) -> dict[str, float]:
+        values = self.sk.inverse_transform(np.asarray(u, dtype=float).reshape(1, -1))[0]
+        p = dict(current)
+        for d, v in zip(space.dimensions, values):
+            p[d.name] = float(min(max(float(v), d.low), d.high))
+        return p
+
+
 def propose(space, cases, points: list[list[Point]], lay: st.Layout, objective: str, current: Params,
             round_no: int, seed: int) -> dict[float, dict[str, float]]:
     """Round ``round_no``'s point of every moisture content (``current`` where nothing is told): the tau
@@ -114,57 +174,131 @@ def propose(space, cases, points: list[list[Point]], lay: st.Layout, objective: 
     points. Deterministic in its inputs, so that a resumed diagnosis proposes what the interrupted one did."""
     from calib import tau_surrogate as ts
 
-    sk = Space(_dimensions(space))
-    tau = lay.rows(st.TAU)
-    loads_all = lay.load_kpa[tau]
-    load_range = (float(loads_all.min()), float(loads_all.max()))
-    ms = [c.moisture_pct for c in cases]
-    lo, hi = min(ms), max(ms)
-
-    def u_m(m: float) -> float:
-        return 0.0 if hi <= lo else (m - lo) / (hi - lo)
-
-    def rows_of(b: int) -> list:
-        r = lay.blocks[b][tau[lay.blocks[b]]]
-        out = []
-        for q in points[b]:
-            u = [float(v) for v in sk.transform([list(q.values)])[0]]
-            out += ts.rows_of(u, u_m(ms[b]), lay.load_kpa[r], q.tau_kpa, q.tau_se_kpa, load_range)
-        return out
-
-    each = [rows_of(b) for b in range(len(cases))]
+    f = _Frame(space, cases, lay)
+    each = [[row for q in points[b] for row in f.point_rows(b, q)] for b in range(len(cases))]
     out = {}
     for b, case in enumerate(cases):
         if not points[b]:
             out[case.moisture_pct] = dict(current[case.moisture_pct])
             continue
         rs = _random_state(seed + 7919 * round_no, case.moisture_pct)
-        order = sorted(range(len(cases)), key=lambda j: (abs(ms[j] - ms[b]), j))  # its own rows first
+        order = sorted(range(len(cases)), key=lambda j: (abs(f.ms[j] - f.ms[b]), j))  # its own rows first
         rows = [row for j in order for row in each[j]]
-        own = np.array([sk.transform([list(q.values)])[0] for q in points[b]], dtype=float)
-        cand = np.asarray(sk.transform(sk.rvs(ACQ_POINTS, random_state=rs)), dtype=float)
-        r = lay.blocks[b][tau[lay.blocks[b]]]
-        features = np.array([ts.load_feature(s, load_range) for s in lay.load_kpa[r]])
+        own = np.array([f.unit(q.values) for q in points[b]], dtype=float)
+        cand = np.asarray(f.sk.transform(f.sk.rvs(ACQ_POINTS, random_state=rs)), dtype=float)
         dim = len(space.dimensions)
-        u = ts.propose_unit(rows, np.zeros((0, dim)), np.zeros((0, dim)), own, cand, u_m(ms[b]), features,
-                            lay.lab[r], objective, rs)
-        values = sk.inverse_transform(np.asarray(u, dtype=float).reshape(1, -1))[0]
-        p = dict(current[case.moisture_pct])
-        for d, v in zip(space.dimensions, values):
-            p[d.name] = float(min(max(float(v), d.low), d.high))
-        out[case.moisture_pct] = p
+        u = ts.propose_unit(rows, np.zeros((0, dim)), np.zeros((0, dim)), own, cand, f.u_m[b], f.features[b],
+                            f.lab[b], objective, rs)
+        out[case.moisture_pct] = f.params(space, current[case.moisture_pct], u)
     return out
 
 
-def best(cases, names: list[str], points: list[list[Point]], current: Params) -> dict[float, dict[str, float]]:
-    """Every moisture content's point of lowest X2 (``current`` where none was told)."""
+def spread_strengths(low: float, high: float, seed: int, n: int = SPREAD) -> list[float]:
+    """The spread sets' shared strengths: a Latin hypercube of ``n`` over [low, high] (its order shuffled,
+    seeded by ``seed``)."""
+    rng = np.random.default_rng(_random_state(seed, -1.0))
+    u = (rng.permutation(n) + rng.uniform(0.0, 1.0, n)) / n
+    return [float(low + (high - low) * v) for v in u]
+
+
+def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, objective: str, current: Params,
+                   strength_range: tuple[float, float], strength: float, round_no: int,
+                   seed: int) -> tuple[dict[float, dict[str, float]], float]:
+    """Round ``round_no``'s points and their one shared strength for a strength effect whose strength lies in
+    ``strength_range``: one tau surrogate over the parameters, the strength, the moisture and the load, told
+    every moisture's points; each strength of a grid (STRENGTH_GRID on the range, every strength tried, and
+    finer steps around the best so far) is
+    worth the sum over the moistures of the expected improvement of each one's best candidate at it (where none
+    is expected to improve anywhere: the lowest summed predicted objective); every moisture content proposes its
+    best candidate at the strength of most worth. ``current``, ``strength``: the answer where nothing is told.
+    Deterministic in its inputs."""
+    from calib import tau_surrogate as ts
+
+    lo_s, hi_s = strength_range
+    width = hi_s - lo_s if hi_s > lo_s else 1.0
+    f = _Frame(space, cases, lay)
+    told_b = [b for b in range(len(cases)) if points[b]]
+    if not told_b:
+        return {c.moisture_pct: dict(current[c.moisture_pct]) for c in cases}, strength
+    each = [[f.point_rows(b, q, [(q.strength - lo_s) / width]) for q in points[b]] for b in range(len(cases))]
+    rows = []  # the moistures' points taken in turn, so that MAX_ROWS keeps some of every moisture's
+    for i in range(max(len(e) for e in each)):
+        rows += [row for e in each if i < len(e) for row in e[i]]
+    rs = _random_state(seed + 7919 * round_no, -2.0)
+    model = ts.TauModel(rows[:ts.MAX_ROWS], rs)
+    rng = np.random.default_rng(rs)
+    tried = sorted({min(max((q.strength - lo_s) / width, 0.0), 1.0) for b in told_b for q in points[b]})
+    prof = strength_profile(points)
+    near = [] if not prof else [(min(prof, key=lambda t: t[1])[0] - lo_s) / width + h * STRENGTH_STEP
+                                for h in (-1.0, -0.5, 0.5, 1.0)]  # finer around the best strength so far
+    grid = np.unique(np.clip(np.concatenate([np.linspace(0.0, 1.0, STRENGTH_GRID), tried, near]), 0.0, 1.0))
+    ei = np.zeros((len(grid), len(cases)))
+    pred = np.zeros((len(grid), len(cases)))
+    pick: dict[tuple[int, int], np.ndarray] = {}
+    dim = len(space.dimensions)
+    for b in told_b:
+        own = np.array([f.unit(q.values) + [(q.strength - lo_s) / width] for q in points[b]], dtype=float)
+        own_pred = ts.predicted_objective(model, own, f.u_m[b], f.features[b], f.lab[b], objective)
+        incumbent = float(np.min(own_pred))
+        best_own = own[int(np.argmin(own_pred)), :dim]
+        rs_b = _random_state(seed + 7919 * round_no, f.ms[b])
+        cand = np.vstack([np.asarray(f.sk.transform(f.sk.rvs(SHARED_CANDIDATES, random_state=rs_b)), dtype=float),
+                          np.clip(best_own + rng.normal(0.0, ts.LOCAL_SD, (ts.LOCAL_POINTS // 3, dim)), 0.0, 1.0),
+                          best_own[None, :]])
+        draws = rng.standard_normal((ts.DRAWS, len(f.features[b])))
+        for g, u_s in enumerate(grid):
+            X = np.column_stack([cand, np.full(len(cand), u_s)])
+            k = model.cross(ts._grid(X, f.u_m[b], f.features[b]))
+            e = ts.expected_improvement(model, X, f.u_m[b], f.features[b], f.lab[b], objective, incumbent, draws, k)
+            po = ts.predicted_objective(model, X, f.u_m[b], f.features[b], f.lab[b], objective, k)
+            ei[g, b], pred[g, b] = float(e.max()), float(po.min())
+            pick[g, b] = cand[int(np.argmax(e))] if e.max() > 0 else cand[int(np.argmin(po))]
+    worth = ei.sum(axis=1)
+    g = int(np.argmax(worth)) if np.any(worth > 0) else int(np.argmin(pred.sum(axis=1)))
+    out = {c.moisture_pct: (f.params(space, current[c.moisture_pct], pick[g, b]) if points[b]
+                            else dict(current[c.moisture_pct])) for b, c in enumerate(cases)}
+    return out, float(lo_s + width * grid[g])
+
+
+def strength_profile(points: list[list[Point]]) -> list[tuple[float, float]]:
+    """(strength, the X2 of every moisture content's best point at it, summed) for each strength tried at every
+    moisture content that has points, in increasing strength."""
+    told_b = [pts for pts in points if pts]
+    strengths: list[float] = []
+    for q in sorted((q for pts in told_b for q in pts), key=lambda q: q.strength):
+        if not strengths or not _same(q.strength, strengths[-1]):
+            strengths.append(q.strength)
+    out = []
+    for s in strengths:
+        mins = [min((q.chi2 for q in pts if _same(q.strength, s)), default=None) for pts in told_b]
+        if told_b and all(m is not None for m in mins):
+            out.append((s, float(sum(mins))))
+    return out
+
+
+def shared_strength(points: list[list[Point]], fallback: float) -> tuple[float, tuple[float, float] | None]:
+    """The strength of lowest profiled X2 (:func:`strength_profile`) and the interval of the tried strengths
+    within CHI2_95 of it; ``fallback`` and None where no strength was tried at every moisture."""
+    prof = strength_profile(points)
+    if not prof:
+        return fallback, None
+    s, x2 = min(prof, key=lambda t: t[1])
+    near = [t for t, v in prof if v <= x2 + CHI2_95]
+    return s, (min(near), max(near))
+
+
+def best(cases, names: list[str], points: list[list[Point]], current: Params,
+         strength: float | None = None) -> dict[float, dict[str, float]]:
+    """Every moisture content's point of lowest X2 (at ``strength`` if given; ``current`` where none was told)."""
     out = {}
     for b, case in enumerate(cases):
         p = dict(current[case.moisture_pct])
-        if points[b]:
-            p.update(zip(names, min(points[b], key=lambda q: q.chi2).values))
+        pts = [q for q in points[b] if strength is None or _same(q.strength, strength)]
+        if pts:
+            p.update(zip(names, min(pts, key=lambda q: q.chi2).values))
         out[case.moisture_pct] = p
     return out
 
 
-__all__ = ["SPREAD", "Point", "best", "block_chi2", "propose", "spread", "told"]
+__all__ = ["CHI2_95", "SPREAD", "Point", "best", "block_chi2", "propose", "propose_shared", "shared_strength", "spread",
+           "spread_strengths", "strength_profile", "told"]
