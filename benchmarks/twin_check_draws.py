@@ -12,6 +12,8 @@ backend.seed for its search, diagnosis and fresh samples; two lab seeds), for
 * ``null``: the check's null twin (no effect, its parameters),
 * ``null-high-eta``: no effect, at eta 0.13 / 0.14,
 * ``consolidation-3``: consolidation cohesion at c = 3 (the top of its range), the check's parameters,
+* ``consolidation-3-alone``: the same twin with consolidation cohesion the only candidate, so that its refit
+  (and with --search its searched strength) is always made,
 
 and prints, per draw, what the diagnosis named, what it could not tell it apart from, and the screening's top.
 
@@ -49,6 +51,7 @@ VARIANTS = {
     "null": (None, 0.0, TEST, SWITCHES),
     "null-high-eta": (None, 0.0, HIGH_ETA, SWITCHES),
     "consolidation-3": ("consolidation_cohesion", 3.0, TEST, ("consolidation_cohesion", "bond_reformation", "wall_friction")),
+    "consolidation-3-alone": ("consolidation_cohesion", 3.0, TEST, ("consolidation_cohesion",)),
 }
 
 
@@ -81,7 +84,8 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
             "gap_p": res["gap"]["p"], "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
             "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"],
             "true_refit": {"chi2_gain": refit.get("chi2_gain"), "fresh_chi2_gain": refit.get("fresh_chi2_gain"),
-                           "params": refit.get("params")} if refit else None,
+                           "params": refit.get("params"), "strength": refit.get("strength"),
+                           "strength_interval": refit.get("strength_interval")} if refit else None,
             "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
 
 
@@ -115,6 +119,10 @@ def calibrated_against_truth(r: dict) -> str:
     return " ".join(f"{cal[str(m)]['cohesion_pa'] / p['cohesion_pa']:.1f}" for m, p in truth.items() if str(m) in cal)
 
 
+def _g(v) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
 def report(rows: list[dict]) -> str:
     lines = [f"{'variant':20s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
              f"{'p(top)':>8s} {'gap p':>8s} {'sigma_coh cal/true':>18s}  verdict"]
@@ -130,6 +138,16 @@ def report(rows: list[dict]) -> str:
         fails = sum(x != "none" for x in mine) if VARIANTS[des[0]][0] is None else sum(x == "wrong" for x in mine)
         lines.append(f"{label(same[0])}: {len(mine)} draws; " + ", ".join(f"{k} {n}" for k, n in counts.items())
                      + f"; the check's assertion fails on {fails} of {len(mine)}")
+    searched = [r for r in rows if (r.get("true_refit") or {}).get("strength_interval") is not None]
+    if searched:
+        lines += ["", "the true effect's refit, its strength searched (--search): fitted strength [tried strengths "
+                      "within 3.84 of its X2] against the truth"]
+        for r in searched:
+            t = r["true_refit"]
+            lo, hi = t["strength_interval"]
+            lines.append(f"  {label(r):28s} draw {r['draw']}: {t['strength']:.3g} [{lo:.3g}, {hi:.3g}] (true "
+                         f"{r['strength']:.3g}); X2 gain over the base model's refit {_g(t['chi2_gain'])} in sample, "
+                         f"{_g(t['fresh_chi2_gain'])} fresh")
     return "\n".join(lines) + "\n"
 
 
