@@ -65,39 +65,43 @@ def draw_folder(work: Path, variant: str, k: int, budget: int = BUDGET) -> Path:
     return work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
 
 
-def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0) -> dict:
+def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0,
+             refit: str = "significant") -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
     seed, labs = draw(k)
     folder = draw_folder(work, variant, k, budget)
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget)
-    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget, search=search),
+    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget, search=search,
+                                        refit=refit),
                          folder / ("diagnosis" + ("" if refit_budget == 1 else f"-budget{refit_budget}")
-                                   + ("" if search == 0 else f"-search{search}")),
+                                   + ("" if search == 0 else f"-search{search}")
+                                   + ("" if refit == "significant" else f"-refit-{refit}")),
                          executor=ex, say=lambda m: None)
     a = res["answer"]
-    refit = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
-    return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search, "seed": seed,
+    true = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
+    return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search,
+            "refit": refit, "seed": seed,
             "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
             "confirmed": a["confirmed"], "not_told_apart_from": a.get("not_told_apart_from", []),
             "gap_p": res["gap"]["p"], "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
             "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"],
-            "true_refit": {"chi2_gain": refit.get("chi2_gain"), "fresh_chi2_gain": refit.get("fresh_chi2_gain"),
-                           "params": refit.get("params"), "strength": refit.get("strength"),
-                           "strength_interval": refit.get("strength_interval")} if refit else None,
+            "true_refit": {"chi2_gain": true.get("chi2_gain"), "fresh_chi2_gain": true.get("fresh_chi2_gain"),
+                           "params": true.get("params"), "strength": true.get("strength"),
+                           "strength_interval": true.get("strength_interval")} if true else None,
             "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
 
 
-def design(r: dict) -> tuple[str, int, int, int]:
-    """A row's design: variant, calibration trials, refit steps, search rounds."""
-    return r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1), r.get("search", 0)
+def design(r: dict) -> tuple[str, int, int, int, str]:
+    """A row's design: variant, calibration trials, refit steps, search rounds, which candidates are refitted."""
+    return r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1), r.get("search", 0), r.get("refit", "significant")
 
 
 def label(r: dict) -> str:
-    v, budget, steps, rounds = design(r)
+    v, budget, steps, rounds, refit = design(r)
     return (v + ("" if budget == BUDGET else f", {budget} trials") + ("" if steps == 1 else f", {steps} refit steps")
-            + ("" if rounds == 0 else f", search {rounds}"))
+            + ("" if rounds == 0 else f", search {rounds}") + ("" if refit == "significant" else f", refit {refit}"))
 
 
 def verdict(r: dict) -> str:
@@ -124,10 +128,10 @@ def _g(v) -> str:
 
 
 def report(rows: list[dict]) -> str:
-    lines = [f"{'variant':20s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
+    lines = [f"{'variant':36s} {'draw':>4s} {'seed':>4s} {'named':28s} {'not told apart from':28s} {'top of screening':28s} "
              f"{'p(top)':>8s} {'gap p':>8s} {'sigma_coh cal/true':>18s}  verdict"]
     for r in rows:
-        lines.append(f"{label(r):20s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
+        lines.append(f"{label(r):36s} {r['draw']:4d} {r['seed']:4d} {str(r['named']):28s} "
                      f"{', '.join(r.get('not_told_apart_from') or []) or '-':28s} {r['top']:28s} {r['top_p']:8.2g} "
                      f"{r['gap_p']:8.2g} {calibrated_against_truth(r):>18s}  {verdict(r)}")
     lines.append("")
@@ -166,6 +170,8 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", type=int, default=BUDGET, help="the calibration's trials (the check's: 6)")
     ap.add_argument("--refit-budget", type=int, default=1, help="the diagnosis's refit steps (--budget of calib diagnose; the check's: 1)")
     ap.add_argument("--search", type=int, default=0, help="the diagnosis's search rounds (--search of calib diagnose)")
+    ap.add_argument("--refit", default="significant", choices=("significant", "all"),
+                    help="which candidates the diagnosis refits (--refit of calib diagnose)")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--rediagnose", action="store_true",
                     help="diagnose every committed draw whose store is under benchmarks/.cache again from its stored "
@@ -182,9 +188,9 @@ def main(argv=None) -> int:
         try:
             if args.rediagnose:
                 for r in json.loads(out.read_text()) if out.exists() else []:
-                    v, budget, steps, rounds = design(r)
+                    v, budget, steps, rounds, refit = design(r)
                     if (draw_folder(work, v, r["draw"], budget) / "twin.db").exists():
-                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds),
+                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds, refit),
                                          wall_s=r["wall_s"]))  # the time of the live run that made its runs
                         print(json.dumps(rows[-1]), flush=True)
                     else:
@@ -192,7 +198,7 @@ def main(argv=None) -> int:
             else:
                 for v in args.variants.split(","):
                     for k in draws(args.draws):
-                        rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search))
+                        rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search, args.refit))
                         print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()
