@@ -531,6 +531,10 @@ def test_the_search_finds_a_strength_the_screening_missed(tmp_path, monkeypatch)
         assert fit["params"][str(m)]["eta"] == pytest.approx(eta, abs=0.02)
     assert fit["in_sample"]["mean_error_pct"] < 0.2 * fits["base"]["in_sample"]["mean_error_pct"]
     assert fit["fresh"]["mean_error_pct"] < 0.2 * fits["base"]["fresh"]["mean_error_pct"]
+    from calib.diagnose import output
+
+    printed = next(ln for ln in output.table(res) if ln.startswith("refit wall_friction"))
+    assert f"strength {fit['strength']:.3g}, searched; " in printed
 
 
 @pytest.mark.usefixtures("analytic_backend")

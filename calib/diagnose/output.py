@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from calib.diagnose.search import CHI2_95
+
 
 def _f(x: float | None, fmt: str = ".2f") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
@@ -57,7 +59,9 @@ def table(result: dict[str, Any]) -> list[str]:
         ins, fr, lo = f["in_sample"] or {}, f["fresh"] or {}, f["leave_one_load_out"]
         si = f.get("strength_interval")
         lines.append(f"refit {f['model']} (strength {f['strength']:.3g}"
-                     + ("" if si is None else f", searched, tried strengths within {si[0]:.3g} to {si[1]:.3g}")
+                     + ("" if si is None else ", searched; " + (
+                         f"no other tried strength within {CHI2_95:.2f} in X2" if si[0] == si[1] else
+                         f"tried strengths within {CHI2_95:.2f} in X2: {si[0]:.3g} to {si[1]:.3g}"))
                      + f"): in sample {_f(ins.get('mean_error_pct'))} % "
                      f"(X2 {_f(ins.get('chi2'), '.1f')}), fresh samples {_f(fr.get('mean_error_pct'))} % "
                      f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %"
