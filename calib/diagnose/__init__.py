@@ -154,21 +154,21 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 rank = next((r for r in ranks if r.name == name), None)
                 strength = 0.0 if rank is None else analysis.refit_strength(rank)
                 J = scr.J
-                # the runs this model has made on the K samples so far (label, parameters by moisture): the search's
-                # first points
-                # (label, parameters by moisture, strength)
+                # the runs this model has made on the K samples so far (label, parameters by moisture, strength): the
+                # search's first points
+                probe = 0.0 if name == "base" else candidate(name).probe
                 if name == "base":
                     sets = [(lbl, p, 0.0) for lbl, p in [("base", {c.moisture_pct: d.params(c) for c in d.cases})]
                             + d.step_sets("d") + centers]
                 else:
-                    sets = [(f"probe:{name}", center_params, candidate(name).probe)]
+                    sets = [(f"probe:{name}", center_params, probe)]
                 # the candidate's own sensitivities where its refit can name it (a significant candidate)
                 if rank is not None and (every or rank.profile.p_value < scr.threshold_p):
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")
                     J = analysis.candidate_jacobian(d, scr, name, strength, planned)
-                    sets += [(lbl, p, candidate(name).probe) for lbl, p in d.step_sets(f"dc:{name}", center_params)]
+                    sets += [(lbl, p, probe) for lbl, p in d.step_sets(f"dc:{name}", center_params)]
                 params = analysis.refit_point(d, scr, name, strength, J)
                 previous = center_params
                 for step in range(1, opts.budget + 1):

@@ -225,13 +225,8 @@ class Diagnoser:
 
     def sensitivity_jobs(self) -> list[Job]:
         """The calibrated parameters ("base") and each searched parameter stepped ("d:<name>"), on the K samples."""
-        seeds, _ = self.seeds()
-        out = []
-        for case in self.cases:
-            sets = [("base", self.params(case))] + [(f"d:{n}", q) for n, q, _ in self.steps(case)]
-            out += [self.job(label, case, seed, pt.normal_stress_kpa, q)
-                    for label, q in sets for seed in seeds for pt in case.points]
-        return out
+        sets = [("base", {c.moisture_pct: self.params(c) for c in self.cases})] + self.step_sets("d")
+        return [j for label, params in sets for j in self.set_jobs(label, params)]
 
     def set_jobs(self, label: str, params: Mapping[float, Mapping[str, float]], cand: Candidate | None = None,
                  strength: float = 0.0, fresh: bool = False) -> list[Job]:
@@ -250,10 +245,7 @@ class Diagnoser:
         at its probe strength ("dc:<effect>:<name>"; their origin is the screening's "probe:<effect>"), on the
         K samples. A switch changes how tau answers sigma_coh and eta, so its refit steps with these."""
         cand = candidate(name)
-        seeds, _ = self.seeds()
-        return [self.job(f"dc:{name}:{n}", case, seed, pt.normal_stress_kpa, q, cand, cand.probe)
-                for case in self.cases for n, q, _ in self.steps(case, params[case.moisture_pct])
-                for seed in seeds for pt in case.points]
+        return [j for label, q in self.step_sets(f"dc:{name}", params) for j in self.set_jobs(label, q, cand, cand.probe)]
 
     def refit_jobs(self, name: str, step: int | str, params: Mapping[float, Mapping[str, float]], strength: float) -> list[Job]:
         cand = None if name == "base" else candidate(name)

@@ -139,6 +139,7 @@ class _Frame:
         from calib import tau_surrogate as ts
 
         self.sk = Space(_dimensions(space))
+        self.dims = space.dimensions
         tau = lay.rows(st.TAU)
         loads_all = lay.load_kpa[tau]
         self.load_range = (float(loads_all.min()), float(loads_all.max()))
@@ -159,10 +160,11 @@ class _Frame:
         return ts.rows_of(self.unit(q.values) + list(extra), self.u_m[b], self.loads[b], q.tau_kpa, q.tau_se_kpa,
                           self.load_range)
 
-    def params(self, space, current: Mapping[str, float], u: Sequence[float]) -> dict[str, float]:
+    def params(self, current: Mapping[str, float], u: Sequence[float]) -> dict[str, float]:
+        """``current`` with the searched parameters at the unit point ``u`` (clipped to their range)."""
         values = self.sk.inverse_transform(np.asarray(u, dtype=float).reshape(1, -1))[0]
         p = dict(current)
-        for d, v in zip(space.dimensions, values):
+        for d, v in zip(self.dims, values):
             p[d.name] = float(min(max(float(v), d.low), d.high))
         return p
 
@@ -189,7 +191,7 @@ def propose(space, cases, points: list[list[Point]], lay: st.Layout, objective: 
         dim = len(space.dimensions)
         u = ts.propose_unit(rows, np.zeros((0, dim)), np.zeros((0, dim)), own, cand, f.u_m[b], f.features[b],
                             f.lab[b], objective, rs)
-        out[case.moisture_pct] = f.params(space, current[case.moisture_pct], u)
+        out[case.moisture_pct] = f.params(current[case.moisture_pct], u)
     return out
 
 
@@ -228,9 +230,9 @@ def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, obje
     model = ts.TauModel(rows[:ts.MAX_ROWS], rs)
     rng = np.random.default_rng(rs)
     tried = sorted({min(max((q.strength - lo_s) / width, 0.0), 1.0) for b in told_b for q in points[b]})
-    prof = strength_profile(points)
-    near = [] if not prof else [(min(prof, key=lambda t: t[1])[0] - lo_s) / width + h * STRENGTH_STEP
-                                for h in (-1.0, -0.5, 0.5, 1.0)]  # finer around the best strength so far
+    so_far, interval = shared_strength(points, strength)
+    near = [] if interval is None else [(so_far - lo_s) / width + h * STRENGTH_STEP
+                                        for h in (-1.0, -0.5, 0.5, 1.0)]  # finer around the best strength so far
     grid = np.unique(np.clip(np.concatenate([np.linspace(0.0, 1.0, STRENGTH_GRID), tried, near]), 0.0, 1.0))
     ei = np.zeros((len(grid), len(cases)))
     pred = np.zeros((len(grid), len(cases)))
@@ -255,7 +257,7 @@ def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, obje
             pick[g, b] = cand[int(np.argmax(e))] if e.max() > 0 else cand[int(np.argmin(po))]
     worth = ei.sum(axis=1)
     g = int(np.argmax(worth)) if np.any(worth > 0) else int(np.argmin(pred.sum(axis=1)))
-    out = {c.moisture_pct: (f.params(space, current[c.moisture_pct], pick[g, b]) if points[b]
+    out = {c.moisture_pct: (f.params(current[c.moisture_pct], pick[g, b]) if points[b]
                             else dict(current[c.moisture_pct])) for b, c in enumerate(cases)}
     return out, float(lo_s + width * grid[g])
 
