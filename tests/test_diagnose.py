@@ -358,8 +358,8 @@ def test_the_search_judges_a_point_by_its_moistures_x2_with_a_fixed_yardstick():
 
 def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
     """A strength effect's strength is one for every moisture: the search keeps the strength whose moistures'
-    best points fit best together, even where one moisture alone would take another, and its interval holds
-    the tried strengths within chi2(1) 95 % of it."""
+    best points fit best together, even where one moisture alone would take another; its interval reaches the
+    range's end where nothing beyond the strengths within chi2(1) 95 % was tried."""
     from calib.diagnose import search
 
     def pt(values, x2, strength):
@@ -371,13 +371,15 @@ def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
               [pt((1e4, 0.2), 1.0, -10.0), pt((3e4, 0.2), 9.0, -20.0), pt((4e4, 0.2), 2.0, -10.0)]]
     # 7 deg ran at 11.2 % only: not a strength of every moisture, not profiled
     assert search.strength_profile(points) == [(-20.0, 10.0), (-10.0, 6.0)]
-    s, interval = search.shared_strength(points, 0.0)
-    assert s == -10.0 and interval == (-10.0, -10.0)  # 10 - 6 = 4 > 3.84: -20 deg is outside
-    best = search.best(cases, ["cohesion_pa", "eta"], points, p0, s)
+    assert search.shared_strength(points, 0.0) == (-10.0, 6.0)
+    # 10 - 6 = 4 > 3.84: -20 deg is beyond, the lower end between the two; nothing tried above -10 deg: the range's end
+    lo, hi, lo_end, hi_end = search.profile_interval(search.strength_profile(points), (-40.0, 30.0))
+    assert -20.0 < lo < -10.0 and (hi, lo_end, hi_end) == (30.0, False, True)
+    best = search.best(cases, ["cohesion_pa", "eta"], points, p0, -10.0)
     assert best[11.2]["cohesion_pa"] == 1e4 and best[28.2]["cohesion_pa"] == 1e4  # each moisture's best at -10
-    points[1][1] = pt((3e4, 0.2), 7.0, -20.0)  # now 8 - 6 = 2 < 3.84
-    assert search.shared_strength(points, 0.0) == (-10.0, (-20.0, -10.0))
-    assert search.shared_strength([[], []], 3.0) == (3.0, None)  # nothing told: the fallback, no interval
+    points[1][1] = pt((3e4, 0.2), 7.0, -20.0)  # now 8 - 6 = 2 < 3.84: -20 deg is inside, and nothing beyond it
+    assert search.profile_interval(search.strength_profile(points), (-40.0, 30.0)) == (-40.0, 30.0, True, True)
+    assert search.shared_strength([[], []], 3.0) == (3.0, None)  # nothing told: the fallback
     # the same parameters at two strengths are two points
     lay = st.Layout(np.repeat([0, 1], 3), np.repeat([11.2, 28.2], 3), np.tile(LOADS, 2), (st.TAU,) * 6,
                     np.array([10.0, 12.0, 14.0, 20.0, 22.0, 24.0]), np.zeros(6))
@@ -388,6 +390,40 @@ def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
     # the spread's strengths: one in each third of the range
     s3 = search.spread_strengths(-40.0, 30.0, 7)
     assert sorted(int((v + 40.0) // (70.0 / 3)) for v in s3) == [0, 1, 2]
+
+
+def test_the_profiled_interval_of_a_quadratic_profile_is_its_closed_form():
+    """X2(s) = X2min + ((s - s0) / sd)^2 is the profile of a strength estimated at s0 with standard error sd (a
+    model linear in its parameters): its 95 % interval is s0 +- 1.96 sd. Tried at a vertex and a few strengths on
+    either side, the interval's ends are those, whatever strengths bracket them; the profile steps propose
+    strengths only where an end is not yet bracketed within STRENGTH_STEP of the range, and land on it at once."""
+    from calib.diagnose import search
+
+    s0, sd, rng_ = 2.0, 0.7, (0.0, 10.0)
+    z = float(np.sqrt(search.CHI2_95))
+
+    def prof(strengths):
+        return [(float(s), 30.0 + ((s - s0) / sd) ** 2) for s in sorted(strengths)]
+
+    # the vertex need not be tried: the parabola through the lowest and its neighbours finds it
+    for tried in ([s0, 0.5, 4.9], [s0, 0.0, 1.5, 2.5, 9.0], [s0, 3.0, 6.0], [0.2, 1.6, 2.3, 3.0, 5.0]):
+        lo, hi, lo_end, hi_end = search.profile_interval(prof(tried), rng_)
+        assert hi == pytest.approx(s0 + z * sd, rel=1e-6) and not hi_end
+        if min(tried) < s0 - z * sd:
+            assert lo == pytest.approx(s0 - z * sd, rel=1e-6) and not lo_end
+        else:  # nothing tried beyond the lower end: the interval runs to the range's end, and a step goes there
+            assert (lo, lo_end) == (0.0, True)
+    # the steps from the vertex and one strength above: the parabola through them gives both ends at once
+    probes = search.profile_probes(prof([s0, 3.0]), rng_)
+    assert probes == pytest.approx([s0 - z * sd, s0 + z * sd], rel=1e-9)
+    # a strength tried just beyond each end pins it down: no further step
+    assert search.profile_probes(prof([s0, 3.0, s0 - z * sd - 0.1, s0 + z * sd + 0.1]), rng_) == []
+    # tried far beyond: the crossing (the square root of the excess is linear in s), or a third of the way there
+    assert search.profile_probes(prof([0.0, s0, 10.0]), rng_) == pytest.approx([s0 - z * sd, s0 + 8.0 / 3.0])
+    # a tried strength beyond that may be beyond only for poor parameters: the step goes a third of the way at least
+    far = [(s0, 30.0), (2.2, 30.0 + (0.2 / sd) ** 2), (9.0, 1e4)]
+    lo_step, hi_step = search.profile_probes(far, rng_)
+    assert hi_step == pytest.approx(2.2 + (9.0 - 2.2) / 3.0) and lo_step < s0
 
 
 # --------------------------------------------------------------------------- twins of the analytic double
@@ -512,10 +548,18 @@ def test_the_search_finds_a_strength_the_screening_missed(tmp_path, monkeypatch)
     """A strength effect's strength is searched, one for every moisture: the refit started at -5 deg where the
     twin has -25 (a screening estimate that is off, as it is for an effect that is not linear in its strength:
     the double's wall friction is, so the refit's start is set here), and the search lands within 2 deg of the
-    truth, each moisture at the twin's eta."""
+    truth, each moisture at the twin's eta.
+
+    Its interval is the closed form: the double is linear in its strength and, on the search scale, spans the
+    same tau as an intercept and a slope per moisture (log sigma_coh, tan phi(eta)), so the profile is
+    X2min + ((s - s0) / sd)^2 with 1 / sd^2 the sum over the moistures of |P g|^2: g the whitened dtau/ds
+    (0.002 (sigma - 20)^2 / se), P the projection off the whitened intercept and slope. With the noise
+    correlation between loads off, the whitening is by the yardstick's standard errors alone, and the interval
+    is s0 +- 1.96 sd."""
     import calib.diagnose.analysis as analysis
 
     monkeypatch.setattr(analysis, "refit_strength", lambda rank: -5.0)
+    monkeypatch.setattr(analysis.st, "noise_correlation", lambda sets, lay: None)
     study = calibrated_twin(tmp_path, -25.0)
     res = diagnose_study(study, Options(effects=("wall_friction",), replicates=4, budget=1, search=4,
                                         lab_samples=LAB_SAMPLES), tmp_path / "d",
@@ -525,7 +569,16 @@ def test_the_search_finds_a_strength_the_screening_missed(tmp_path, monkeypatch)
     assert fit["label"] == "refit:wall_friction:best"
     assert fit["strength"] == pytest.approx(-25.0, abs=2.0)
     lo, hi = fit["strength_interval"]
-    assert lo <= fit["strength"] <= hi and -40.0 <= lo and hi <= 30.0
+    assert lo <= fit["strength"] <= hi and fit["strength_interval_to_range_end"] == [False, False]
+    info = 0.0
+    for m in TRUE:
+        pts = [q for q in res["gap"]["points"] if q["moisture_pct"] == m and q["feature"] == "tau_kpa"]
+        load, se = np.array([q["normal_stress_kpa"] for q in pts]), np.array([q["se"] for q in pts])
+        Q, _ = np.linalg.qr(np.column_stack([1.0 / se, load / se]))
+        g = fakes.wall_friction_shift_kpa(load, 1.0) / se
+        info += float(np.sum((g - Q @ (Q.T @ g)) ** 2))
+    assert (hi - lo) / 2.0 == pytest.approx(1.96 / np.sqrt(info), rel=1e-3)
+    assert lo <= -25.0 <= hi
     assert fits["base"]["strength_interval"] is None  # nothing to search in the base model
     for m, (c, eta) in TRUE.items():
         assert fit["params"][str(m)]["eta"] == pytest.approx(eta, abs=0.02)

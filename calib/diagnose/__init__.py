@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 from calib.diagnose.library import candidate
 from calib.diagnose.runner import Diagnoser, Options, check_options
-from calib.diagnose.search import SPREAD
+from calib.diagnose.search import PROFILE_ROUNDS, SPREAD
 
 #: at most this many Gauss-Newton steps re-tune the base model before the screening
 MAX_CENTER_STEPS = 3
@@ -32,8 +32,12 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
     """The recalibration of model ``name`` (:mod:`calib.diagnose.search`): a Latin hypercube of SPREAD points and
     ``d.opts.search`` rounds of the tau surrogate on the K samples, told the model's runs so far (``sets``: label,
     parameters by moisture, strength; appended to), a strength effect's shared strength searched with them; then
+    for a strength effect, the sensitivities at the best points so far (:func:`_sensitivities_at`), with which every
+    point's X2 is relaxed (search.relaxed) into the strength's profile, and its profile steps (search.profile_probes,
+    up to PROFILE_ROUNDS, label "profile:<name>:<step>:<j>");
     every moisture's best point (at the best strength) on the K and the H fresh samples too (label
-    "refit:<name>:best"). Returns those points, the strength and its interval (None: not searched)."""
+    "refit:<name>:best"). Returns those points, the strength and its profiled interval (low, high, whether each
+    end reaches the range's end; None: not searched)."""
     import zlib
 
     from calib.diagnose import analysis, search
@@ -67,13 +71,87 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
         planned += jobs
         d.execute(jobs, f"search {name} round {r}" + (f" (strength {s:.3g} {cand.unit})" if shared else ""))
         sets.append((f"search:{name}:{r}", params, s))
-    told = points()
-    s, interval = search.shared_strength(told, strength) if shared else (strength, None)
+    interval, told, s = None, points(), strength
+    if shared:
+        s, _ = search.shared_strength(told, strength)
+        J = _sensitivities_at(d, name, cand, search.best(d.cases, names, told, start, s), s, sets, planned, lay)
+
+        def profile():
+            t = points()
+            return t, search.strength_profile(t, search.relaxed(t, lay, se, J))
+
+        for r in range(1, search.PROFILE_ROUNDS + 1):
+            told, prof = profile()
+            probes = search.profile_probes(prof, (cand.low, cand.high))
+            if not probes:
+                break
+            at = search.propose_at(d.study.parameters, d.cases, told, lay, d.study.objective, params,
+                                   (cand.low, cand.high), probes, 1000 + r, seed)
+            jobs = []
+            for j, (p, ps) in enumerate(zip(at, probes), start=1):
+                jobs += d.set_jobs(f"profile:{name}:{r}:{j}", p, cand, ps)
+                sets.append((f"profile:{name}:{r}:{j}", p, ps))
+            planned += jobs
+            d.execute(jobs, f"profile {name} step {r} (strength {', '.join(f'{v:.3g}' for v in probes)} {cand.unit})")
+        told, prof = profile()
+        at_best = min(prof, key=lambda t: t[1])[0]
+        polished = _polish(d, told, search.relaxed(told, lay, se, J), at_best, J, lay, se, names, start)
+        sets.append((f"polish:{name}", polished, at_best))
+        jobs = d.set_jobs(f"polish:{name}", polished, cand, at_best)
+        planned += jobs
+        d.execute(jobs, f"search {name}: its best points at the profile's best strength, one Gauss-Newton step on")
+        told, prof = profile()
+        s, _ = search.shared_strength(told, strength)
+        interval = search.profile_interval(prof, (cand.low, cand.high), keep=s)
     final = search.best(d.cases, names, told, start, s)
     jobs = d.refit_jobs(name, "best", final, s)
     planned += jobs
     d.execute(jobs, f"refit {name} at its best points")
     return final, s, interval
+
+
+def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):
+    """J (points x searched parameters) of model ``name`` at ``origin`` (parameters by moisture) and ``strength``:
+    its runs there ("at:<name>", the same runs as the search's point) and each searched parameter stepped from it
+    ("ds:<name>:<parameter>", appended to ``sets``), on the K samples."""
+    import numpy as np
+
+    from calib.diagnose import analysis
+    from calib.diagnose import stats as st
+
+    steps = d.step_sets(f"ds:{name}", origin)
+    jobs = d.set_jobs(f"at:{name}", origin, cand, strength)
+    for label, q in steps:
+        jobs += d.set_jobs(label, q, cand, strength)
+        sets.append((label, q, strength))
+    planned += jobs
+    d.execute(jobs, f"search {name}: sensitivities at its best points (strength {strength:.3g} {cand.unit})")
+    data = analysis.collect(d, planned, lay)
+    Y0 = data.values.get(f"at:{name}", np.full((lay.size, len(data.seeds)), np.nan))
+    h = analysis._step_sizes(d, origin)[lay.block]
+    J = st.sensitivities(Y0, [data.values.get(label, np.full_like(Y0, np.nan)) for label, _ in steps],
+                         [h[:, k] for k in range(len(steps))])
+    return np.where(np.isfinite(J), J, 0.0)
+
+
+def _polish(d, told, chi2, strength: float, J, lay, se, names, start):
+    """Every moisture's point at ``strength`` of lowest relaxed X2 (``chi2``), its parameters moved by the bounded
+    Gauss-Newton step that relaxing assumed (sensitivities ``J``; ``start`` where a moisture has none)."""
+    import numpy as np
+
+    from calib.diagnose import analysis, search
+    from calib.diagnose import stats as st
+
+    picks = search.best_at(told, chi2, strength)
+    r = np.full(lay.size, np.nan)
+    origin = {}
+    for b, (case, q) in enumerate(zip(d.cases, picks)):
+        origin[case.moisture_pct] = dict(start[case.moisture_pct])
+        if q is not None and len(q.residual) == len(lay.blocks[b]):
+            origin[case.moisture_pct].update(zip(names, q.values))
+            r[lay.blocks[b]] = q.residual
+    lo, hi = analysis._room(d, origin)
+    return analysis._moved(d, st.linear_step(r, se, J, lay, lo, hi), origin=origin)
 
 
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
@@ -100,7 +178,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         ndim = len(study.parameters.dimensions)
         every = opts.refit == "all"  # every candidate refitted with its own sensitivities
         top = len(d.candidates) if every else min(opts.top, len(d.candidates))
-        searched = ((opts.search + SPREAD) * per_set + (k + h) * loads) if opts.search else 0  # per model
+        searched = ((opts.search + SPREAD + ndim + 2 * PROFILE_ROUNDS) * per_set + (k + h) * loads) if opts.search else 0  # per model, at most
         refit_runs = ((1 + top) * (opts.budget * (k + h) * loads + searched) + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")

@@ -692,10 +692,12 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
 
 
 def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no: int, planned,
-                  label: str | None = None, strength_interval: tuple[float, float] | None = None) -> dict[str, Any]:
+                  label: str | None = None,
+                  strength_interval: tuple[float, float, bool, bool] | None = None) -> dict[str, Any]:
     """The refit of model ``name`` at ``params`` and ``strength``: its runs ``label`` (default: those of step
     ``step_no``) on the K and the H fresh samples against the lab, and the leave-one-load-out prediction.
-    ``strength_interval``: the search's interval of a searched strength (None: not searched)."""
+    ``strength_interval``: the search's profiled interval of a searched strength and whether each end reaches the
+    effect's range's end (None: not searched; search.profile_interval)."""
     lay = scr.data.lay
     data = collect(d, planned, lay)
     label = label or f"refit:{name}:{step_no}"
@@ -710,7 +712,9 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     tau = lay.rows(st.TAU) & np.isfinite(lolo)
     return {
         "model": name, "strength": strength, "step": step_no, "label": label,
-        "strength_interval": None if strength_interval is None else [float(v) for v in strength_interval],
+        "strength_interval": None if strength_interval is None else [float(v) for v in strength_interval[:2]],
+        # whether each end of the searched strength's interval reaches the end of the effect's range
+        "strength_interval_to_range_end": None if strength_interval is None else [bool(v) for v in strength_interval[2:]],
         "params": {str(k): v for k, v in params.items()},
         "in_sample": _fit_stats(Y, lay),
         # the fresh samples are too few to estimate their own scatter (H may be 1): the K samples' scatter

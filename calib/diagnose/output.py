@@ -16,6 +16,12 @@ def _f(x: float | None, fmt: str = ".2f") -> str:
     return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
 
 
+def _profiled(si, to_end) -> str:
+    """The searched strength's profiled interval; an end that reaches the effect's range's end says so."""
+    ends = [f"{v:.3g}" + (" (the range's end)" if e else "") for v, e in zip(si, to_end or (False, False))]
+    return f"strengths within {CHI2_95:.2f} of its profiled X2: {ends[0]} to {ends[1]}"
+
+
 def table(result: dict[str, Any]) -> list[str]:
     """The printed answer: the gap, the ranking, the refits."""
     g = result["gap"]
@@ -59,9 +65,7 @@ def table(result: dict[str, Any]) -> list[str]:
         ins, fr, lo = f["in_sample"] or {}, f["fresh"] or {}, f["leave_one_load_out"]
         si = f.get("strength_interval")
         lines.append(f"refit {f['model']} (strength {f['strength']:.3g}"
-                     + ("" if si is None else ", searched; " + (
-                         f"no other tried strength within {CHI2_95:.2f} in X2" if si[0] == si[1] else
-                         f"tried strengths within {CHI2_95:.2f} in X2: {si[0]:.3g} to {si[1]:.3g}"))
+                     + ("" if si is None else ", searched; " + _profiled(si, f.get("strength_interval_to_range_end")))
                      + f"): in sample {_f(ins.get('mean_error_pct'))} % "
                      f"(X2 {_f(ins.get('chi2'), '.1f')}), fresh samples {_f(fr.get('mean_error_pct'))} % "
                      f"+- {_f(fr.get('mean_error_se_pct'))}, leave one load out {_f(lo.get('mean_abs_error_pct'))} %"

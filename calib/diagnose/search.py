@@ -23,11 +23,20 @@ A strength effect's strength is searched too, one strength shared by every moist
 effects are not per moisture by nature): the spread's SPREAD sets each run at one strength of a Latin hypercube
 over the effect's range, the surrogate takes the strength as one more input (its runs at every strength in one
 model), and a round runs every moisture at the one strength whose expected improvement, each moisture's best
-candidate at it, summed over the moistures, is highest. After the last round the strength is the tried one
-whose moistures' best points give the lowest X2 summed over the moistures, and its interval the tried
-strengths within CHI2_95 of that (a profile over the strengths tried, each at its moistures' best points so
-far: a strength tried at few points is not profiled at its best, so the interval can be too narrow, never too
-wide for that reason). A switch runs on (strength 1) throughout.
+candidate at it, summed over the moistures, is highest. A switch runs on (strength 1) throughout.
+
+After the last round, the strength's profile (X2 summed over the moistures, each at its parameters best for
+the strength) and its interval. A tried point's own X2 is above the profile wherever it did not run at the best
+parameters for its strength, so each moisture's parameters are first let go along the sensitivities at the
+best points so far (one more set per searched parameter; :func:`relaxed`): for a model linear in its
+parameters this gives every tried strength its exact profile, whatever parameters it ran at, and near the best
+it is the local approximation. The interval is the strengths within CHI2_95 of the profile's lowest (the vertex
+of a parabola through the lowest tried strength and its neighbours), each end interpolated between the tried
+strengths either side of it (:func:`profile_interval`); up to PROFILE_ROUNDS profile steps each run a set at an
+end not yet pinned down by a tried strength beyond it (:func:`profile_probes`, every moisture at its best
+predicted parameters there: :func:`propose_at`), and one last set runs the profile's best strength at the
+parameters the relaxing assumed (one Gauss-Newton step). The strength kept is the tried one whose moistures' best
+points (their own X2) fit best, so that the refit's runs are real runs, not the linear model's.
 
 The base model is searched exactly as the candidates are (the same rounds, from its own runs), so that a
 candidate's gain is not the search's: keeping the best of several points on the K samples lowers their X2 for
@@ -81,6 +90,7 @@ class Point:
     tau_kpa: tuple[float, ...]  # mean tau at each of its moisture's loads
     tau_se_kpa: tuple[float, ...]  # their standard errors over the samples
     strength: float = 0.0  # the effect's shared strength it ran with (0: the base model)
+    residual: tuple[float, ...] = ()  # the mean less the lab at every point of its moisture (the block's rows)
 
 
 def _same(a: float, b: float) -> bool:
@@ -95,6 +105,7 @@ def told(sets: Sequence[tuple], cases, names: list[str], lay: st.Layout, se: np.
     for Y, params, *rest in sets:
         strength = float(rest[0]) if rest else 0.0
         x2 = block_chi2(Y, lay, se)
+        mean = st._nanmean(Y)
         res = st.residuals(Y, lay)
         n = np.sum(np.isfinite(Y), axis=1)
         sd = np.where(n >= 2, np.nanstd(np.where(n[:, None] >= 2, Y, 0.0), axis=1, ddof=1), np.nan)
@@ -107,7 +118,8 @@ def told(sets: Sequence[tuple], cases, names: list[str], lay: st.Layout, se: np.
                 continue
             r = rows[tau[rows]]
             out[b].append(Point(x, float(x2[b]), tuple(float(v) for v in res.mean[r]),
-                                tuple(float(v) for v in sd[r] / np.sqrt(np.maximum(n[r], 1))), strength))
+                                tuple(float(v) for v in sd[r] / np.sqrt(np.maximum(n[r], 1))), strength,
+                                tuple(float(v) for v in mean[rows] - lay.lab[rows])))
     return out
 
 
@@ -203,42 +215,37 @@ def spread_strengths(low: float, high: float, seed: int, n: int = SPREAD) -> lis
     return [float(low + (high - low) * v) for v in u]
 
 
-def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, objective: str, current: Params,
-                   strength_range: tuple[float, float], strength: float, round_no: int,
-                   seed: int) -> tuple[dict[float, dict[str, float]], float]:
-    """Round ``round_no``'s points and their one shared strength for a strength effect whose strength lies in
-    ``strength_range``: one tau surrogate over the parameters, the strength, the moisture and the load, told
-    every moisture's points; each strength of a grid (STRENGTH_GRID on the range, every strength tried, and
-    finer steps around the best so far) is
-    worth the sum over the moistures of the expected improvement of each one's best candidate at it (where none
-    is expected to improve anywhere: the lowest summed predicted objective); every moisture content proposes its
-    best candidate at the strength of most worth. ``current``, ``strength``: the answer where nothing is told.
-    Deterministic in its inputs."""
+def _shared_frame(space, cases, points: list[list[Point]], lay: st.Layout, strength_range: tuple[float, float],
+                  round_no: int, seed: int):
+    """The frame, the surrogate over the parameters and the unit strength told every moisture's ``points``, its
+    random state, and the strength's offset and width."""
     from calib import tau_surrogate as ts
 
     lo_s, hi_s = strength_range
     width = hi_s - lo_s if hi_s > lo_s else 1.0
     f = _Frame(space, cases, lay)
-    told_b = [b for b in range(len(cases)) if points[b]]
-    if not told_b:
-        return {c.moisture_pct: dict(current[c.moisture_pct]) for c in cases}, strength
     each = [[f.point_rows(b, q, [(q.strength - lo_s) / width]) for q in points[b]] for b in range(len(cases))]
     rows = []  # the moistures' points taken in turn, so that MAX_ROWS keeps some of every moisture's
-    for i in range(max(len(e) for e in each)):
+    for i in range(max((len(e) for e in each), default=0)):
         rows += [row for e in each if i < len(e) for row in e[i]]
     rs = _random_state(seed + 7919 * round_no, -2.0)
-    model = ts.TauModel(rows[:ts.MAX_ROWS], rs)
+    return f, ts.TauModel(rows[:ts.MAX_ROWS], rs), rs, lo_s, width
+
+
+def _at_strengths(space, f: _Frame, model, rs: int, points: list[list[Point]], objective: str, grid: np.ndarray,
+                  lo_s: float, width: float, round_no: int, seed: int):
+    """For each unit strength of ``grid`` and each told moisture content: the largest expected improvement over
+    its candidates (random ones and some around its best point), the lowest predicted objective, and the
+    candidates that give them."""
+    from calib import tau_surrogate as ts
+
+    nb = len(points)
+    ei, pred = np.zeros((len(grid), nb)), np.zeros((len(grid), nb))
+    by_ei: dict[tuple[int, int], np.ndarray] = {}
+    by_pred: dict[tuple[int, int], np.ndarray] = {}
     rng = np.random.default_rng(rs)
-    tried = sorted({min(max((q.strength - lo_s) / width, 0.0), 1.0) for b in told_b for q in points[b]})
-    so_far, interval = shared_strength(points, strength)
-    near = [] if interval is None else [(so_far - lo_s) / width + h * STRENGTH_STEP
-                                        for h in (-1.0, -0.5, 0.5, 1.0)]  # finer around the best strength so far
-    grid = np.unique(np.clip(np.concatenate([np.linspace(0.0, 1.0, STRENGTH_GRID), tried, near]), 0.0, 1.0))
-    ei = np.zeros((len(grid), len(cases)))
-    pred = np.zeros((len(grid), len(cases)))
-    pick: dict[tuple[int, int], np.ndarray] = {}
     dim = len(space.dimensions)
-    for b in told_b:
+    for b in (b for b in range(nb) if points[b]):
         own = np.array([f.unit(q.values) + [(q.strength - lo_s) / width] for q in points[b]], dtype=float)
         own_pred = ts.predicted_objective(model, own, f.u_m[b], f.features[b], f.lab[b], objective)
         incumbent = float(np.min(own_pred))
@@ -254,7 +261,31 @@ def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, obje
             e = ts.expected_improvement(model, X, f.u_m[b], f.features[b], f.lab[b], objective, incumbent, draws, k)
             po = ts.predicted_objective(model, X, f.u_m[b], f.features[b], f.lab[b], objective, k)
             ei[g, b], pred[g, b] = float(e.max()), float(po.min())
-            pick[g, b] = cand[int(np.argmax(e))] if e.max() > 0 else cand[int(np.argmin(po))]
+            by_ei[g, b] = cand[int(np.argmax(e))] if e.max() > 0 else cand[int(np.argmin(po))]
+            by_pred[g, b] = cand[int(np.argmin(po))]
+    return ei, pred, by_ei, by_pred
+
+
+def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, objective: str, current: Params,
+                   strength_range: tuple[float, float], strength: float, round_no: int,
+                   seed: int) -> tuple[dict[float, dict[str, float]], float]:
+    """Round ``round_no``'s points and their one shared strength for a strength effect whose strength lies in
+    ``strength_range``: one tau surrogate over the parameters, the strength, the moisture and the load, told
+    every moisture's points; each strength of a grid (STRENGTH_GRID on the range, every strength tried, and
+    finer steps around the best so far) is
+    worth the sum over the moistures of the expected improvement of each one's best candidate at it (where none
+    is expected to improve anywhere: the lowest summed predicted objective); every moisture content proposes its
+    best candidate at the strength of most worth. ``current``, ``strength``: the answer where nothing is told.
+    Deterministic in its inputs."""
+    if not any(points):
+        return {c.moisture_pct: dict(current[c.moisture_pct]) for c in cases}, strength
+    f, model, rs, lo_s, width = _shared_frame(space, cases, points, lay, strength_range, round_no, seed)
+    tried = sorted({min(max((q.strength - lo_s) / width, 0.0), 1.0) for pts in points for q in pts})
+    so_far, x2 = shared_strength(points, strength)
+    near = [] if x2 is None else [(so_far - lo_s) / width + h * STRENGTH_STEP
+                                        for h in (-1.0, -0.5, 0.5, 1.0)]  # finer around the best strength so far
+    grid = np.unique(np.clip(np.concatenate([np.linspace(0.0, 1.0, STRENGTH_GRID), tried, near]), 0.0, 1.0))
+    ei, pred, pick, _ = _at_strengths(space, f, model, rs, points, objective, grid, lo_s, width, round_no, seed)
     worth = ei.sum(axis=1)
     g = int(np.argmax(worth)) if np.any(worth > 0) else int(np.argmin(pred.sum(axis=1)))
     out = {c.moisture_pct: (f.params(current[c.moisture_pct], pick[g, b]) if points[b]
@@ -262,31 +293,183 @@ def propose_shared(space, cases, points: list[list[Point]], lay: st.Layout, obje
     return out, float(lo_s + width * grid[g])
 
 
-def strength_profile(points: list[list[Point]]) -> list[tuple[float, float]]:
+def propose_at(space, cases, points: list[list[Point]], lay: st.Layout, objective: str, current: Params,
+               strength_range: tuple[float, float], strengths: Sequence[float], round_no: int,
+               seed: int) -> list[dict[float, dict[str, float]]]:
+    """For each of ``strengths``, every moisture content's point of lowest predicted objective at that strength
+    (the surrogate of :func:`propose_shared`, told every moisture's ``points``): a profile step, the parameters
+    re-optimised at a fixed strength (``current`` where nothing is told). Deterministic in its inputs."""
+    if not strengths:
+        return []
+    if not any(points):
+        return [{c.moisture_pct: dict(current[c.moisture_pct]) for c in cases} for _ in strengths]
+    f, model, rs, lo_s, width = _shared_frame(space, cases, points, lay, strength_range, round_no, seed)
+    grid = np.clip((np.asarray(strengths, dtype=float) - lo_s) / width, 0.0, 1.0)
+    _, _, _, pick = _at_strengths(space, f, model, rs, points, objective, grid, lo_s, width, round_no, seed)
+    return [{c.moisture_pct: (f.params(current[c.moisture_pct], pick[g, b]) if points[b]
+                              else dict(current[c.moisture_pct])) for b, c in enumerate(cases)}
+            for g in range(len(grid))]
+
+
+def strength_profile(points: list[list[Point]],
+                     chi2: list[list[float]] | None = None) -> list[tuple[float, float]]:
     """(strength, the X2 of every moisture content's best point at it, summed) for each strength tried at every
-    moisture content that has points, in increasing strength."""
-    told_b = [pts for pts in points if pts]
+    moisture content that has points, in increasing strength; ``chi2``: each point's X2 to use instead of its own
+    (:func:`relaxed`)."""
+    vals = chi2 if chi2 is not None else [[q.chi2 for q in pts] for pts in points]
+    told_b = [list(zip(pts, v)) for pts, v in zip(points, vals) if pts]
     strengths: list[float] = []
-    for q in sorted((q for pts in told_b for q in pts), key=lambda q: q.strength):
+    for q in sorted((q for pts in points for q in pts), key=lambda q: q.strength):
         if not strengths or not _same(q.strength, strengths[-1]):
             strengths.append(q.strength)
     out = []
     for s in strengths:
-        mins = [min((q.chi2 for q in pts if _same(q.strength, s)), default=None) for pts in told_b]
+        mins = [min((v for q, v in pts if _same(q.strength, s)), default=None) for pts in told_b]
         if told_b and all(m is not None for m in mins):
             out.append((s, float(sum(mins))))
     return out
 
 
-def shared_strength(points: list[list[Point]], fallback: float) -> tuple[float, tuple[float, float] | None]:
-    """The strength of lowest profiled X2 (:func:`strength_profile`) and the interval of the tried strengths
-    within CHI2_95 of it; ``fallback`` and None where no strength was tried at every moisture."""
+def relaxed(points: list[list[Point]], lay: st.Layout, se: np.ndarray, J: np.ndarray) -> list[list[float]]:
+    """Each point's X2 once its moisture's parameters are let go along the sensitivities ``J`` (points x searched
+    parameters; a linear model): what is left of its whitened residual off the span of the whitened J of its
+    moisture. For a model linear in its parameters this is the profile's X2 at the point's strength, whatever
+    parameters it ran at; a point without its residual keeps its own X2."""
+    out = []
+    for b, pts in enumerate(points):
+        rows = lay.blocks[b]
+        w, _ = st.whitener(lay, rows, se)
+        A = w(np.where(np.isfinite(J[rows]), J[rows], 0.0))
+        vals = []
+        for q in pts:
+            if len(q.residual) != len(rows):
+                vals.append(q.chi2)
+                continue
+            (left,), _ = st._off_span(A, w(np.asarray(q.residual, dtype=float)))
+            vals.append(float(min(np.sum(left ** 2), q.chi2)))
+        out.append(vals)
+    return out
+
+
+def shared_strength(points: list[list[Point]], fallback: float) -> tuple[float, float | None]:
+    """The strength of lowest profiled X2 (:func:`strength_profile`) and that X2; ``fallback`` and None where no
+    strength was tried at every moisture."""
     prof = strength_profile(points)
     if not prof:
         return fallback, None
     s, x2 = min(prof, key=lambda t: t[1])
-    near = [t for t, v in prof if v <= x2 + CHI2_95]
-    return s, (min(near), max(near))
+    return s, x2
+
+
+def _crossing(s_in: float, v_in: float, s_out: float, v_out: float, x2_best: float) -> float:
+    """Where the profile crosses CHI2_95 above ``x2_best`` (its lowest) between a strength inside (X2 ``v_in``)
+    and one beyond (``v_out``): the root of the square root of the excess, interpolated linearly (exact for a
+    quadratic profile whose vertex is not between the two)."""
+    q_in, q_out = np.sqrt(max(v_in - x2_best, 0.0)), np.sqrt(max(v_out - x2_best, 0.0))
+    t = (np.sqrt(CHI2_95) - q_in) / (q_out - q_in) if q_out > q_in else 1.0
+    return float(s_in + min(max(t, 0.0), 1.0) * (s_out - s_in))
+
+
+def _vertex(prof: list[tuple[float, float]]) -> tuple[float, float]:
+    """The profile's lowest point: the vertex of the parabola through its lowest tried strength and the tried
+    strengths either side, where it lies between them and below; else the lowest tried strength."""
+    i = min(range(len(prof)), key=lambda k: prof[k][1])
+    s_i, v_i = prof[i]
+    if 0 < i < len(prof) - 1:
+        (s0, _), (s2, _) = prof[i - 1], prof[i + 1]
+        a, b, c = np.polyfit([t for t, _ in prof[i - 1:i + 2]], [v for _, v in prof[i - 1:i + 2]], 2)
+        if a > 0:
+            sv = -b / (2.0 * a)
+            vv = c - b * b / (4.0 * a)
+            if s0 < sv < s2 and vv < v_i:
+                return float(sv), float(vv)
+    return s_i, v_i
+
+
+def _sides(prof: list[tuple[float, float]]):
+    """For the profile's lower and upper side: (side, the outermost strength within CHI2_95 of the lowest (the
+    vertex, :func:`_vertex`, counts) and its X2, the nearest tried strength beyond it and its X2, or None), and
+    the vertex."""
+    vertex = _vertex(prof)
+    inside = [(s, v) for s, v in prof if v <= vertex[1] + CHI2_95] + [vertex]
+    out = []
+    for side in (-1, 1):
+        s_in, v_in = (min if side < 0 else max)(inside)
+        beyond = [(s, v) for s, v in prof if side * (s - s_in) > 0]
+        out.append((side, (s_in, v_in), (max if side < 0 else min)(beyond) if beyond else None))
+    return out, vertex
+
+
+def profile_interval(prof: list[tuple[float, float]], strength_range: tuple[float, float],
+                     keep: float | None = None) -> tuple[float, float, bool, bool]:
+    """(low, high, whether each reaches the range's end) of the strengths whose profiled X2 (``prof``:
+    :func:`strength_profile`) is within CHI2_95 of its lowest (:func:`_vertex`): from the outermost tried strength
+    within it on each side to where the profile crosses it on the way to the next tried strength
+    (:func:`_crossing`); the range's end where nothing beyond was tried; widened to hold ``keep`` (the strength
+    reported). A tried strength's X2 is its moistures' best points there, at or above the true profile (less so
+    once :func:`relaxed`): a strength inside is never rejected, one beyond may be wrongly."""
+    ends, (_, x2_min) = _sides(prof)
+    got = []
+    for side, (s_in, v_in), beyond in ends:
+        edge = strength_range[0] if side < 0 else strength_range[1]
+        got.append((edge, True) if beyond is None else (_crossing(s_in, v_in, *beyond, x2_min), False))
+    (lo, lo_end), (hi, hi_end) = got
+    if keep is not None:
+        lo, hi = min(lo, keep), max(hi, keep)
+    return lo, hi, lo_end, hi_end
+
+
+#: profile steps after a strength search's rounds: each runs a set at either end of the interval where it is
+#: not yet pinned down, every moisture at its best predicted parameters there (propose_at)
+PROFILE_ROUNDS = 2
+#: the first step out from the best, on the unit scale of the range, where the profile gives no curvature yet
+PROFILE_STEP = 0.25
+#: an end is pinned down when a tried strength beyond it lies within this fraction of its distance from the best
+PROFILE_TOL = 0.25
+
+
+def profile_probes(prof: list[tuple[float, float]], strength_range: tuple[float, float]) -> list[float]:
+    """The strengths of the next profile step: on each side of the profile's interval (:func:`profile_interval`)
+    whose end is neither pinned down by a tried strength beyond it (within PROFILE_TOL of the end's distance from
+    the best) nor within STRENGTH_STEP (of the range) of the range's end, the expected
+    crossing (:func:`_crossing`; at least a third of the way to the tried strength beyond, which may lie beyond only
+    for having run at poor parameters) or, where nothing beyond was tried, the crossing of the parabola through the
+    best and the outermost strength inside (where they are one: of the median curvature the other strengths
+    tried give, PROFILE_STEP out where none does), within the range."""
+    lo_r, hi_r = strength_range
+    tol = STRENGTH_STEP * (hi_r - lo_r if hi_r > lo_r else 1.0)
+    ends, (s_best, x2_best) = _sides(prof)
+    # the profile's curvature seen from the best: (X2 - best) / (s - s_best)^2 at every other strength tried
+    curv = [(v - x2_best) / (t - s_best) ** 2 for t, v in prof if abs(t - s_best) > tol and v > x2_best]
+    out = []
+    for side, (s_in, v_in), beyond in ends:
+        edge = lo_r if side < 0 else hi_r
+        if beyond is not None:
+            s_out = beyond[0]
+            est = _crossing(s_in, v_in, *beyond, x2_best)
+            pin = max(PROFILE_TOL * abs(est - s_best), 1e-3 * (hi_r - lo_r))
+            if min(abs(s_out - s_in), abs(s_out - est)) <= pin:  # pinned down by the strength beyond
+                continue
+            est = s_in + side * max(abs(est - s_in), abs(s_out - s_in) / 3.0)
+        else:
+            if abs(edge - s_in) <= tol:
+                continue
+            q_in = np.sqrt(max(v_in - x2_best, 0.0))
+            if abs(s_in - s_best) > tol and q_in > 0:
+                est = s_best + (s_in - s_best) * float(np.sqrt(CHI2_95)) / q_in
+            elif curv:
+                est = s_best + side * float(np.sqrt(CHI2_95 / np.median(curv)))
+            else:
+                est = s_in + side * PROFILE_STEP * (hi_r - lo_r)
+            est = s_in + side * max(abs(est - s_in), tol)
+        out.append(float(min(max(est, lo_r), hi_r)))
+    return out
+
+
+def best_at(points: list[list[Point]], chi2: list[list[float]], strength: float) -> list[Point | None]:
+    """Every moisture content's point at ``strength`` of lowest ``chi2`` (parallel to ``points``; None: none)."""
+    return [min((v, i, q) for i, (q, v) in enumerate(zip(pts, vals)) if _same(q.strength, strength))[2]
+            if any(_same(q.strength, strength) for q in pts) else None for pts, vals in zip(points, chi2)]
 
 
 def best(cases, names: list[str], points: list[list[Point]], current: Params,
@@ -302,5 +485,6 @@ def best(cases, names: list[str], points: list[list[Point]], current: Params,
     return out
 
 
-__all__ = ["CHI2_95", "SPREAD", "Point", "best", "block_chi2", "propose", "propose_shared", "shared_strength", "spread",
-           "spread_strengths", "strength_profile", "told"]
+__all__ = ["CHI2_95", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "best_at", "block_chi2", "profile_interval", "profile_probes", "relaxed",
+           "propose", "propose_at", "propose_shared", "shared_strength", "spread", "spread_strengths", "strength_profile",
+           "told"]
