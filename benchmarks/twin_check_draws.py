@@ -89,7 +89,8 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
             "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"],
             "true_refit": {"chi2_gain": true.get("chi2_gain"), "fresh_chi2_gain": true.get("fresh_chi2_gain"),
                            "params": true.get("params"), "strength": true.get("strength"),
-                           "strength_interval": true.get("strength_interval")} if true else None,
+                           "strength_interval": true.get("strength_interval"),
+                           "strength_interval_to_range_end": true.get("strength_interval_to_range_end")} if true else None,
             "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
 
 
@@ -144,12 +145,15 @@ def report(rows: list[dict]) -> str:
                      + f"; the check's assertion fails on {fails} of {len(mine)}")
     searched = [r for r in rows if (r.get("true_refit") or {}).get("strength_interval") is not None]
     if searched:
-        lines += ["", "the true effect's refit, its strength searched (--search): fitted strength [tried strengths "
-                      "within 3.84 of its X2] against the truth"]
+        lines += ["", "the true effect's refit, its strength searched (--search): fitted strength [its interval: "
+                      "the profile within 3.84 of its lowest; '<' or '>': the range's end] against the truth (rows "
+                      "without the marks are from before the profile: tried strengths within 3.84 of its X2)"]
         for r in searched:
             t = r["true_refit"]
             lo, hi = t["strength_interval"]
-            lines.append(f"  {label(r):28s} draw {r['draw']}: {t['strength']:.3g} [{lo:.3g}, {hi:.3g}] (true "
+            ends = t.get("strength_interval_to_range_end")
+            lo_m, hi_m = ("", "") if ends is None else ("<" if ends[0] else "", ">" if ends[1] else "")
+            lines.append(f"  {label(r):28s} draw {r['draw']}: {t['strength']:.3g} [{lo_m}{lo:.3g}, {hi:.3g}{hi_m}] (true "
                          f"{r['strength']:.3g}); X2 gain over the base model's refit {_g(t['chi2_gain'])} in sample, "
                          f"{_g(t['fresh_chi2_gain'])} fresh")
     return "\n".join(lines) + "\n"

@@ -358,8 +358,8 @@ def test_the_search_judges_a_point_by_its_moistures_x2_with_a_fixed_yardstick():
 
 def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
     """A strength effect's strength is one for every moisture: the search keeps the strength whose moistures'
-    best points fit best together, even where one moisture alone would take another; its interval reaches the
-    range's end where nothing beyond the strengths within chi2(1) 95 % was tried."""
+    best points fit best together, even where one moisture alone would take another; a point's X2 relaxed along the
+    sensitivities keeps only what re-tuning cannot remove."""
     from calib.diagnose import search
 
     def pt(values, x2, strength):
@@ -372,14 +372,16 @@ def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
     # 7 deg ran at 11.2 % only: not a strength of every moisture, not profiled
     assert search.strength_profile(points) == [(-20.0, 10.0), (-10.0, 6.0)]
     assert search.shared_strength(points, 0.0) == (-10.0, 6.0)
-    # 10 - 6 = 4 > 3.84: -20 deg is beyond, the lower end between the two; nothing tried above -10 deg: the range's end
-    lo, hi, lo_end, hi_end = search.profile_interval(search.strength_profile(points), (-40.0, 30.0))
-    assert -20.0 < lo < -10.0 and (hi, lo_end, hi_end) == (30.0, False, True)
     best = search.best(cases, ["cohesion_pa", "eta"], points, p0, -10.0)
     assert best[11.2]["cohesion_pa"] == 1e4 and best[28.2]["cohesion_pa"] == 1e4  # each moisture's best at -10
-    points[1][1] = pt((3e4, 0.2), 7.0, -20.0)  # now 8 - 6 = 2 < 3.84: -20 deg is inside, and nothing beyond it
-    assert search.profile_interval(search.strength_profile(points), (-40.0, 30.0)) == (-40.0, 30.0, True, True)
     assert search.shared_strength([[], []], 3.0) == (3.0, None)  # nothing told: the fallback
+    # a point's X2 relaxed along the sensitivities: a residual along J's span costs nothing, one off it does
+    lay1 = st.Layout(np.zeros(3, int), np.full(3, 11.2), np.array(LOADS), (st.TAU,) * 3, np.full(3, 10.0), np.zeros(3))
+    J = np.column_stack([np.ones(3), np.array(LOADS)])
+    along = search.Point((1e4, 0.1), 50.0, (1.0,), (0.1,), 0.0, tuple(0.5 + 0.1 * np.array(LOADS)))
+    off = search.Point((1e4, 0.1), 50.0, (1.0,), (0.1,), 0.0, (0.0, 1.0, 0.0))
+    (x_along, x_off), = search.relaxed([[along, off]], lay1, np.full(3, 0.5), J)
+    assert x_along == pytest.approx(0.0, abs=1e-9) and x_off > 0.5
     # the same parameters at two strengths are two points
     lay = st.Layout(np.repeat([0, 1], 3), np.repeat([11.2, 28.2], 3), np.tile(LOADS, 2), (st.TAU,) * 6,
                     np.array([10.0, 12.0, 14.0, 20.0, 22.0, 24.0]), np.zeros(6))
@@ -394,36 +396,36 @@ def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
 
 def test_the_profiled_interval_of_a_quadratic_profile_is_its_closed_form():
     """X2(s) = X2min + ((s - s0) / sd)^2 is the profile of a strength estimated at s0 with standard error sd (a
-    model linear in its parameters): its 95 % interval is s0 +- 1.96 sd. Tried at a vertex and a few strengths on
-    either side, the interval's ends are those, whatever strengths bracket them; the profile steps propose
-    strengths only where an end is not yet bracketed within STRENGTH_STEP of the range, and land on it at once."""
+    model linear in its parameters): its 95 % interval is s0 +- 1.96 sd, cut by the range's ends. The fitted
+    parabola gives it from any three tried strengths or more, whichever they are; the profile steps go to the ends
+    where nothing near them was tried."""
     from calib.diagnose import search
 
-    s0, sd, rng_ = 2.0, 0.7, (0.0, 10.0)
+    s0, sd, rng_, dof = 2.0, 0.7, (0.0, 10.0), 10
     z = float(np.sqrt(search.CHI2_95))
 
-    def prof(strengths):
-        return [(float(s), 30.0 + ((s - s0) / sd) ** 2) for s in sorted(strengths)]
+    def prof(strengths, noise=()):
+        return [(float(s), 30.0 + ((s - s0) / sd) ** 2 + (noise[i] if noise else 0.0))
+                for i, s in enumerate(sorted(strengths))]
 
-    # the vertex need not be tried: the parabola through the lowest and its neighbours finds it
-    for tried in ([s0, 0.5, 4.9], [s0, 0.0, 1.5, 2.5, 9.0], [s0, 3.0, 6.0], [0.2, 1.6, 2.3, 3.0, 5.0]):
-        lo, hi, lo_end, hi_end = search.profile_interval(prof(tried), rng_)
-        assert hi == pytest.approx(s0 + z * sd, rel=1e-6) and not hi_end
-        if min(tried) < s0 - z * sd:
-            assert lo == pytest.approx(s0 - z * sd, rel=1e-6) and not lo_end
-        else:  # nothing tried beyond the lower end: the interval runs to the range's end, and a step goes there
-            assert (lo, lo_end) == (0.0, True)
-    # the steps from the vertex and one strength above: the parabola through them gives both ends at once
-    probes = search.profile_probes(prof([s0, 3.0]), rng_)
-    assert probes == pytest.approx([s0 - z * sd, s0 + z * sd], rel=1e-9)
-    # a strength tried just beyond each end pins it down: no further step
-    assert search.profile_probes(prof([s0, 3.0, s0 - z * sd - 0.1, s0 + z * sd + 0.1]), rng_) == []
-    # tried far beyond: the crossing (the square root of the excess is linear in s), or a third of the way there
-    assert search.profile_probes(prof([0.0, s0, 10.0]), rng_) == pytest.approx([s0 - z * sd, s0 + 8.0 / 3.0])
-    # a tried strength beyond that may be beyond only for poor parameters: the step goes a third of the way at least
-    far = [(s0, 30.0), (2.2, 30.0 + (0.2 / sd) ** 2), (9.0, 1e4)]
-    lo_step, hi_step = search.profile_probes(far, rng_)
-    assert hi_step == pytest.approx(2.2 + (9.0 - 2.2) / 3.0) and lo_step < s0
+    for tried in ([s0, 0.5, 4.9], [0.0, 1.5, 2.5, 9.0], [3.0, 6.0, 8.0], [0.2, 1.6, 2.3, 3.0, 5.0]):
+        assert search.profile_interval(prof(tried), rng_, dof) == pytest.approx((s0 - z * sd, s0 + z * sd, False, False))
+    # the lowest beyond the range: the interval runs from the range's end to where the profile is 3.84 above it
+    lo, hi, lo_end, hi_end = search.profile_interval(prof([3.0, 4.0, 5.0]), (2.5, 10.0), dof)
+    assert (lo, lo_end, hi_end) == (2.5, True, False) and hi == pytest.approx(s0 + np.hypot(0.5 / sd, z) * sd)
+    # widened to hold the strength reported; fewer than three strengths: the whole range
+    assert search.profile_interval(prof([1.0, 2.0, 3.0]), rng_, dof, keep=5.0)[1] == 5.0
+    assert search.profile_interval(prof([s0, 3.0]), rng_, dof) == (0.0, 10.0, True, True)
+    # a point's X2 scatters by several units: read from the fit, a jagged profile keeps its width (the noise here
+    # shifts the fitted ends by under 0.3 sd, where the tried neighbours alone would give any width)
+    jag = prof(np.linspace(0.0, 5.0, 11), noise=[3.0, -2.0, 4.0, -3.0, 2.5, -2.5, 3.5, -1.5, 2.0, -3.5, 1.0])
+    lo, hi, _, _ = search.profile_interval(jag, rng_, dof)
+    assert abs(lo - (s0 - z * sd)) < 0.3 * sd and abs(hi - (s0 + z * sd)) < 0.3 * sd
+    # the steps: both ends, where no strength near them was tried; none once they were; from two strengths,
+    # PROFILE_STEP out from the best on either side
+    assert search.profile_probes(prof([0.0, s0, 9.0]), rng_, dof) == pytest.approx([s0 - z * sd, s0 + z * sd])
+    assert search.profile_probes(prof([0.0, s0, 9.0, s0 - z * sd + 0.1, s0 + z * sd - 0.1]), rng_, dof) == []
+    assert search.profile_probes(prof([s0, 3.0]), rng_, dof) == pytest.approx([0.0, s0 + 2.5])  # cut by the range
 
 
 # --------------------------------------------------------------------------- twins of the analytic double

@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 from calib.diagnose.library import candidate
 from calib.diagnose.runner import Diagnoser, Options, check_options
-from calib.diagnose.search import PROFILE_ROUNDS, SPREAD
+from calib.diagnose.search import PROFILE_GRID, PROFILE_ROUNDS, SPREAD
 
 #: at most this many Gauss-Newton steps re-tune the base model before the screening
 MAX_CENTER_STEPS = 3
@@ -32,12 +32,13 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
     """The recalibration of model ``name`` (:mod:`calib.diagnose.search`): a Latin hypercube of SPREAD points and
     ``d.opts.search`` rounds of the tau surrogate on the K samples, told the model's runs so far (``sets``: label,
     parameters by moisture, strength; appended to), a strength effect's shared strength searched with them; then
-    for a strength effect, the sensitivities at the best points so far (:func:`_sensitivities_at`), with which every
-    point's X2 is relaxed (search.relaxed) into the strength's profile, and its profile steps (search.profile_probes,
-    up to PROFILE_ROUNDS, label "profile:<name>:<step>:<j>");
     every moisture's best point (at the best strength) on the K and the H fresh samples too (label
-    "refit:<name>:best"). Returns those points, the strength and its profiled interval (low, high, whether each
-    end reaches the range's end; None: not searched)."""
+    "refit:<name>:best"). A strength effect's strength is then profiled: the sensitivities at those points
+    (:func:`_sensitivities_at`) relax every point's X2 (search.relaxed), a set at each of PROFILE_GRID strengths
+    over the range (search.profile_grid; label "profile:<name>:0:<j>") and up to PROFILE_ROUNDS profile steps
+    (search.profile_probes; "profile:<name>:<step>:<j>") give the profile its points, every moisture at its best
+    predicted parameters there, and the interval is read from the fitted profile (search.profile_interval). Returns the points, the strength and its
+    interval (low, high, whether each end reaches the range's end; None: not searched)."""
     import zlib
 
     from calib.diagnose import analysis, search
@@ -46,10 +47,10 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
     names = [dim.name for dim in d.study.parameters.dimensions]
     seed = d.study.optimizer.seed + zlib.crc32(name.encode())
 
-    def points():
+    def points(more=()):
         data = analysis.collect(d, planned, lay)
-        return search.told([(data.values[lbl], p, s) for lbl, p, s in sets if lbl in data.values], d.cases, names,
-                           lay, se)
+        return search.told([(data.values[lbl], p, s) for lbl, p, s in list(sets) + list(more) if lbl in data.values],
+                           d.cases, names, lay, se)
 
     cand = None if name == "base" else candidate(name)
     shared = cand is not None and cand.kind == "strength"
@@ -73,36 +74,31 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
         sets.append((f"search:{name}:{r}", params, s))
     interval, told, s = None, points(), strength
     if shared:
+        # the strength and the points kept come from the search's sets alone, as for the base model; the profile's
+        # own sets (the sensitivities at the best points, the profile steps) only profile the strength
         s, _ = search.shared_strength(told, strength)
-        J = _sensitivities_at(d, name, cand, search.best(d.cases, names, told, start, s), s, sets, planned, lay)
+        more: list = []
+        J = _sensitivities_at(d, name, cand, search.best(d.cases, names, told, start, s), s, more, planned, lay)
+        dof = lay.size - len(d.cases) * len(names)
 
         def profile():
-            t = points()
-            return t, search.strength_profile(t, search.relaxed(t, lay, se, J))
+            t = points(more)
+            return search.strength_profile(t, search.relaxed(t, lay, se, J))
 
-        for r in range(1, search.PROFILE_ROUNDS + 1):
-            told, prof = profile()
-            probes = search.profile_probes(prof, (cand.low, cand.high))
+        for r in range(search.PROFILE_ROUNDS + 1):
+            probes = (search.profile_grid((cand.low, cand.high)) if r == 0
+                      else search.profile_probes(profile(), (cand.low, cand.high), dof))
             if not probes:
                 break
-            at = search.propose_at(d.study.parameters, d.cases, told, lay, d.study.objective, params,
+            at = search.propose_at(d.study.parameters, d.cases, points(more), lay, d.study.objective, params,
                                    (cand.low, cand.high), probes, 1000 + r, seed)
             jobs = []
             for j, (p, ps) in enumerate(zip(at, probes), start=1):
                 jobs += d.set_jobs(f"profile:{name}:{r}:{j}", p, cand, ps)
-                sets.append((f"profile:{name}:{r}:{j}", p, ps))
+                more.append((f"profile:{name}:{r}:{j}", p, ps))
             planned += jobs
             d.execute(jobs, f"profile {name} step {r} (strength {', '.join(f'{v:.3g}' for v in probes)} {cand.unit})")
-        told, prof = profile()
-        at_best = min(prof, key=lambda t: t[1])[0]
-        polished = _polish(d, told, search.relaxed(told, lay, se, J), at_best, J, lay, se, names, start)
-        sets.append((f"polish:{name}", polished, at_best))
-        jobs = d.set_jobs(f"polish:{name}", polished, cand, at_best)
-        planned += jobs
-        d.execute(jobs, f"search {name}: its best points at the profile's best strength, one Gauss-Newton step on")
-        told, prof = profile()
-        s, _ = search.shared_strength(told, strength)
-        interval = search.profile_interval(prof, (cand.low, cand.high), keep=s)
+        interval = search.profile_interval(profile(), (cand.low, cand.high), dof, keep=s)
     final = search.best(d.cases, names, told, start, s)
     jobs = d.refit_jobs(name, "best", final, s)
     planned += jobs
@@ -113,7 +109,7 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
 def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):
     """J (points x searched parameters) of model ``name`` at ``origin`` (parameters by moisture) and ``strength``:
     its runs there ("at:<name>", the same runs as the search's point) and each searched parameter stepped from it
-    ("ds:<name>:<parameter>", appended to ``sets``), on the K samples."""
+    ("ds:<name>:<parameter>", appended to ``sets`` as label, parameters, strength), on the K samples."""
     import numpy as np
 
     from calib.diagnose import analysis
@@ -132,26 +128,6 @@ def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned
     J = st.sensitivities(Y0, [data.values.get(label, np.full_like(Y0, np.nan)) for label, _ in steps],
                          [h[:, k] for k in range(len(steps))])
     return np.where(np.isfinite(J), J, 0.0)
-
-
-def _polish(d, told, chi2, strength: float, J, lay, se, names, start):
-    """Every moisture's point at ``strength`` of lowest relaxed X2 (``chi2``), its parameters moved by the bounded
-    Gauss-Newton step that relaxing assumed (sensitivities ``J``; ``start`` where a moisture has none)."""
-    import numpy as np
-
-    from calib.diagnose import analysis, search
-    from calib.diagnose import stats as st
-
-    picks = search.best_at(told, chi2, strength)
-    r = np.full(lay.size, np.nan)
-    origin = {}
-    for b, (case, q) in enumerate(zip(d.cases, picks)):
-        origin[case.moisture_pct] = dict(start[case.moisture_pct])
-        if q is not None and len(q.residual) == len(lay.blocks[b]):
-            origin[case.moisture_pct].update(zip(names, q.values))
-            r[lay.blocks[b]] = q.residual
-    lo, hi = analysis._room(d, origin)
-    return analysis._moved(d, st.linear_step(r, se, J, lay, lo, hi), origin=origin)
 
 
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,
@@ -178,7 +154,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         ndim = len(study.parameters.dimensions)
         every = opts.refit == "all"  # every candidate refitted with its own sensitivities
         top = len(d.candidates) if every else min(opts.top, len(d.candidates))
-        searched = ((opts.search + SPREAD + ndim + 2 * PROFILE_ROUNDS) * per_set + (k + h) * loads) if opts.search else 0  # per model, at most
+        searched = ((opts.search + SPREAD + ndim + PROFILE_GRID + 2 * PROFILE_ROUNDS) * per_set + (k + h) * loads) if opts.search else 0  # per model, at most
         refit_runs = ((1 + top) * (opts.budget * (k + h) * loads + searched) + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")

@@ -361,109 +361,85 @@ def shared_strength(points: list[list[Point]], fallback: float) -> tuple[float, 
     return s, x2
 
 
-def _crossing(s_in: float, v_in: float, s_out: float, v_out: float, x2_best: float) -> float:
-    """Where the profile crosses CHI2_95 above ``x2_best`` (its lowest) between a strength inside (X2 ``v_in``)
-    and one beyond (``v_out``): the root of the square root of the excess, interpolated linearly (exact for a
-    quadratic profile whose vertex is not between the two)."""
-    q_in, q_out = np.sqrt(max(v_in - x2_best, 0.0)), np.sqrt(max(v_out - x2_best, 0.0))
-    t = (np.sqrt(CHI2_95) - q_in) / (q_out - q_in) if q_out > q_in else 1.0
-    return float(s_in + min(max(t, 0.0), 1.0) * (s_out - s_in))
+#: a tried strength whose X2 lies this many of its standard deviations above the fitted profile ran at poor
+#: parameters for its strength (a point's X2 is at or above the profile, never below it by more than its noise)
+#: and is left out of the fit
+PROFILE_ABOVE_Z = 2.0
 
 
-def _vertex(prof: list[tuple[float, float]]) -> tuple[float, float]:
-    """The profile's lowest point: the vertex of the parabola through its lowest tried strength and the tried
-    strengths either side, where it lies between them and below; else the lowest tried strength."""
-    i = min(range(len(prof)), key=lambda k: prof[k][1])
-    s_i, v_i = prof[i]
-    if 0 < i < len(prof) - 1:
-        (s0, _), (s2, _) = prof[i - 1], prof[i + 1]
-        a, b, c = np.polyfit([t for t, _ in prof[i - 1:i + 2]], [v for _, v in prof[i - 1:i + 2]], 2)
-        if a > 0:
-            sv = -b / (2.0 * a)
-            vv = c - b * b / (4.0 * a)
-            if s0 < sv < s2 and vv < v_i:
-                return float(sv), float(vv)
-    return s_i, v_i
+def profile_fit(prof: list[tuple[float, float]], dof: int) -> np.ndarray | None:
+    """The profile's parabola (coefficients of s^2, s, 1), fitted to its tried strengths by least squares, each
+    weighted by the inverse variance of its X2 (a non-central chi-square on ``dof`` degrees of freedom: 2 (2 X2 -
+    dof), at least 2 dof): a point's X2 scatters by several units from its runs alone, so the interval is read
+    from the fit to all of them, not from the differences between neighbours. One-sided: a strength more than
+    PROFILE_ABOVE_Z standard deviations above the fit is left out and the rest refitted, until none is. None with
+    fewer than 3 strengths."""
+    s = np.array([t for t, _ in prof], dtype=float)
+    v = np.array([x for _, x in prof], dtype=float)
+    sd = np.sqrt(2.0 * np.maximum(2.0 * v - dof, dof))
+    keep = np.ones(len(s), dtype=bool)
+    c = None
+    while keep.sum() >= 3:
+        c = np.polyfit(s[keep], v[keep], 2, w=1.0 / sd[keep])
+        above = keep & ((v - np.polyval(c, s)) / sd > PROFILE_ABOVE_Z)
+        if not above.any() or keep.sum() - above.sum() < 3:
+            break
+        keep &= ~above
+    return c
 
 
-def _sides(prof: list[tuple[float, float]]):
-    """For the profile's lower and upper side: (side, the outermost strength within CHI2_95 of the lowest (the
-    vertex, :func:`_vertex`, counts) and its X2, the nearest tried strength beyond it and its X2, or None), and
-    the vertex."""
-    vertex = _vertex(prof)
-    inside = [(s, v) for s, v in prof if v <= vertex[1] + CHI2_95] + [vertex]
-    out = []
-    for side in (-1, 1):
-        s_in, v_in = (min if side < 0 else max)(inside)
-        beyond = [(s, v) for s, v in prof if side * (s - s_in) > 0]
-        out.append((side, (s_in, v_in), (max if side < 0 else min)(beyond) if beyond else None))
-    return out, vertex
-
-
-def profile_interval(prof: list[tuple[float, float]], strength_range: tuple[float, float],
+def profile_interval(prof: list[tuple[float, float]], strength_range: tuple[float, float], dof: int,
                      keep: float | None = None) -> tuple[float, float, bool, bool]:
-    """(low, high, whether each reaches the range's end) of the strengths whose profiled X2 (``prof``:
-    :func:`strength_profile`) is within CHI2_95 of its lowest (:func:`_vertex`): from the outermost tried strength
-    within it on each side to where the profile crosses it on the way to the next tried strength
-    (:func:`_crossing`); the range's end where nothing beyond was tried; widened to hold ``keep`` (the strength
-    reported). A tried strength's X2 is its moistures' best points there, at or above the true profile (less so
-    once :func:`relaxed`): a strength inside is never rejected, one beyond may be wrongly."""
-    ends, (_, x2_min) = _sides(prof)
-    got = []
-    for side, (s_in, v_in), beyond in ends:
-        edge = strength_range[0] if side < 0 else strength_range[1]
-        got.append((edge, True) if beyond is None else (_crossing(s_in, v_in, *beyond, x2_min), False))
-    (lo, lo_end), (hi, hi_end) = got
+    """(low, high, whether each reaches the range's end) of the strengths whose fitted profile (:func:`profile_fit`)
+    lies within CHI2_95 of its lowest on the range: the contiguous set around that lowest, between the parabola's
+    roots at that level or the range's ends; widened to hold ``keep`` (the strength reported). The whole range where
+    the profile cannot be fitted."""
+    lo_r, hi_r = strength_range
+    c = profile_fit(prof, dof)
+    if c is None:
+        lo, hi = lo_r, hi_r
+    else:
+        f = np.poly1d(c)
+        cands = [lo_r, hi_r] + ([-c[1] / (2.0 * c[0])] if c[0] > 0 else [])
+        s_min = min((t for t in cands if lo_r <= t <= hi_r), key=f)
+        roots = [float(r.real) for r in np.roots(c - np.array([0.0, 0.0, f(s_min) + CHI2_95])) if abs(r.imag) < 1e-12]
+        lo = max([r for r in roots if lo_r < r < s_min], default=lo_r)
+        hi = min([r for r in roots if s_min < r < hi_r], default=hi_r)
     if keep is not None:
         lo, hi = min(lo, keep), max(hi, keep)
-    return lo, hi, lo_end, hi_end
+    return float(lo), float(hi), bool(lo <= lo_r), bool(hi >= hi_r)
 
 
-#: profile steps after a strength search's rounds: each runs a set at either end of the interval where it is
-#: not yet pinned down, every moisture at its best predicted parameters there (propose_at)
-PROFILE_ROUNDS = 2
-#: the first step out from the best, on the unit scale of the range, where the profile gives no curvature yet
+#: the profile's first sets: this many strengths spread evenly over the effect's range (the middles of as many equal
+#: parts), every moisture at its best predicted parameters there (propose_at): the search's own points crowd
+#: around its best strength and its spread points ran at random parameters, far above the profile
+PROFILE_GRID = 4
+#: then this many profile steps, each a set at either end of the interval where no strength near it was tried
+PROFILE_ROUNDS = 1
+#: where the profile cannot be fitted yet, the step out from the best, on the unit scale of the range
 PROFILE_STEP = 0.25
-#: an end is pinned down when a tried strength beyond it lies within this fraction of its distance from the best
-PROFILE_TOL = 0.25
 
 
-def profile_probes(prof: list[tuple[float, float]], strength_range: tuple[float, float]) -> list[float]:
-    """The strengths of the next profile step: on each side of the profile's interval (:func:`profile_interval`)
-    whose end is neither pinned down by a tried strength beyond it (within PROFILE_TOL of the end's distance from
-    the best) nor within STRENGTH_STEP (of the range) of the range's end, the expected
-    crossing (:func:`_crossing`; at least a third of the way to the tried strength beyond, which may lie beyond only
-    for having run at poor parameters) or, where nothing beyond was tried, the crossing of the parabola through the
-    best and the outermost strength inside (where they are one: of the median curvature the other strengths
-    tried give, PROFILE_STEP out where none does), within the range."""
+def profile_grid(strength_range: tuple[float, float], n: int = PROFILE_GRID) -> list[float]:
+    """``n`` strengths spread evenly over ``strength_range``: the middles of its ``n`` equal parts."""
+    lo, hi = strength_range
+    return [float(lo + (hi - lo) * (i + 0.5) / n) for i in range(n)]
+
+
+def profile_probes(prof: list[tuple[float, float]], strength_range: tuple[float, float], dof: int) -> list[float]:
+    """The strengths of the next profile step: each end of the profile's interval (:func:`profile_interval`) that
+    is not the range's end and has no tried strength within STRENGTH_STEP (of the range); where the profile cannot
+    be fitted, PROFILE_STEP out from the best tried strength on either side."""
     lo_r, hi_r = strength_range
-    tol = STRENGTH_STEP * (hi_r - lo_r if hi_r > lo_r else 1.0)
-    ends, (s_best, x2_best) = _sides(prof)
-    # the profile's curvature seen from the best: (X2 - best) / (s - s_best)^2 at every other strength tried
-    curv = [(v - x2_best) / (t - s_best) ** 2 for t, v in prof if abs(t - s_best) > tol and v > x2_best]
-    out = []
-    for side, (s_in, v_in), beyond in ends:
-        edge = lo_r if side < 0 else hi_r
-        if beyond is not None:
-            s_out = beyond[0]
-            est = _crossing(s_in, v_in, *beyond, x2_best)
-            pin = max(PROFILE_TOL * abs(est - s_best), 1e-3 * (hi_r - lo_r))
-            if min(abs(s_out - s_in), abs(s_out - est)) <= pin:  # pinned down by the strength beyond
-                continue
-            est = s_in + side * max(abs(est - s_in), abs(s_out - s_in) / 3.0)
-        else:
-            if abs(edge - s_in) <= tol:
-                continue
-            q_in = np.sqrt(max(v_in - x2_best, 0.0))
-            if abs(s_in - s_best) > tol and q_in > 0:
-                est = s_best + (s_in - s_best) * float(np.sqrt(CHI2_95)) / q_in
-            elif curv:
-                est = s_best + side * float(np.sqrt(CHI2_95 / np.median(curv)))
-            else:
-                est = s_in + side * PROFILE_STEP * (hi_r - lo_r)
-            est = s_in + side * max(abs(est - s_in), tol)
-        out.append(float(min(max(est, lo_r), hi_r)))
-    return out
+    width = hi_r - lo_r if hi_r > lo_r else 1.0
+    tried = [t for t, _ in prof]
+    if profile_fit(prof, dof) is None:
+        s_best = min(prof, key=lambda t: t[1])[0] if prof else 0.5 * (lo_r + hi_r)
+        ends = [min(max(s_best + h * PROFILE_STEP * width, lo_r), hi_r) for h in (-1.0, 1.0)]
+    else:
+        lo, hi, lo_end, hi_end = profile_interval(prof, strength_range, dof)
+        ends = [v for v, at_end in ((lo, lo_end), (hi, hi_end)) if not at_end]
+    return [float(v) for v in dict.fromkeys(ends) if all(abs(v - t) > STRENGTH_STEP * width for t in tried)]
 
 
 def best_at(points: list[list[Point]], chi2: list[list[float]], strength: float) -> list[Point | None]:
@@ -485,6 +461,6 @@ def best(cases, names: list[str], points: list[list[Point]], current: Params,
     return out
 
 
-__all__ = ["CHI2_95", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "best_at", "block_chi2", "profile_interval", "profile_probes", "relaxed",
+__all__ = ["CHI2_95", "PROFILE_GRID", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "best_at", "block_chi2", "profile_fit", "profile_grid", "profile_interval", "profile_probes", "relaxed",
            "propose", "propose_at", "propose_shared", "shared_strength", "spread", "spread_strengths", "strength_profile",
            "told"]
