@@ -25,9 +25,12 @@ whichever command ran it):
 5. *search* (``search`` > 0), for every refitted model, the base model too: a
    Latin hypercube of every moisture's parameters ("spread:<model>:<i>") and
    ``search`` rounds of the tau surrogate told the model's runs so far
-   ("search:<model>:<round>"), on the K samples; then each moisture's best
-   point on the K and the H fresh samples ("refit:<model>:best"), which the
-   answer reads instead of the last step (:mod:`calib.diagnose.search`).
+   ("search:<model>:<round>"), on the K samples; for a strength effect, its
+   strength's profile: the sensitivities at the best points ("at:<model>",
+   "ds:<model>:<name>") and the profile's sets ("profile:<model>:<step>:<j>"),
+   on the K samples; then each moisture's best point on the K and the H fresh
+   samples ("refit:<model>:best"), which the answer reads instead of the last
+   step (:mod:`calib.diagnose.search`).
 
 The analysis (:func:`calib.diagnose.analysis.analyse`) needs only the stored
 results, so an interrupted diagnosis continues where it stopped.

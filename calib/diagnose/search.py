@@ -25,18 +25,18 @@ over the effect's range, the surrogate takes the strength as one more input (its
 model), and a round runs every moisture at the one strength whose expected improvement, each moisture's best
 candidate at it, summed over the moistures, is highest. A switch runs on (strength 1) throughout.
 
-After the last round, the strength's profile (X2 summed over the moistures, each at its parameters best for
-the strength) and its interval. A tried point's own X2 is above the profile wherever it did not run at the best
-parameters for its strength, so each moisture's parameters are first let go along the sensitivities at the
-best points so far (one more set per searched parameter; :func:`relaxed`): for a model linear in its
-parameters this gives every tried strength its exact profile, whatever parameters it ran at, and near the best
-it is the local approximation. The interval is the strengths within CHI2_95 of the profile's lowest (the vertex
-of a parabola through the lowest tried strength and its neighbours), each end interpolated between the tried
-strengths either side of it (:func:`profile_interval`); up to PROFILE_ROUNDS profile steps each run a set at an
-end not yet pinned down by a tried strength beyond it (:func:`profile_probes`, every moisture at its best
-predicted parameters there: :func:`propose_at`), and one last set runs the profile's best strength at the
-parameters the relaxing assumed (one Gauss-Newton step). The strength kept is the tried one whose moistures' best
-points (their own X2) fit best, so that the refit's runs are real runs, not the linear model's.
+After the last round, a strength effect's strength is profiled: the X2 summed over the moistures, each at its
+parameters best for the strength. A tried point's own X2 is above the profile wherever it did not run at the
+best parameters for its strength, so each point is first relaxed along the sensitivities at the kept points
+(one more set per searched parameter; :func:`relaxed`): for a model linear in its parameters this gives the
+exact profile at its strength, whatever parameters it ran at, and near the kept points it is the local
+approximation. PROFILE_GRID sets over the range and up to PROFILE_ROUNDS steps at the interval's ends
+(:func:`profile_grid`, :func:`profile_probes`) run every moisture at its best predicted parameters for their
+strength (:func:`propose_at`), and the interval is where a parabola fitted to the profile, each strength weighed
+by its X2's noise and those far above the fit left out, lies within CHI2_95 of its lowest on the range
+(:func:`profile_fit`, :func:`profile_interval`). These sets only profile: the strength and the points kept are
+the search's (the tried strength whose moistures' best points give the lowest X2 summed), so that a candidate
+is not picked from more points than the base model.
 
 The base model is searched exactly as the candidates are (the same rounds, from its own runs), so that a
 candidate's gain is not the search's: keeping the best of several points on the K samples lowers their X2 for
@@ -442,12 +442,6 @@ def profile_probes(prof: list[tuple[float, float]], strength_range: tuple[float,
     return [float(v) for v in dict.fromkeys(ends) if all(abs(v - t) > STRENGTH_STEP * width for t in tried)]
 
 
-def best_at(points: list[list[Point]], chi2: list[list[float]], strength: float) -> list[Point | None]:
-    """Every moisture content's point at ``strength`` of lowest ``chi2`` (parallel to ``points``; None: none)."""
-    return [min((v, i, q) for i, (q, v) in enumerate(zip(pts, vals)) if _same(q.strength, strength))[2]
-            if any(_same(q.strength, strength) for q in pts) else None for pts, vals in zip(points, chi2)]
-
-
 def best(cases, names: list[str], points: list[list[Point]], current: Params,
          strength: float | None = None) -> dict[float, dict[str, float]]:
     """Every moisture content's point of lowest X2 (at ``strength`` if given; ``current`` where none was told)."""
@@ -461,6 +455,6 @@ def best(cases, names: list[str], points: list[list[Point]], current: Params,
     return out
 
 
-__all__ = ["CHI2_95", "PROFILE_GRID", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "best_at", "block_chi2", "profile_fit", "profile_grid", "profile_interval", "profile_probes", "relaxed",
+__all__ = ["CHI2_95", "PROFILE_GRID", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "block_chi2", "profile_fit", "profile_grid", "profile_interval", "profile_probes", "relaxed",
            "propose", "propose_at", "propose_shared", "shared_strength", "spread", "spread_strengths", "strength_profile",
            "told"]
