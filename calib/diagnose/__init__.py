@@ -37,8 +37,9 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
     (:func:`_sensitivities_at`) relax every point's X2 (search.relaxed), a set at each of PROFILE_GRID strengths
     over the range (search.profile_grid; label "profile:<name>:0:<j>") and up to PROFILE_ROUNDS profile steps
     (search.profile_probes; "profile:<name>:<step>:<j>") give the profile its points, every moisture at its best
-    predicted parameters there, and the interval is read from the fitted profile (search.profile_interval). Returns the points, the strength and its
-    interval (low, high, whether each end reaches the range's end; None: not searched)."""
+    predicted parameters there, and the interval is read from the fitted profile (search.profile_interval).
+    Returns the points, the strength and its interval (low, high, whether each end reaches the range's end; None:
+    not searched)."""
     import zlib
 
     from calib.diagnose import analysis, search
@@ -81,16 +82,16 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
         J = _sensitivities_at(d, name, cand, search.best(d.cases, names, told, start, s), s, more, planned, lay)
         dof = lay.size - len(d.cases) * len(names)
 
-        def profile():
-            t = points(more)
+        def profile(t):
             return search.strength_profile(t, search.relaxed(t, lay, se, J))
 
         for r in range(search.PROFILE_ROUNDS + 1):
+            t = points(more)
             probes = (search.profile_grid((cand.low, cand.high)) if r == 0
-                      else search.profile_probes(profile(), (cand.low, cand.high), dof))
+                      else search.profile_probes(profile(t), (cand.low, cand.high), dof))
             if not probes:
                 break
-            at = search.propose_at(d.study.parameters, d.cases, points(more), lay, d.study.objective, params,
+            at = search.propose_at(d.study.parameters, d.cases, t, lay, d.study.objective, params,
                                    (cand.low, cand.high), probes, 1000 + r, seed)
             jobs = []
             for j, (p, ps) in enumerate(zip(at, probes), start=1):
@@ -98,7 +99,7 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
                 more.append((f"profile:{name}:{r}:{j}", p, ps))
             planned += jobs
             d.execute(jobs, f"profile {name} step {r} (strength {', '.join(f'{v:.3g}' for v in probes)} {cand.unit})")
-        interval = search.profile_interval(profile(), (cand.low, cand.high), dof, keep=s)
+        interval = search.profile_interval(profile(points(more)), (cand.low, cand.high), dof, keep=s)
     final = search.best(d.cases, names, told, start, s)
     jobs = d.refit_jobs(name, "best", final, s)
     planned += jobs
@@ -109,25 +110,20 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
 def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):
     """J (points x searched parameters) of model ``name`` at ``origin`` (parameters by moisture) and ``strength``:
     its runs there ("at:<name>", the same runs as the search's point) and each searched parameter stepped from it
-    ("ds:<name>:<parameter>", appended to ``sets`` as label, parameters, strength), on the K samples."""
+    ("ds:<name>:<parameter>", appended to ``sets`` as label, parameters, strength), on the K samples; 0 where a
+    run is missing."""
     import numpy as np
 
     from calib.diagnose import analysis
-    from calib.diagnose import stats as st
 
-    steps = d.step_sets(f"ds:{name}", origin)
     jobs = d.set_jobs(f"at:{name}", origin, cand, strength)
-    for label, q in steps:
+    for label, q in d.step_sets(f"ds:{name}", origin):
         jobs += d.set_jobs(label, q, cand, strength)
         sets.append((label, q, strength))
     planned += jobs
     d.execute(jobs, f"search {name}: sensitivities at its best points (strength {strength:.3g} {cand.unit})")
-    data = analysis.collect(d, planned, lay)
-    Y0 = data.values.get(f"at:{name}", np.full((lay.size, len(data.seeds)), np.nan))
-    h = analysis._step_sizes(d, origin)[lay.block]
-    J = st.sensitivities(Y0, [data.values.get(label, np.full_like(Y0, np.nan)) for label, _ in steps],
-                         [h[:, k] for k in range(len(steps))])
-    return np.where(np.isfinite(J), J, 0.0)
+    J = analysis.stepped_jacobian(d, analysis.collect(d, planned, lay), f"at:{name}", f"ds:{name}", origin)
+    return np.zeros((lay.size, len(d.study.parameters.dimensions))) if J is None else np.where(np.isfinite(J), J, 0.0)
 
 
 def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executor=None,

@@ -137,13 +137,24 @@ def sensitivities(d, planned) -> tuple[Data, np.ndarray]:
     study = d.study
     lay = layout(d, study.fidelity.shear_distance_mm)
     data = collect(d, planned, lay)
-    Y0 = data.values.get("base", np.full((lay.size, len(data.seeds)), np.nan))
-    names = [d_.name for d_ in study.parameters.dimensions]
-    # per point, the derivative of its own moisture's stepped parameter
-    h = _step_sizes(d)[lay.block]
-    J = st.sensitivities(Y0, [data.values.get(f"d:{n}", np.full_like(Y0, np.nan)) for n in names],
-                         [h[:, k] for k in range(len(names))])
-    return data, np.where(np.isfinite(J), J, 0.0)
+    J = stepped_jacobian(d, data, "base", "d")
+    return data, (np.zeros((lay.size, len(study.parameters.dimensions))) if J is None
+                  else np.where(np.isfinite(J), J, 0.0))
+
+
+def stepped_jacobian(d, data: Data, center: str, prefix: str,
+                     origin: dict[float, dict[str, float]] | None = None) -> np.ndarray | None:
+    """J (points x searched parameters) from the runs of set ``center`` and of its stepped sets
+    "<prefix>:<parameter>" (:meth:`Diagnoser.step_sets` from ``origin``, default the calibrated parameters): per
+    point, the derivative of its own moisture's stepped parameter; NaN where a run is missing, None without the
+    centre's runs."""
+    Y0 = data.values.get(center)
+    if Y0 is None:
+        return None
+    names = [dim.name for dim in d.study.parameters.dimensions]
+    h = _step_sizes(d, origin)[data.lay.block]
+    return st.sensitivities(Y0, [data.values.get(f"{prefix}:{n}", np.full_like(Y0, np.nan)) for n in names],
+                            [h[:, k] for k in range(len(names))])
 
 
 def _step_sizes(d, origin: dict[float, dict[str, float]] | None = None) -> np.ndarray:
@@ -263,13 +274,9 @@ def candidate_jacobian(d, scr: Screening, name: str, strength: float, planned) -
     c = candidate(name)
     lay = scr.data.lay
     data = collect(d, planned, lay)
-    Yp = data.values.get(f"probe:{name}")
-    if Yp is None:
+    Jc = stepped_jacobian(d, data, f"probe:{name}", f"dc:{name}", scr.center_params)
+    if Jc is None:
         return scr.J
-    names = [dim.name for dim in d.study.parameters.dimensions]
-    h = _step_sizes(d, scr.center_params)[lay.block]
-    Jc = st.sensitivities(Yp, [data.values.get(f"dc:{name}:{n}", np.full_like(Yp, np.nan)) for n in names],
-                          [h[:, k] for k in range(len(names))])
     Jc = np.where(np.isfinite(Jc), Jc, scr.J)
     t = strength / c.probe
     return (1.0 - t) * scr.J + t * Jc
@@ -725,4 +732,4 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
 
 
 __all__ = ["Screening", "answer", "rival_difference", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
-           "refit_gains", "refit_summary", "screen", "sensitivities", "sim_features", "summarise"]
+           "refit_gains", "refit_summary", "screen", "sensitivities", "sim_features", "stepped_jacobian", "summarise"]

@@ -105,7 +105,6 @@ def told(sets: Sequence[tuple], cases, names: list[str], lay: st.Layout, se: np.
     for Y, params, *rest in sets:
         strength = float(rest[0]) if rest else 0.0
         x2 = block_chi2(Y, lay, se)
-        mean = st._nanmean(Y)
         res = st.residuals(Y, lay)
         n = np.sum(np.isfinite(Y), axis=1)
         sd = np.where(n >= 2, np.nanstd(np.where(n[:, None] >= 2, Y, 0.0), axis=1, ddof=1), np.nan)
@@ -119,7 +118,7 @@ def told(sets: Sequence[tuple], cases, names: list[str], lay: st.Layout, se: np.
             r = rows[tau[rows]]
             out[b].append(Point(x, float(x2[b]), tuple(float(v) for v in res.mean[r]),
                                 tuple(float(v) for v in sd[r] / np.sqrt(np.maximum(n[r], 1))), strength,
-                                tuple(float(v) for v in mean[rows] - lay.lab[rows])))
+                                tuple(float(v) for v in res.residual[rows])))
     return out
 
 
@@ -433,7 +432,7 @@ def profile_probes(prof: list[tuple[float, float]], strength_range: tuple[float,
     lo_r, hi_r = strength_range
     width = hi_r - lo_r if hi_r > lo_r else 1.0
     tried = [t for t, _ in prof]
-    if profile_fit(prof, dof) is None:
+    if len(prof) < 3:  # too few strengths for profile_fit
         s_best = min(prof, key=lambda t: t[1])[0] if prof else 0.5 * (lo_r + hi_r)
         ends = [min(max(s_best + h * PROFILE_STEP * width, lo_r), hi_r) for h in (-1.0, 1.0)]
     else:
