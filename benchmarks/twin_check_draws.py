@@ -55,26 +55,34 @@ VARIANTS = {
 }
 
 
-def draw(k: int) -> tuple[int, tuple[int, int]]:
-    """Draw k's study seed and lab seeds (draw 0 is the check's own: seed 0, lab 5 000 001-2)."""
-    return (0 if k == 0 else 6 * k + 1), (5_000_001 + 10 * k, 5_000_002 + 10 * k)
+#: the check's samples: lab tests per load, calibration samples per moisture, diagnosis samples, fresh samples
+SAMPLES = (2, 1, 3, 1)
 
 
-def draw_folder(work: Path, variant: str, k: int, budget: int = BUDGET) -> Path:
-    """Where draw ``k`` of ``variant`` (calibrated with ``budget`` trials) keeps its store."""
-    return work / (f"{variant}-{k}" if budget == BUDGET else f"{variant}-budget{budget}-{k}")
+def draw(k: int, lab_samples: int = SAMPLES[0]) -> tuple[int, tuple[int, ...]]:
+    """Draw k's study seed and lab seeds (draw 0 is the check's own: seed 0, lab 5 000 001-2). A draw's samples stay
+    its own with up to 6 calibration samples, up to 6 diagnosis and fresh samples together and up to 10 lab tests."""
+    return (0 if k == 0 else 6 * k + 1), tuple(5_000_001 + 10 * k + i for i in range(lab_samples))
+
+
+def draw_folder(work: Path, variant: str, k: int, budget: int = BUDGET, samples: tuple[int, ...] = SAMPLES) -> Path:
+    """Where draw ``k`` of ``variant`` (calibrated with ``budget`` trials, with ``samples``) keeps its store."""
+    return work / (variant + ("" if budget == BUDGET else f"-budget{budget}")
+                   + ("" if tuple(samples) == SAMPLES else "-samples" + "-".join(map(str, samples))) + f"-{k}")
 
 
 def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0,
-             refit: str = "significant") -> dict:
+             refit: str = "significant", samples: tuple[int, ...] = SAMPLES) -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
-    seed, labs = draw(k)
-    folder = draw_folder(work, variant, k, budget)
+    n_lab, n_cal, n_diag, n_fresh = samples
+    seed, labs = draw(k, n_lab)
+    folder = draw_folder(work, variant, k, budget, samples)
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget)
-    res = diagnose_study(study, Options(effects=candidates, replicates=3, fresh=1, budget=refit_budget, search=search,
-                                        refit=refit),
+    study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget,
+                            replicates=None if n_cal == 1 else n_cal)
+    res = diagnose_study(study, Options(effects=candidates, replicates=n_diag, fresh=n_fresh, budget=refit_budget,
+                                        search=search, refit=refit),
                          folder / ("diagnosis" + ("" if refit_budget == 1 else f"-budget{refit_budget}")
                                    + ("" if search == 0 else f"-search{search}")
                                    + ("" if refit == "significant" else f"-refit-{refit}")),
@@ -82,7 +90,7 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
     a = res["answer"]
     true = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
     return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search,
-            "refit": refit, "seed": seed,
+            "refit": refit, "samples": list(samples), "seed": seed,
             "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
             "confirmed": a["confirmed"], "not_told_apart_from": a.get("not_told_apart_from", []),
             "gap_p": res["gap"]["p"], "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
@@ -94,15 +102,18 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
             "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
 
 
-def design(r: dict) -> tuple[str, int, int, int, str]:
-    """A row's design: variant, calibration trials, refit steps, search rounds, which candidates are refitted."""
-    return r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1), r.get("search", 0), r.get("refit", "significant")
+def design(r: dict) -> tuple:
+    """A row's design: variant, calibration trials, refit steps, search rounds, which candidates are refitted, and
+    its samples (:data:`SAMPLES`)."""
+    return (r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1), r.get("search", 0),
+            r.get("refit", "significant"), tuple(r.get("samples", SAMPLES)))
 
 
 def label(r: dict) -> str:
-    v, budget, steps, rounds, refit = design(r)
+    v, budget, steps, rounds, refit, samples = design(r)
     return (v + ("" if budget == BUDGET else f", {budget} trials") + ("" if steps == 1 else f", {steps} refit steps")
-            + ("" if rounds == 0 else f", search {rounds}") + ("" if refit == "significant" else f", refit {refit}"))
+            + ("" if rounds == 0 else f", search {rounds}") + ("" if refit == "significant" else f", refit {refit}")
+            + ("" if samples == SAMPLES else ", samples " + "/".join(map(str, samples))))
 
 
 def verdict(r: dict) -> str:
@@ -176,12 +187,21 @@ def main(argv=None) -> int:
     ap.add_argument("--search", type=int, default=0, help="the diagnosis's search rounds (--search of calib diagnose)")
     ap.add_argument("--refit", default="significant", choices=("significant", "all"),
                     help="which candidates the diagnosis refits (--refit of calib diagnose)")
+    ap.add_argument("--lab-samples", type=int, default=SAMPLES[0], help="lab tests per load (the check's: 2)")
+    ap.add_argument("--cal-samples", type=int, default=SAMPLES[1],
+                    help="the calibration's samples per moisture (backend.replicates; the check's: 1)")
+    ap.add_argument("--replicates", type=int, default=SAMPLES[2], help="the diagnosis's samples (the check's: 3)")
+    ap.add_argument("--fresh", type=int, default=SAMPLES[3], help="the diagnosis's fresh samples (the check's: 1)")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--rediagnose", action="store_true",
                     help="diagnose every committed draw whose store is under benchmarks/.cache again from its stored "
                          "runs (after a change to the analysis), the others kept as they are; --variants and --draws "
                          "are ignored")
     args = ap.parse_args(argv)
+    samples = (args.lab_samples, args.cal_samples, args.replicates, args.fresh)
+    if samples[0] > 10 or samples[1] > 6 or samples[2] + samples[3] > 6 or min(samples) < 1 or samples[2] < 2:
+        ap.error("samples: at most 10 lab tests, 6 calibration samples and 6 diagnosis and fresh samples together "
+                 "(a draw's seeds stay its own), at least 1 of each and 2 diagnosis samples")
     out = HERE / "twin_check_draws.json"
     if args.report_only:
         rows = json.loads(out.read_text())
@@ -192,9 +212,9 @@ def main(argv=None) -> int:
         try:
             if args.rediagnose:
                 for r in json.loads(out.read_text()) if out.exists() else []:
-                    v, budget, steps, rounds, refit = design(r)
-                    if (draw_folder(work, v, r["draw"], budget) / "twin.db").exists():
-                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds, refit),
+                    v, budget, steps, rounds, refit, samples = design(r)
+                    if (draw_folder(work, v, r["draw"], budget, samples) / "twin.db").exists():
+                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds, refit, samples),
                                          wall_s=r["wall_s"]))  # the time of the live run that made its runs
                         print(json.dumps(rows[-1]), flush=True)
                     else:
@@ -202,7 +222,8 @@ def main(argv=None) -> int:
             else:
                 for v in args.variants.split(","):
                     for k in draws(args.draws):
-                        rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search, args.refit))
+                        rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search, args.refit,
+                                             samples))
                         print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()

@@ -127,11 +127,12 @@ def lab_curves(base, params: Mapping[float, Mapping[str, float]], effect: str | 
 
 def calibrated_twin(folder: Path, moistures: Mapping[float, tuple[float, float, float]],
                     params: Mapping[float, Mapping[str, float]], effect: str | None, strength: float,
-                    lab_seeds, executor, *, seed: int = 0, budget: int = 8):
+                    lab_seeds, executor, *, seed: int = 0, budget: int = 8, replicates: int | None = None):
     """A twin study in ``folder``, calibrated as a user would: its lab curves (every load of the paper on each of
     ``lab_seeds``, made at ``params`` with ``effect`` at ``strength``: :func:`lab_curves`), kept in
     ``folder``/curves.csv and made only where that file is missing, then `calib run` with the effect withheld
-    (``budget`` trials, backend.seed ``seed``; its store is ``folder``/twin.db). Returns the Study."""
+    (``budget`` trials on ``replicates`` samples per moisture, backend.seed ``seed``; its store is
+    ``folder``/twin.db). Returns the Study."""
     folder = Path(folder)
     storage = f"sqlite:///{folder / 'twin.db'}"
     if not (folder / "curves.csv").exists():
@@ -139,8 +140,8 @@ def calibrated_twin(folder: Path, moistures: Mapping[float, tuple[float, float, 
         base = study_from_dict(study_doc("twin", moistures, {"points": points}, storage, budget=budget, seed=seed),
                                base_dir=folder, source="base.yaml")
         write_curves(folder / "curves.csv", [lab_curves(base, params, effect, strength, s, executor) for s in lab_seeds])
-    study = study_from_dict(study_doc("twin", moistures, {"curves": "curves.csv"}, storage, budget=budget, seed=seed),
-                            base_dir=folder, source="twin.yaml")
+    study = study_from_dict(study_doc("twin", moistures, {"curves": "curves.csv"}, storage, budget=budget, seed=seed,
+                                      replicates=replicates), base_dir=folder, source="twin.yaml")
     run_study(study, executor=executor)
     return study
 
