@@ -71,8 +71,44 @@ def draw_folder(work: Path, variant: str, k: int, budget: int = BUDGET, samples:
                    + ("" if tuple(samples) == SAMPLES else "-samples" + "-".join(map(str, samples))) + f"-{k}")
 
 
+def truth_fit(study, res: dict, effect: str | None, strength: float, params, ex) -> dict | None:
+    """The twin's own model (``effect`` at ``strength``, the twin's ``params``) run on the diagnosis's K samples
+    (one more set, "truth:<effect>", kept in the study's store), against every refit of diagnosis ``res``: each
+    refit's X2 less the truth's, on their common yardstick, with that difference's standard deviation were the two
+    equally close (calib.diagnose.analysis.rival_difference). Where a refit fits much worse than the truth, the
+    data could have told it apart and the refit did not reach the truth's fit. None for a null twin."""
+    from calib.diagnose import analysis
+    from calib.diagnose.library import candidate
+    from calib.diagnose.runner import Diagnoser
+    from calib.store import TrialStore
+
+    if effect is None:
+        return None
+    o = res["options"]
+    store = TrialStore(study.storage_url, create=False)
+    try:
+        d = Diagnoser(study, store, None, Options(effects=tuple(o["effects"]), replicates=o["replicates"],
+                                                  fresh=o["fresh"]))
+        d.executor = ex
+        plan = d.sensitivity_jobs()
+        lay = analysis.sensitivities(d, plan)[0].lay
+        jobs = d.set_jobs(f"truth:{effect}", params, candidate(effect), strength)
+        d.execute(jobs, "the truth")
+        fit = analysis._fit_stats(analysis.collect(d, plan + jobs, lay).values.get(f"truth:{effect}"), lay)
+    finally:
+        store.close()
+    if fit is None:
+        return None
+    vs = {}
+    for f in res["refits"]:
+        diff = analysis.rival_difference(fit, f["in_sample"], lay) if f.get("in_sample") else None
+        if diff is not None:
+            vs[f["model"]] = [round(diff[0], 2), round(diff[1], 2)]
+    return {"tau_error_pct": fit["mean_error_pct"], "refit_minus_truth": vs}
+
+
 def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0,
-             refit: str = "significant", samples: tuple[int, ...] = SAMPLES) -> dict:
+             refit: str = "significant", samples: tuple[int, ...] = SAMPLES, truth: bool = False) -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
     n_lab, n_cal, n_diag, n_fresh = samples
     seed, labs = draw(k, n_lab)
@@ -89,6 +125,7 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
                          executor=ex, say=lambda m: None)
     a = res["answer"]
     true = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
+    extra = {"truth_fit": truth_fit(study, res, effect, strength, params, ex)} if truth else {}
     return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search,
             "refit": refit, "samples": list(samples), "seed": seed,
             "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
@@ -99,6 +136,7 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
                            "params": true.get("params"), "strength": true.get("strength"),
                            "strength_interval": true.get("strength_interval"),
                            "strength_interval_to_range_end": true.get("strength_interval_to_range_end")} if true else None,
+            **extra,
             "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
 
 
@@ -167,6 +205,16 @@ def report(rows: list[dict]) -> str:
             lines.append(f"  {label(r):28s} draw {r['draw']}: {t['strength']:.3g} [{lo_m}{lo:.3g}, {hi:.3g}{hi_m}] (true "
                          f"{r['strength']:.3g}); X2 gain over the base model's refit {_g(t['chi2_gain'])} in sample, "
                          f"{_g(t['fresh_chi2_gain'])} fresh")
+    fitted = [r for r in rows if r.get("truth_fit")]
+    if fitted:
+        lines += ["", "the twin's own model at its own parameters on the diagnosis samples (--truth): each refit's X2 "
+                      "less the truth's, on their common yardstick [the difference's standard deviation were the two "
+                      "equally close]; tau error of the truth in sample"]
+        for r in fitted:
+            t = r["truth_fit"]
+            lines.append(f"  {label(r):28s} draw {r['draw']}: " + ", ".join(
+                f"{m} {v[0]:+.1f} [{v[1]:.1f}]" for m, v in t["refit_minus_truth"].items())
+                + f"; truth's tau error {t['tau_error_pct']:.1f} %")
     return "\n".join(lines) + "\n"
 
 
@@ -192,6 +240,9 @@ def main(argv=None) -> int:
                     help="the calibration's samples per moisture (backend.replicates; the check's: 1)")
     ap.add_argument("--replicates", type=int, default=SAMPLES[2], help="the diagnosis's samples (the check's: 3)")
     ap.add_argument("--fresh", type=int, default=SAMPLES[3], help="the diagnosis's fresh samples (the check's: 1)")
+    ap.add_argument("--truth", action="store_true",
+                    help="also run the twin's own model at its own parameters on the diagnosis samples and compare "
+                         "every refit with it (one more set a draw)")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--rediagnose", action="store_true",
                     help="diagnose every committed draw whose store is under benchmarks/.cache again from its stored "
@@ -214,7 +265,8 @@ def main(argv=None) -> int:
                 for r in json.loads(out.read_text()) if out.exists() else []:
                     v, budget, steps, rounds, refit, samples = design(r)
                     if (draw_folder(work, v, r["draw"], budget, samples) / "twin.db").exists():
-                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds, refit, samples),
+                        rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds, refit, samples,
+                                                  "truth_fit" in r),
                                          wall_s=r["wall_s"]))  # the time of the live run that made its runs
                         print(json.dumps(rows[-1]), flush=True)
                     else:
@@ -223,7 +275,7 @@ def main(argv=None) -> int:
                 for v in args.variants.split(","):
                     for k in draws(args.draws):
                         rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search, args.refit,
-                                             samples))
+                                             samples, args.truth))
                         print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()
