@@ -192,29 +192,30 @@ def report(rows: list[dict]) -> str:
         fails = sum(x != "none" for x in mine) if VARIANTS[des[0]][0] is None else sum(x == "wrong" for x in mine)
         lines.append(f"{label(same[0])}: {len(mine)} draws; " + ", ".join(f"{k} {n}" for k, n in counts.items())
                      + f"; the check's assertion fails on {fails} of {len(mine)}")
-    searched = [r for r in rows if (r.get("true_refit") or {}).get("strength_interval") is not None]
-    if searched:
-        lines += ["", "the true effect's refit, its strength searched (--search): fitted strength [its interval: "
-                      "the profile within 3.84 of its lowest; '<' or '>': the range's end] against the truth (rows "
-                      "without the marks are from before the profile: tried strengths within 3.84 of its X2)"]
-        for r in searched:
-            t = r["true_refit"]
-            lo, hi = t["strength_interval"]
-            ends = t.get("strength_interval_to_range_end")
-            lo_m, hi_m = ("", "") if ends is None else ("<" if ends[0] else "", ">" if ends[1] else "")
-            lines.append(f"  {label(r):28s} draw {r['draw']}: {t['strength']:.3g} [{lo_m}{lo:.3g}, {hi:.3g}{hi_m}] (true "
-                         f"{r['strength']:.3g}); X2 gain over the base model's refit {_g(t['chi2_gain'])} in sample, "
-                         f"{_g(t['fresh_chi2_gain'])} fresh")
-    fitted = [r for r in rows if r.get("truth_fit")]
-    if fitted:
-        lines += ["", "the twin's own model at its own parameters on the diagnosis samples (--truth): each refit's X2 "
-                      "less the truth's, on their common yardstick [the difference's standard deviation were the two "
-                      "equally close]; tau error of the truth in sample"]
-        for r in fitted:
-            t = r["truth_fit"]
-            lines.append(f"  {label(r):28s} draw {r['draw']}: " + ", ".join(
-                f"{m} {v[0]:+.1f} [{v[1]:.1f}]" for m, v in t["refit_minus_truth"].items())
+    def searched(r: dict) -> str:
+        t = r["true_refit"]
+        lo, hi = t["strength_interval"]
+        ends = t.get("strength_interval_to_range_end")
+        lo_m, hi_m = ("", "") if ends is None else ("<" if ends[0] else "", ">" if ends[1] else "")
+        return (f"{t['strength']:.3g} [{lo_m}{lo:.3g}, {hi:.3g}{hi_m}] (true {r['strength']:.3g}); X2 gain over the base "
+                f"model's refit {_g(t['chi2_gain'])} in sample, {_g(t['fresh_chi2_gain'])} fresh")
+
+    def against_truth(r: dict) -> str:
+        t = r["truth_fit"]
+        return (", ".join(f"{m} {v[0]:+.1f} [{v[1]:.1f}]" for m, v in t["refit_minus_truth"].items())
                 + f"; truth's tau error {t['tau_error_pct']:.1f} %")
+
+    for header, pick, line in (
+            ("the true effect's refit, its strength searched (--search): fitted strength [its interval: the profile "
+             "within 3.84 of its lowest; '<' or '>': the range's end] against the truth (rows without the marks are "
+             "from before the profile: tried strengths within 3.84 of its X2)",
+             lambda r: (r.get("true_refit") or {}).get("strength_interval") is not None, searched),
+            ("the twin's own model at its own parameters on the diagnosis samples (--truth): each refit's X2 less the "
+             "truth's, on their common yardstick [the difference's standard deviation were the two equally close]; "
+             "tau error of the truth in sample", lambda r: bool(r.get("truth_fit")), against_truth)):
+        chosen = [r for r in rows if pick(r)]
+        if chosen:
+            lines += ["", header] + [f"  {label(r):28s} draw {r['draw']}: {line(r)}" for r in chosen]
     return "\n".join(lines) + "\n"
 
 
