@@ -90,11 +90,10 @@ def truth_fit(study, res: dict, effect: str | None, strength: float, params, ex)
         d = Diagnoser(study, store, None, Options(effects=tuple(o["effects"]), replicates=o["replicates"],
                                                   fresh=o["fresh"]))
         d.executor = ex
-        plan = d.sensitivity_jobs()
-        lay = analysis.sensitivities(d, plan)[0].lay
+        lay = analysis.layout(d, study.fidelity.shear_distance_mm)
         jobs = d.set_jobs(f"truth:{effect}", params, candidate(effect), strength)
         d.execute(jobs, "the truth")
-        fit = analysis._fit_stats(analysis.collect(d, plan + jobs, lay).values.get(f"truth:{effect}"), lay)
+        fit = analysis._fit_stats(analysis.collect(d, jobs, lay).values.get(f"truth:{effect}"), lay)
     finally:
         store.close()
     if fit is None:
@@ -116,7 +115,7 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget,
-                            replicates=None if n_cal == 1 else n_cal)
+                            replicates=n_cal)
     res = diagnose_study(study, Options(effects=candidates, replicates=n_diag, fresh=n_fresh, budget=refit_budget,
                                         search=search, refit=refit),
                          folder / ("diagnosis" + ("" if refit_budget == 1 else f"-budget{refit_budget}")
