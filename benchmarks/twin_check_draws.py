@@ -107,7 +107,8 @@ def truth_fit(study, res: dict, effect: str | None, strength: float, params, ex)
 
 
 def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0,
-             refit: str = "significant", samples: tuple[int, ...] = SAMPLES, truth: bool = False) -> dict:
+             refit: str = "significant", samples: tuple[int, ...] = SAMPLES, truth: bool = False,
+             shift: bool = False) -> dict:
     effect, strength, params, candidates = VARIANTS[variant]
     n_lab, n_cal, n_diag, n_fresh = samples
     seed, labs = draw(k, n_lab)
@@ -117,23 +118,24 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
     study = calibrated_twin(folder, MOISTURES, params, effect, strength, labs, ex, seed=seed, budget=budget,
                             replicates=n_cal)
     res = diagnose_study(study, Options(effects=candidates, replicates=n_diag, fresh=n_fresh, budget=refit_budget,
-                                        search=search, refit=refit),
+                                        search=search, refit=refit, shift=shift),
                          folder / ("diagnosis" + ("" if refit_budget == 1 else f"-budget{refit_budget}")
                                    + ("" if search == 0 else f"-search{search}")
-                                   + ("" if refit == "significant" else f"-refit-{refit}")),
+                                   + ("" if refit == "significant" else f"-refit-{refit}")
+                                   + ("-shift" if shift else "")),
                          executor=ex, say=lambda m: None)
     a = res["answer"]
     true = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
     extra = {"truth_fit": truth_fit(study, res, effect, strength, params, ex)} if truth else {}
     return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search,
-            "refit": refit, "samples": list(samples), "seed": seed,
+            "refit": refit, "samples": list(samples), "shift": shift, "seed": seed,
             "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
             "confirmed": a["confirmed"], "not_told_apart_from": a.get("not_told_apart_from", []),
             "gap_p": res["gap"]["p"], "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
             "wall_s": round(time.monotonic() - t0), "calibrated": res["calibrated"],
             "true_refit": {"chi2_gain": true.get("chi2_gain"), "fresh_chi2_gain": true.get("fresh_chi2_gain"),
                            "params": true.get("params"), "strength": true.get("strength"),
-                           "strength_interval": true.get("strength_interval"),
+                           "strength_interval": true.get("strength_interval"), "shifted": true.get("shifted"),
                            "strength_interval_to_range_end": true.get("strength_interval_to_range_end")} if true else None,
             **extra,
             "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
@@ -141,16 +143,16 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
 
 def design(r: dict) -> tuple:
     """A row's design: variant, calibration trials, refit steps, search rounds, which candidates are refitted, and
-    its samples (:data:`SAMPLES`)."""
+    its samples (:data:`SAMPLES`), and whether the refits ran their shifted starts (--shift)."""
     return (r["variant"], r.get("budget", BUDGET), r.get("refit_budget", 1), r.get("search", 0),
-            r.get("refit", "significant"), tuple(r.get("samples", SAMPLES)))
+            r.get("refit", "significant"), tuple(r.get("samples", SAMPLES)), bool(r.get("shift", False)))
 
 
 def label(r: dict) -> str:
-    v, budget, steps, rounds, refit, samples = design(r)
+    v, budget, steps, rounds, refit, samples, shift = design(r)
     return (v + ("" if budget == BUDGET else f", {budget} trials") + ("" if steps == 1 else f", {steps} refit steps")
             + ("" if rounds == 0 else f", search {rounds}") + ("" if refit == "significant" else f", refit {refit}")
-            + ("" if samples == SAMPLES else ", samples " + "/".join(map(str, samples))))
+            + ("" if samples == SAMPLES else ", samples " + "/".join(map(str, samples))) + (", shift" if shift else ""))
 
 
 def verdict(r: dict) -> str:
@@ -243,6 +245,8 @@ def main(argv=None) -> int:
     ap.add_argument("--truth", action="store_true",
                     help="also run the twin's own model at its own parameters on the diagnosis samples and compare "
                          "every refit with it (one more set a draw)")
+    ap.add_argument("--shift", action="store_true",
+                    help="the diagnosis also runs every refit's shifted starts (--shift of calib diagnose)")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--rediagnose", action="store_true",
                     help="diagnose every committed draw whose store is under benchmarks/.cache again from its stored "
@@ -263,10 +267,10 @@ def main(argv=None) -> int:
         try:
             if args.rediagnose:
                 for r in json.loads(out.read_text()) if out.exists() else []:
-                    v, budget, steps, rounds, refit, samples = design(r)
+                    v, budget, steps, rounds, refit, samples, shift = design(r)
                     if (draw_folder(work, v, r["draw"], budget, samples) / "twin.db").exists():
                         rows.append(dict(run_draw(v, r["draw"], ex, work, budget, steps, rounds, refit, samples,
-                                                  "truth_fit" in r),
+                                                  "truth_fit" in r, shift),
                                          wall_s=r["wall_s"]))  # the time of the live run that made its runs
                         print(json.dumps(rows[-1]), flush=True)
                     else:
@@ -275,7 +279,7 @@ def main(argv=None) -> int:
                 for v in args.variants.split(","):
                     for k in draws(args.draws):
                         rows.append(run_draw(v, k, ex, work, args.budget, args.refit_budget, args.search, args.refit,
-                                             samples, args.truth))
+                                             samples, args.truth, args.shift))
                         print(json.dumps(rows[-1]), flush=True)
         finally:
             ex.close()

@@ -356,6 +356,37 @@ def test_the_search_judges_a_point_by_its_moistures_x2_with_a_fixed_yardstick():
     assert best[11.2]["cohesion_pa"] == 3e4 and best[28.2] == p1[28.2]
 
 
+def test_the_shifted_starts_keep_per_moisture_the_set_nearer_the_lab_on_one_yardstick():
+    from calib.diagnose import shift
+
+    lab = np.array([10.0, 12.0, 14.0, 20.0, 22.0, 24.0])
+    lay = st.Layout(np.repeat([0, 1], 3), np.repeat([11.2, 28.2], 3), np.tile(LOADS, 2), (st.TAU,) * 6, lab,
+                    np.zeros(6))
+    rng = np.random.default_rng(3)
+    noise = rng.standard_normal((6, 4))
+    noise -= noise.mean(axis=1, keepdims=True)  # every set's mean is exactly its offset from the lab
+    off1 = np.array([1.0, 1.0, 1.0, 0.3, 0.3, 0.3])  # misses at 11.2 %, nearly right at 28.2 %
+    off2 = np.array([0.2, -0.2, 0.0, 1.5, 1.5, 1.5])  # the other way round
+    cases = [type("Case", (), {"moisture_pct": m})() for m in (11.2, 28.2)]
+    p = [{11.2: {"eta": e}, 28.2: {"eta": e + 0.01}} for e in (0.1, 0.2, 0.3)]
+    sets = [((lab + off1)[:, None] + noise, p[0]), ((lab + off2)[:, None] + 0.5 * noise, p[1])]
+    kept, took = shift.keep_lowest(cases, lay, sets)
+    assert took == [1, 0] and kept == {11.2: p[1][11.2], 28.2: p[0][28.2]}
+    # one yardstick for both: a set that misses a little less is better though it scatters a tenth as much (its
+    # own standard errors would make its X2 many times the first's), and one that misses a little more is not
+    for scale, kept in ((0.95, 1), (1.05, 0)):
+        tight = ((lab + scale * off1)[:, None] + 0.1 * noise, p[2])
+        assert shift.keep_lowest(cases, lay, [sets[0], tight])[1] == [kept, kept]
+    # nor one with a point missing
+    holed = sets[1][0].copy()
+    holed[0] = np.nan
+    assert shift.keep_lowest(cases, lay, [sets[0], (holed, p[1])])[1] == [0, 0]
+    x_a, x_b = shift._pair_x2(st.residuals(sets[0][0], lay), st.residuals(sets[1][0], lay), lay, lay.blocks[0])
+    se = np.sqrt((st.residuals(sets[0][0], lay).se[:3] ** 2 + st.residuals(sets[1][0], lay).se[:3] ** 2) / 2)
+    assert x_a == pytest.approx(float(np.sum((off1[:3] / se) ** 2)))
+    assert x_b == pytest.approx(float(np.sum((off2[:3] / se) ** 2)))
+
+
 def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
     """A strength effect's strength is one for every moisture: the search keeps the strength whose moistures'
     best points fit best together, even where one moisture alone would take another; a point's X2 relaxed along the
@@ -543,6 +574,34 @@ def test_the_search_recalibrates_a_switch_that_one_step_leaves_short(tmp_path):
         labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
     for model in ("base", "rolling_resistance_unbonded"):
         assert {f"search:{model}:{r}" for r in range(1, 6)} <= labels
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_the_shifted_starts_take_a_switch_nearer_than_one_step_with_the_calibrations_own_trials(tmp_path):
+    """One Gauss-Newton step with the switch's own sensitivities stops short of the twin's eta (the test above).
+    The shifted starts move every moisture's eta by what the calibration's trials say the base model needs to
+    make up the switch's shift of tau at that step's point, twice: each moisture keeps the best of the three points,
+    and the kept ones lie nearer the twin's eta than the step's; the base model gets its own starts."""
+    study = calibrated_twin(tmp_path, 0.0, moments_unbonded=True)
+    opts = dict(effects=("rolling_resistance_unbonded",), replicates=4, budget=1, lab_samples=LAB_SAMPLES)
+    step = diagnose_study(study, Options(**opts), tmp_path / "d", executor=fakes.InlineExecutor(slots=2),
+                          say=lambda m: None)
+    res = diagnose_study(study, Options(**opts, shift=True), tmp_path / "d2", executor=fakes.InlineExecutor(slots=2),
+                         say=lambda m: None)
+    one = {f["model"]: f for f in step["refits"]}["rolling_resistance_unbonded"]
+    fits = {f["model"]: f for f in res["refits"]}
+    fit = fits["rolling_resistance_unbonded"]
+    assert fit["label"] == "refit:rolling_resistance_unbonded:shift" and set(fit["shifted"].values()) - {0}
+    for m, (c, eta) in TRUE.items():
+        assert abs(fit["params"][str(m)]["eta"] - eta) <= abs(one["params"][str(m)]["eta"] - eta)
+    assert sum(abs(fit["params"][str(m)]["eta"] - eta) for m, (c, eta) in TRUE.items()) < 0.6 * sum(
+        abs(one["params"][str(m)]["eta"] - eta) for m, (c, eta) in TRUE.items())
+    assert fit["in_sample"]["mean_error_pct"] < one["in_sample"]["mean_error_pct"]
+    assert fit["fresh"] is not None  # the kept points ran on the fresh samples
+    assert "shifted" in fits["base"]
+    with TrialStore(study.storage_url, create=False) as store:
+        labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
+    assert {"shift:rolling_resistance_unbonded:1", "shift:rolling_resistance_unbonded:2", "shift:base:1"} <= labels
 
 
 @pytest.mark.usefixtures("analytic_backend")

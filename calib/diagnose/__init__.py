@@ -16,6 +16,7 @@ from typing import Any, Callable
 from calib.diagnose.library import candidate
 from calib.diagnose.runner import Diagnoser, Options, check_options
 from calib.diagnose.search import PROFILE_GRID, PROFILE_ROUNDS, SPREAD
+from calib.diagnose.shift import SHIFT_STEPS
 
 #: at most this many Gauss-Newton steps re-tune the base model before the screening
 MAX_CENTER_STEPS = 3
@@ -107,6 +108,47 @@ def _search(d, scr, name: str, strength: float, sets, start, planned):
     return final, s, interval
 
 
+def _shift(d, scr, name: str, strength: float, sets, params, label: str, planned):
+    """The shifted starts of model ``name`` (:mod:`calib.diagnose.shift`), the first from its runs ``label`` at
+    ``params``, each next from the runs at the one before: each on the K samples ("shift:<name>:<i>"; appended
+    to ``sets``); where one fits best at some moisture content, the kept parameters on the K and the H
+    fresh samples ("refit:<name>:shift"). Returns the parameters, the label to read and, per moisture, which
+    point was kept (0: ``params``, i: start i; None: no start was proposed)."""
+    import zlib
+
+    from calib.diagnose import analysis, shift
+
+    lay = scr.data.lay
+    cand = None if name == "base" else candidate(name)
+    names = [dim.name for dim in d.study.parameters.dimensions]
+    seed = d.study.optimizer.seed + zlib.crc32(name.encode())
+    Y = analysis.collect(d, planned, lay).values.get(label)
+    if Y is None:
+        return params, label, None
+    tried = [(Y, params)]
+    for i in range(1, shift.SHIFT_STEPS + 1):
+        start = shift.shifted(d.study.parameters, d.cases, lay, d.study.objective, d, *tried[-1], seed + i)
+        if start is None or any(not shift.moved(d.cases, names, p, start) for _, p in tried):
+            break
+        jobs = d.set_jobs(f"shift:{name}:{i}", start, cand, strength)
+        planned += jobs
+        d.execute(jobs, f"shifted start {i} of {name}")
+        sets.append((f"shift:{name}:{i}", start, strength))
+        Y = analysis.collect(d, planned, lay).values.get(f"shift:{name}:{i}")
+        if Y is None:
+            break
+        tried.append((Y, start))
+    if len(tried) == 1:
+        return params, label, None
+    kept, took = shift.keep_lowest(d.cases, lay, tried)
+    if not any(took):
+        return params, label, took
+    jobs = d.refit_jobs(name, "shift", kept, strength)
+    planned += jobs
+    d.execute(jobs, f"refit {name} at its kept points")
+    return kept, f"refit:{name}:shift", took
+
+
 def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):
     """J (points x searched parameters) of model ``name`` at ``origin`` (parameters by moisture) and ``strength``:
     its runs there ("at:<name>", the same runs as the search's point) and each searched parameter stepped from it
@@ -151,7 +193,8 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         every = opts.refit == "all"  # every candidate refitted with its own sensitivities
         top = len(d.candidates) if every else min(opts.top, len(d.candidates))
         searched = ((opts.search + SPREAD + ndim + PROFILE_GRID + 2 * PROFILE_ROUNDS) * per_set + (k + h) * loads) if opts.search else 0  # per model, at most
-        refit_runs = ((1 + top) * (opts.budget * (k + h) * loads + searched) + top * ndim * per_set) if opts.budget else 0  # at most
+        shifted = (SHIFT_STEPS * k + h) * loads if opts.shift else 0  # per model, at most
+        refit_runs = ((1 + top) * (opts.budget * (k + h) * loads + shifted + searched) + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
@@ -229,12 +272,16 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                     if step < opts.budget:
                         nxt, J = analysis.next_point(d, scr, name, step, params, strength, planned, J, previous)
                         previous, params = params, nxt
-                label, interval = f"refit:{name}:{opts.budget}", None
+                label, interval, took = f"refit:{name}:{opts.budget}", None, None
+                if opts.shift:
+                    params, label, took = _shift(d, scr, name, strength, sets, params, label, planned)
                 if opts.search > 0:
                     params, strength, interval = _search(d, scr, name, strength, sets, params, planned)
                     label = f"refit:{name}:best"
                 refits.append(analysis.refit_summary(d, scr, name, strength, params, opts.budget, planned, label,
                                                      strength_interval=interval))
+                if took is not None:  # per moisture content: which point was kept (0: the refit step's, i: shifted start i)
+                    refits[-1]["shifted"] = {f"{c.moisture_pct:g}": t for c, t in zip(d.cases, took)}
         result = analysis.summarise(d, scr, refits, planned)
         result["failed_runs"] = len(d.failures())
         out.mkdir(exist_ok=True)

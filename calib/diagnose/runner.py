@@ -21,7 +21,10 @@ whichever command ran it):
    re-tuned point with the candidate at its probe strength ("dc:<effect>:<name>",
    K samples): with moments on unbonded contacts, say, tau answers eta
    several times more strongly than in the base model, and a step with the
-   base model's sensitivities overshoots;
+   base model's sensitivities overshoots; with ``shift``, then two shifted
+   starts of every refitted model, the base model too ("shift:<model>:<i>",
+   K samples; :mod:`calib.diagnose.shift`) and each moisture's best of the
+   three points on the K and the H fresh samples ("refit:<model>:shift");
 5. *search* (``search`` > 0), for every refitted model, the base model too: a
    Latin hypercube of every moisture's parameters ("spread:<model>:<i>") and
    ``search`` rounds of the tau surrogate told the model's runs so far
@@ -78,6 +81,10 @@ class Options:
     #: > 0: then recalibrate every refitted model with its effect on, this many rounds of a GP search per moisture
     #: (:mod:`calib.diagnose.search`), and confirm at each moisture's best point
     search: int = 0
+    #: then also run every refitted model, the base model too, at its shifted start (:mod:`calib.diagnose.shift`:
+    #: the calibration's trials as a global model of the base model, corrected by the model's own runs) and keep,
+    #: per moisture, the lower X2 of the two
+    shift: bool = False
     top: int = 3  # refit at most this many candidates (the top one, and the next ones where significant too)
     #: "significant": refit the screening's top candidates (``top``); "all": refit every candidate with its own
     #: sensitivities and name by the refits' likelihood-ratio test alone (the screening only orders them)
