@@ -106,6 +106,63 @@ def truth_fit(study, res: dict, effect: str | None, strength: float, params, ex)
     return {"tau_error_pct": fit["mean_error_pct"], "refit_minus_truth": vs}
 
 
+def separating_check(study, res: dict, effect: str | None, strength: float, params, labs, ex) -> dict | None:
+    """Where the answer says "or" with the true effect in the pair: the twin's own lab tests (its model at its
+    parameters, on its lab seeds ``labs``) at every separating test the diagnosis proposed (runs "twin-lab:separate",
+    kept in the study's store), and at each the X2 by which they favour the true effect over its rival there:
+    (lab - rival)^2 - (lab - true)^2 over the variance the proposal assumed, a sample's variance over the lab tests
+    plus over the K samples (calib.diagnose.separate). None where no such pair was proposed."""
+    import numpy as np
+
+    from calib.diagnose import stats as st
+    from calib.diagnose.analysis import sim_features
+    from calib.diagnose.library import candidate
+    from calib.diagnose.runner import Diagnoser
+    from calib.store import TrialStore
+
+    pairs = [p for p in res.get("separating_tests") or [] if effect in p["models"] and p["tests"]]
+    if effect is None or not pairs:
+        return None
+    o = res["options"]
+    store = TrialStore(study.storage_url, create=False)
+    try:
+        d = Diagnoser(study, store, None, Options(effects=tuple(o["effects"]), replicates=o["replicates"],
+                                                  fresh=o["fresh"]))
+        d.executor = ex
+        cases = {c.moisture_pct: c for c in d.cases}
+        where = sorted({(t["moisture_pct"], t["normal_stress_kpa"]) for p in pairs for t in p["tests"]})
+        jobs = [d.job("twin-lab:separate", cases[m], seed, load, params[m], candidate(effect), strength)
+                for m, load in where for seed in labs]
+        d.execute(jobs, "the twin's lab at the separating tests")
+        done = d.results(jobs)
+    finally:
+        store.close()
+    lab: dict = {}
+    for i, j in enumerate(jobs):
+        if i in done:
+            lab.setdefault((j.case.moisture_pct, j.load_kpa), []).append(sim_features(study, done[i])[st.TAU])
+    out = []
+    for p in pairs:
+        true_first = p["models"][0] == effect
+        rows = []
+        for t in p["tests"]:
+            y = lab.get((t["moisture_pct"], t["normal_stress_kpa"]))
+            if not y:
+                continue
+            var = t["sample_sd_kpa"] ** 2 * (1.0 / len(y) + 1.0 / t["samples"])
+            tau_true, tau_rival = (t["tau_a_kpa"], t["tau_b_kpa"]) if true_first else (t["tau_b_kpa"], t["tau_a_kpa"])
+            y_mean = float(np.mean(y))
+            rows.append({"moisture_pct": t["moisture_pct"], "normal_stress_kpa": t["normal_stress_kpa"],
+                         "lab_tau_kpa": round(y_mean, 3), "lab_tests": len(y),
+                         "expected_chi2": round((tau_true - tau_rival) ** 2 / var, 2) if var > 0 else None,
+                         "favours_true_by": round(((y_mean - tau_rival) ** 2 - (y_mean - tau_true) ** 2) / var, 2)
+                         if var > 0 else None,
+                         "proposed": (t["moisture_pct"], t["normal_stress_kpa"]) == (
+                             p["best"]["moisture_pct"], p["best"]["normal_stress_kpa"]) if p.get("best") else False})
+        out.append({"rival": p["models"][1] if true_first else p["models"][0], "tests": rows})
+    return {"pairs": out}
+
+
 def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_budget: int = 1, search: int = 0,
              refit: str = "significant", samples: tuple[int, ...] = SAMPLES, truth: bool = False,
              shift: bool = False) -> dict:
@@ -126,7 +183,8 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
                          executor=ex, say=lambda m: None)
     a = res["answer"]
     true = {f["model"]: f for f in res["refits"]}.get(effect or "", {})
-    extra = {"truth_fit": truth_fit(study, res, effect, strength, params, ex)} if truth else {}
+    extra = {"truth_fit": truth_fit(study, res, effect, strength, params, ex),
+             "separating_check": separating_check(study, res, effect, strength, params, labs, ex)} if truth else {}
     return {"variant": variant, "draw": k, "budget": budget, "refit_budget": refit_budget, "search": search,
             "refit": refit, "samples": list(samples), "shift": shift, "seed": seed,
             "lab_seeds": list(labs), "effect": effect, "strength": strength, "named": a["effect"],
@@ -138,7 +196,8 @@ def run_draw(variant: str, k: int, ex, work: Path, budget: int = BUDGET, refit_b
                            "strength_interval": true.get("strength_interval"), "shifted": true.get("shifted"),
                            "strength_interval_to_range_end": true.get("strength_interval_to_range_end")} if true else None,
             **extra,
-            "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}}
+            "gains": {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"},
+            "separating_tests": [{"models": p["models"], "best": p["best"]} for p in res.get("separating_tests") or []]}
 
 
 def design(r: dict) -> tuple:
@@ -206,6 +265,18 @@ def report(rows: list[dict]) -> str:
         return (", ".join(f"{m} {v[0]:+.1f} [{v[1]:.1f}]" for m, v in t["refit_minus_truth"].items())
                 + f"; truth's tau error {t['tau_error_pct']:.1f} %")
 
+    def separating(r: dict) -> str:
+        out = []
+        for p in r["separating_check"]["pairs"]:
+            best = next((t for t in p["tests"] if t["proposed"]), None)
+            right = sum(t["favours_true_by"] is not None and t["favours_true_by"] > 0 for t in p["tests"])
+            out.append(f"against {p['rival']}: proposed " + ("-" if best is None else
+                       f"{best['moisture_pct']:g} % at {best['normal_stress_kpa']:g} kPa, the twin's {best['lab_tests']} "
+                       f"lab tests there favour the truth by X2 {best['favours_true_by']:+.1f} (expected "
+                       f"{best['expected_chi2']:.1f})") + f"; over all {len(p['tests'])} separating tests the truth "
+                       f"favoured at {right}")
+        return "; ".join(out)
+
     for header, pick, line in (
             ("the true effect's refit, its strength searched (--search): fitted strength [its interval: the profile "
              "within 3.84 of its lowest; '<' or '>': the range's end] against the truth (rows without the marks are "
@@ -213,7 +284,11 @@ def report(rows: list[dict]) -> str:
              lambda r: (r.get("true_refit") or {}).get("strength_interval") is not None, searched),
             ("the twin's own model at its own parameters on the diagnosis samples (--truth): each refit's X2 less the "
              "truth's, on their common yardstick [the difference's standard deviation were the two equally close]; "
-             "tau error of the truth in sample", lambda r: bool(r.get("truth_fit")), against_truth)):
+             "tau error of the truth in sample", lambda r: bool(r.get("truth_fit")), against_truth),
+            ("the separating test proposed where the answer says 'or' with the true effect in the pair (--truth): the "
+             "twin's own lab tests there (its model at its parameters on its lab seeds), the X2 by which they favour "
+             "the true effect over its rival (expected: the X2 the proposal expects were the true effect's mean right)",
+             lambda r: bool(r.get("separating_check")), separating)):
         chosen = [r for r in rows if pick(r)]
         if chosen:
             lines += ["", header] + [f"  {label(r):28s} draw {r['draw']}: {line(r)}" for r in chosen]

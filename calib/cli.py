@@ -221,7 +221,7 @@ def cmd_diagnose(args) -> int:
         effects = tuple(e.strip() for e in args.effects.split(",") if e.strip())
     opts = Options(effects=effects, replicates=args.replicates, fresh=args.fresh, budget=args.refit_budget,
                    search=DIAGNOSE_SEARCH_ROUNDS if args.search is None else args.search, lab_cv_pct=args.lab_cv, lab_samples=args.lab_samples, refit=args.refit,
-                   shift=args.shift)
+                   shift=args.shift, separate=not args.no_separate)
     check_options(study, opts)  # bad options are refused before the store is opened
     probe, _ = open_results(study)  # read-only: no store, a changed spec or no study is refused before any work
     probe.close()
@@ -431,6 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run every refitted model, the base model too, at its shifted start (the calibration's "
                          "trials as a global model of tau, corrected by the model's own runs) and keep, per moisture, "
                          "the point of lower X2 on the diagnosis samples (one more set a model)")
+    sp.add_argument("--no-separate", action="store_true",
+                    help="where the answer's effect is not told apart from another, do not run the two at loads "
+                         "beyond the lab's to say which further lab test would tell them apart")
     sp.add_argument("--refit", default="significant", metavar="WHICH",
                     help="significant (default): refit the screening's top candidate and the next significant ones; "
                          "all: refit every candidate with its own sensitivities and name by the refits alone "

@@ -604,6 +604,76 @@ def test_the_shifted_starts_take_a_switch_nearer_than_one_step_with_the_calibrat
     assert {"shift:rolling_resistance_unbonded:1", "shift:rolling_resistance_unbonded:2", "shift:base:1"} <= labels
 
 
+def test_a_separating_test_buys_the_x2_of_its_difference_against_the_scatter_it_would_have():
+    from calib.diagnose import separate
+
+    assert separate.candidate_loads([11.96, 19.61, 29.42]) == [5.98, 44.13, 58.84]
+    rng = np.random.default_rng(5)
+    common = rng.standard_normal(6)  # the samples' own offsets, the same for both models (common random numbers)
+    a = 40.0 + 2.0 * common
+    b = a - 3.0 + 0.1 * rng.standard_normal(6)
+    s = separate.separation(a, b)
+    d = float(np.mean(a - b))
+    v1 = (np.var(a, ddof=1) + np.var(b, ddof=1)) / 2
+    assert s["difference_kpa"] == pytest.approx(d) and s["difference_beyond_noise"]
+    assert s["difference_se_kpa"] == pytest.approx(np.std(a - b, ddof=1) / np.sqrt(6))
+    assert s["chi2_one_test"] == pytest.approx(d * d / (v1 + v1 / 6))  # one test scatters like one sample
+    n = s["tests_needed"]  # the fewest tests whose X2 reaches 3.84, and one fewer falls short
+    assert d * d / (v1 / n + v1 / 6) >= separate.TELL_APART and (n == 1 or d * d / (v1 / (n - 1) + v1 / 6) < 3.84)
+    # the lab's own variance is not averaged away by repeats: beyond d^2 / 3.84 no number of tests will do
+    assert separate.separation(a, b, lab_var_kpa2=d * d / 3.84)["tests_needed"] is None
+    # a difference the samples cannot tell from noise is marked, and loses to one they can
+    weak = separate.separation(a, a + 0.01 + 0.5 * np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0]))
+    assert weak["difference_kpa"] == pytest.approx(-0.01) and not weak["difference_beyond_noise"]
+    rows = [{"chi2_one_test": 50.0, "difference_beyond_noise": False}, {"chi2_one_test": 5.0, "difference_beyond_noise": True}]
+    assert separate.best(rows) is rows[1]
+    b[:5] = np.nan  # one sample where both ran: no separation
+    assert separate.separation(a, b) is None
+
+
+@pytest.mark.usefixtures("analytic_backend")
+def test_two_effects_not_told_apart_get_the_lab_test_that_would_tell_them_apart(tmp_path):
+    """In the double, wall friction bends the envelope like moments on unbonded contacts do (the test above): with
+    three refit steps each fits the lab's three loads alike, and the answer says "or". The separating tests run
+    both at their refitted points at half the lowest load and 1.5 and 2 times the highest; their difference there
+    is the closed form's (the samples' offsets are common and cancel), and the test proposed is the one where
+    the two differ most against the scatter a lab test there would have."""
+    from calib.diagnose.separate import TELL_APART
+
+    study = calibrated_twin(tmp_path, 0.0, moments_unbonded=True)
+    res = diagnose_study(study, Options(effects=("rolling_resistance_unbonded", "wall_friction"), replicates=4,
+                                        budget=3, lab_samples=LAB_SAMPLES), tmp_path / "d",
+                         executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    a = res["answer"]
+    assert a["effect"] and a["not_told_apart_from"]
+    (sep,) = res["separating_tests"]
+    assert sep["models"] == [a["effect"], a["not_told_apart_from"][0]]
+    fits = {f["model"]: f for f in res["refits"]}
+
+    def closed_form(model: str, m: float, load: float) -> float:
+        p, f = fits[model]["params"][str(m)], fits[model]
+        if model == "wall_friction":
+            return fakes.analytic_tau_kpa(load, p["cohesion_pa"], p["eta"]) + fakes.wall_friction_shift_kpa(load, f["strength"])
+        return fakes.analytic_tau_kpa(load, p["cohesion_pa"], p["eta"], moments_unbonded=True)
+
+    assert {(t["moisture_pct"], t["normal_stress_kpa"]) for t in sep["tests"]} == {
+        (m, load) for m in TRUE for load in (5.98, 44.13, 58.84)}
+    for t in sep["tests"]:
+        want = closed_form(sep["models"][0], t["moisture_pct"], t["normal_stress_kpa"]) - closed_form(
+            sep["models"][1], t["moisture_pct"], t["normal_stress_kpa"])
+        assert t["difference_kpa"] == pytest.approx(want, abs=1e-6) and t["difference_se_kpa"] < 1e-6
+    top = sep["best"]
+    assert top["chi2_one_test"] == max(t["chi2_one_test"] for t in sep["tests"]) > TELL_APART
+    assert top["normal_stress_kpa"] == 58.84  # the bends differ most far from 20 kPa
+    with TrialStore(study.storage_url, create=False) as store:
+        labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
+    assert {"separate:wall_friction", "separate:rolling_resistance_unbonded"} <= labels
+    from calib.diagnose.output import table
+
+    assert any(line.startswith(f"separating test for {sep['models'][0]} or {sep['models'][1]}: ")
+               for line in table(res))
+
+
 @pytest.mark.usefixtures("analytic_backend")
 def test_the_search_finds_a_strength_the_screening_missed(tmp_path, monkeypatch):
     """A strength effect's strength is searched, one for every moisture: the refit started at -5 deg where the

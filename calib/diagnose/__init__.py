@@ -16,6 +16,7 @@ from typing import Any, Callable
 from calib.diagnose.library import candidate
 from calib.diagnose.runner import Diagnoser, Options, check_options
 from calib.diagnose.search import PROFILE_GRID, PROFILE_ROUNDS, SPREAD
+from calib.diagnose.separate import FACTORS
 from calib.diagnose.shift import SHIFT_STEPS
 
 #: at most this many Gauss-Newton steps re-tune the base model before the screening
@@ -149,6 +150,44 @@ def _shift(d, scr, name: str, strength: float, sets, params, label: str, planned
     return kept, f"refit:{name}:shift", took
 
 
+def _separating(d, result, planned) -> list:
+    """Where the answer's effect is not told apart from others: each of them at its refitted point at the
+    separating loads (:mod:`calib.diagnose.separate`) on the K samples ("separate:<model>"), and the table of what
+    a further lab test there would tell."""
+    import numpy as np
+
+    from calib.diagnose import separate
+    from calib.diagnose import stats as st
+    from calib.diagnose.analysis import sim_features
+
+    a = result["answer"]
+    if not a.get("effect") or not a.get("not_told_apart_from"):
+        return []
+    pairs = [(a["effect"], r) for r in a["not_told_apart_from"]]
+    fits = {f["model"]: f for f in result["refits"]}
+    loads = {c.moisture_pct: separate.candidate_loads([p.normal_stress_kpa for p in c.points]) for c in d.cases}
+    seeds, _ = d.seeds()
+    jobs = []
+    for name in dict.fromkeys(m for p in pairs for m in p):
+        f = fits.get(name)
+        if f is None:
+            continue
+        cand = None if name == "base" else candidate(name)
+        for case in d.cases:
+            params = f["params"][str(case.moisture_pct)]
+            jobs += [d.job(f"separate:{name}", case, seed, load, params, cand, f["strength"])
+                     for seed in seeds for load in loads[case.moisture_pct]]
+    planned += jobs
+    d.execute(jobs, f"separating tests ({', '.join(' or '.join(p) for p in pairs)})")
+    done = d.results(jobs)
+    tau: dict = {}
+    for i, j in enumerate(jobs):
+        arr = tau.setdefault((j.label.split(":", 1)[1], j.case.moisture_pct, j.load_kpa), np.full(len(seeds), np.nan))
+        if i in done:
+            arr[seeds.index(j.seed)] = sim_features(d.study, done[i])[st.TAU]
+    return separate.table(pairs, tau, loads, d.opts.lab_cv_pct)
+
+
 def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):
     """J (points x searched parameters) of model ``name`` at ``origin`` (parameters by moisture) and ``strength``:
     its runs there ("at:<name>", the same runs as the search's point) and each searched parameter stepped from it
@@ -199,7 +238,9 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
             f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs} (with each candidate's own sensitivities); "
-            f"{per_set} runs a set (a finished run is never redone)")
+            f"{per_set} runs a set (a finished run is never redone)"
+            + (f"; where the answer's effect is not told apart from another, separating tests up to "
+               f"{top * len(FACTORS) * k * len(d.cases)}" if opts.separate and opts.budget else ""))
         if d.skipped:
             say(f"  left out (calibration not finished): {', '.join(f'{m:g} %' for m in d.skipped)}")
         if executor is None:
@@ -283,6 +324,8 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 if took is not None:  # per moisture content: which point was kept (0: the refit step's, i: shifted start i)
                     refits[-1]["shifted"] = {f"{c.moisture_pct:g}": t for c, t in zip(d.cases, took)}
         result = analysis.summarise(d, scr, refits, planned)
+        if opts.separate:
+            result["separating_tests"] = _separating(d, result, planned)
         result["failed_runs"] = len(d.failures())
         out.mkdir(exist_ok=True)
         output.write_json(result, out / "diagnosis.json")

@@ -511,6 +511,7 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
         "backend": d.study.backend.name,
         "fidelity": d.study.fidelity.name,
         "options": {"replicates": d.opts.replicates, "fresh": d.opts.fresh, "budget": d.opts.budget, "refit": d.opts.refit,
+                    "search": d.opts.search, "shift": d.opts.shift, "separate": d.opts.separate,
                     "lab_cv_pct": d.opts.lab_cv_pct, "lab_samples": d.opts.lab_samples,
                     "lab_repeats": sorted({len(p.curves) for c in data.cases for p in c.points}), "alpha": d.opts.alpha,
                     "effects": [c.name for c in d.candidates]},

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from calib.diagnose.search import CHI2_95
+from calib.diagnose.separate import lines as separating
 
 
 def _f(x: float | None, fmt: str = ".2f") -> str:
@@ -77,6 +78,7 @@ def table(result: dict[str, Any]) -> list[str]:
         f"effect {a['effect']}" + ("" if a.get("confirmed") else " (screening only, not confirmed by a refit)")
         + (f" or {' or '.join(a['not_told_apart_from'])} (not told apart)" if a.get("not_told_apart_from") else ""))
     lines.append(f"answer: {named}. {a['why']}")
+    lines += separating(result)
     return lines
 
 

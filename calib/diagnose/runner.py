@@ -35,6 +35,11 @@ whichever command ran it):
    samples ("refit:<model>:best"), which the answer reads instead of the last
    step (:mod:`calib.diagnose.search`).
 
+6. *separating tests* (``separate``), where the answer's effect is not told
+   apart from another: both models at their refitted points at loads beyond
+   the lab's, on the K samples ("separate:<model>";
+   :mod:`calib.diagnose.separate`).
+
 The analysis (:func:`calib.diagnose.analysis.analyse`) needs only the stored
 results, so an interrupted diagnosis continues where it stopped.
 """
@@ -85,6 +90,9 @@ class Options:
     #: the calibration's trials as a global model of the base model, corrected by the model's own runs) and keep,
     #: per moisture, the lower X2 of the two
     shift: bool = False
+    #: where the answer's effect is not told apart from another, run both at loads beyond the lab's and say which
+    #: further lab test would tell them apart (:mod:`calib.diagnose.separate`)
+    separate: bool = True
     top: int = 3  # refit at most this many candidates (the top one, and the next ones where significant too)
     #: "significant": refit the screening's top candidates (``top``); "all": refit every candidate with its own
     #: sensitivities and name by the refits' likelihood-ratio test alone (the screening only orders them)

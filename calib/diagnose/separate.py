@@ -1,0 +1,114 @@
+"""Which further lab test would tell apart two effects that the lab's tests do not.
+
+Where the answer names an effect "or" another (not told apart: their refits fit the lab alike), the user's
+next step is a lab test where the two refitted models differ. The diagnosis runs both, each at its refitted
+parameters and strength, at loads beyond the lab's (:data:`FACTORS`: half the lowest load, 1.5 and 2 times the
+highest) on the same K diagnosis samples (common random numbers: their difference is measured far more
+precisely than either), and for every moisture content and load reports
+
+* the two mean tau and their difference, with the difference's standard error over the paired samples (a
+  difference within 1.96 of it is marked: the K samples cannot tell it from noise);
+* what n further lab tests there would buy: the expected X2 by which the true one of the two would then fit
+  better than the other, ``d^2 / (v1 / n + lab_var + (se_a^2 + se_b^2) / 2)``, where ``d`` is the difference,
+  ``v1`` one sample's variance of tau there (the two models' pooled over the K samples: one lab test on a
+  sample like the simulated ones scatters like one), ``lab_var`` the lab's own variance (``--lab-cv``, not
+  reduced by repeats), and ``se_a``, ``se_b`` the standard errors of the two means (the refits' gains' own
+  yardstick); for one test, and the fewest tests for 3.84 (1.96 sd) where any number would do.
+
+The loads are a proposal, not a finding: a test outside the lab's range runs the model where it was not
+calibrated. The answer's pair of effects is what the lab's tests cannot decide; which one a new test favours is
+for the user to measure.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+#: the separating tests' loads: half the lab's lowest, 1.5 and 2 times its highest
+FACTORS = ((0.5, "lowest"), (1.5, "highest"), (2.0, "highest"))
+#: the expected X2 a further test must buy to tell the two apart (1.96 sd)
+TELL_APART = 3.84
+
+
+def candidate_loads(loads_kpa: Sequence[float]) -> list[float]:
+    """The loads of the separating tests for a moisture content tested at ``loads_kpa`` (rounded to 0.01 kPa)."""
+    lo, hi = min(loads_kpa), max(loads_kpa)
+    return [round(f * (lo if end == "lowest" else hi), 2) for f, end in FACTORS]
+
+
+def separation(tau_a: np.ndarray, tau_b: np.ndarray, lab_var_kpa2: float = 0.0) -> dict[str, Any] | None:
+    """The separation of two models at one moisture content and load from their tau on the same K samples
+    (``tau_a``, ``tau_b``: one value per sample, NaN for a failed run; see the module docstring). None with fewer
+    than 2 samples where both ran."""
+    a, b = np.asarray(tau_a, float), np.asarray(tau_b, float)
+    both = np.isfinite(a) & np.isfinite(b)
+    k = int(both.sum())
+    if k < 2:
+        return None
+    a, b = a[both], b[both]
+    d = float(np.mean(a - b))
+    d_se = float(np.std(a - b, ddof=1) / math.sqrt(k))
+    var_a, var_b = float(np.var(a, ddof=1)), float(np.var(b, ddof=1))
+    v1 = 0.5 * (var_a + var_b)
+    pred = 0.5 * (var_a + var_b) / k
+    one = d * d / (v1 + lab_var_kpa2 + pred) if v1 + lab_var_kpa2 + pred > 0 else math.inf
+    room = d * d / TELL_APART - lab_var_kpa2 - pred  # what is left for the lab tests' own variance
+    tests = None if room <= 0 else (1 if v1 <= 0 else max(1, math.ceil(v1 / room)))
+    return {"tau_a_kpa": float(np.mean(a)), "tau_b_kpa": float(np.mean(b)), "difference_kpa": d,
+            "difference_se_kpa": d_se, "difference_beyond_noise": bool(abs(d) > 1.96 * d_se),
+            "sample_sd_kpa": math.sqrt(v1), "chi2_one_test": one, "tests_needed": tests, "samples": k}
+
+
+def best(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """The most telling of ``rows`` (one pair's separations): a difference beyond noise first, then the most X2
+    from one test."""
+    ok = [r for r in rows if r.get("chi2_one_test") is not None]
+    if not ok:
+        return None
+    return max(ok, key=lambda r: (r["difference_beyond_noise"], r["chi2_one_test"]))
+
+
+def table(pairs: Sequence[tuple[str, str]], tau: Mapping[tuple[str, float, float], np.ndarray],
+          loads: Mapping[float, Sequence[float]], lab_cv_pct: float = 0.0) -> list[dict[str, Any]]:
+    """Per pair (named effect, its rival): every moisture content and separating load's :func:`separation`
+    (``tau``: (model, moisture, load) -> tau on the K samples), and the most telling of them."""
+    out = []
+    for a, b in pairs:
+        rows = []
+        for m, ls in loads.items():
+            for load in ls:
+                ta, tb = tau.get((a, m, load)), tau.get((b, m, load))
+                if ta is None or tb is None:
+                    continue
+                mean = np.nanmean(np.concatenate([ta, tb])) if np.isfinite(np.concatenate([ta, tb])).any() else 0.0
+                s = separation(ta, tb, (lab_cv_pct / 100.0 * float(mean)) ** 2)
+                if s is not None:
+                    rows.append({"moisture_pct": float(m), "normal_stress_kpa": float(load), **s})
+        out.append({"models": [a, b], "tests": rows, "best": best(rows)})
+    return out
+
+
+def lines(result: Mapping[str, Any]) -> list[str]:
+    """The report's lines for the separating tests of ``result`` (diagnosis.json's ``separating_tests``)."""
+    out = []
+    for p in result.get("separating_tests") or []:
+        a, b = p["models"]
+        t = p.get("best")
+        if t is None:
+            out.append(f"separating test for {a} or {b}: none ran")
+            continue
+        need = ("no number of lab tests there tells them apart with these samples (run more --replicates)"
+                if t["tests_needed"] is None else f"{t['tests_needed']} lab test(s) there for 1.96 sd")
+        out.append(
+            f"separating test for {a} or {b}: {t['moisture_pct']:g} % at {t['normal_stress_kpa']:g} kPa, where "
+            f"{a} gives tau {t['tau_a_kpa']:.2f} kPa and {b} {t['tau_b_kpa']:.2f} (difference "
+            f"{t['difference_kpa']:+.2f} +- {t['difference_se_kpa']:.2f} on the same samples"
+            + ("" if t["difference_beyond_noise"] else ", within noise") + f"); one lab test there buys X2 "
+            f"{t['chi2_one_test']:.1f}; {need}")
+    return out
+
+
+__all__ = ["FACTORS", "TELL_APART", "best", "candidate_loads", "lines", "separation", "table"]
