@@ -29,6 +29,7 @@ import argparse
 import json
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -71,6 +72,24 @@ def draw_folder(work: Path, variant: str, k: int, budget: int = BUDGET, samples:
                    + ("" if tuple(samples) == SAMPLES else "-samples" + "-".join(map(str, samples))) + f"-{k}")
 
 
+@contextmanager
+def diagnoser(study, res: dict, ex):
+    """A Diagnoser of ``study`` with diagnosis ``res``'s effects and samples, running on ``ex`` (its store closed
+    after)."""
+    from calib.diagnose.runner import Diagnoser
+    from calib.store import TrialStore
+
+    o = res["options"]
+    store = TrialStore(study.storage_url, create=False)
+    try:
+        d = Diagnoser(study, store, None, Options(effects=tuple(o["effects"]), replicates=o["replicates"],
+                                                  fresh=o["fresh"]))
+        d.executor = ex
+        yield d
+    finally:
+        store.close()
+
+
 def truth_fit(study, res: dict, effect: str | None, strength: float, params, ex) -> dict | None:
     """The twin's own model (``effect`` at ``strength``, the twin's ``params``) run on the diagnosis's K samples
     (one more set, "truth:<effect>", kept in the study's store), against every refit of diagnosis ``res``: each
@@ -79,23 +98,14 @@ def truth_fit(study, res: dict, effect: str | None, strength: float, params, ex)
     data could have told it apart and the refit did not reach the truth's fit. None for a null twin."""
     from calib.diagnose import analysis
     from calib.diagnose.library import candidate
-    from calib.diagnose.runner import Diagnoser
-    from calib.store import TrialStore
 
     if effect is None:
         return None
-    o = res["options"]
-    store = TrialStore(study.storage_url, create=False)
-    try:
-        d = Diagnoser(study, store, None, Options(effects=tuple(o["effects"]), replicates=o["replicates"],
-                                                  fresh=o["fresh"]))
-        d.executor = ex
+    with diagnoser(study, res, ex) as d:
         lay = analysis.layout(d, study.fidelity.shear_distance_mm)
         jobs = d.set_jobs(f"truth:{effect}", params, candidate(effect), strength)
         d.execute(jobs, "the truth")
         fit = analysis._fit_stats(analysis.collect(d, jobs, lay).values.get(f"truth:{effect}"), lay)
-    finally:
-        store.close()
     if fit is None:
         return None
     vs = {}
@@ -117,26 +127,17 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
     from calib.diagnose import stats as st
     from calib.diagnose.analysis import sim_features
     from calib.diagnose.library import candidate
-    from calib.diagnose.runner import Diagnoser
-    from calib.store import TrialStore
 
     pairs = [p for p in res.get("separating_tests") or [] if effect in p["models"] and p["tests"]]
     if effect is None or not pairs:
         return None
-    o = res["options"]
-    store = TrialStore(study.storage_url, create=False)
-    try:
-        d = Diagnoser(study, store, None, Options(effects=tuple(o["effects"]), replicates=o["replicates"],
-                                                  fresh=o["fresh"]))
-        d.executor = ex
+    with diagnoser(study, res, ex) as d:
         cases = {c.moisture_pct: c for c in d.cases}
         where = sorted({(t["moisture_pct"], t["normal_stress_kpa"]) for p in pairs for t in p["tests"]})
         jobs = [d.job("twin-lab:separate", cases[m], seed, load, params[m], candidate(effect), strength)
                 for m, load in where for seed in labs]
         d.execute(jobs, "the twin's lab at the separating tests")
         done = d.results(jobs)
-    finally:
-        store.close()
     lab: dict = {}
     for i, j in enumerate(jobs):
         if i in done:
