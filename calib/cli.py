@@ -428,9 +428,10 @@ def build_parser() -> argparse.ArgumentParser:
                          f"surrogate's search per moisture, and confirm at each moisture's best point "
                          f"(default {DIAGNOSE_SEARCH_ROUNDS}; 0: the refit steps alone)")
     sp.add_argument("--shift", action="store_true",
-                    help="also run every refitted model, the base model too, at its shifted start (the calibration's "
-                         "trials as a global model of tau, corrected by the model's own runs) and keep, per moisture, "
-                         "the point of lower X2 on the diagnosis samples (one more set a model)")
+                    help="also run every refitted model, the base model too, at two shifted starts (the "
+                         "calibration's trials as a global model of tau, corrected by the model's own runs) and keep, "
+                         "per moisture, the best of its three points on the diagnosis samples (two more sets a model, "
+                         "and the kept points on the fresh samples)")
     sp.add_argument("--no-separate", action="store_true",
                     help="where the answer's effect is not told apart from another, do not run the two at loads "
                          "beyond the lab's to say which further lab test would tell them apart")
