@@ -123,19 +123,19 @@ def _shift(d, scr, name: str, strength: float, sets, params, label: str, planned
     cand = None if name == "base" else candidate(name)
     names = [dim.name for dim in d.study.parameters.dimensions]
     seed = d.study.optimizer.seed + zlib.crc32(name.encode())
-    Y = analysis.collect(d, planned, lay).values.get(label)
+    Y = analysis.collect(d, [j for j in planned if j.label == label], lay).values.get(label)
     if Y is None:
         return params, label, None
     tried = [(Y, params)]
     for i in range(1, shift.SHIFT_STEPS + 1):
-        start = shift.shifted(d.study.parameters, d.cases, lay, d.study.objective, d, *tried[-1], seed + i)
+        start = shift.shifted(d, lay, *tried[-1], seed + i)
         if start is None or any(not shift.moved(d.cases, names, p, start) for _, p in tried):
             break
         jobs = d.set_jobs(f"shift:{name}:{i}", start, cand, strength)
         planned += jobs
         d.execute(jobs, f"shifted start {i} of {name}")
         sets.append((f"shift:{name}:{i}", start, strength))
-        Y = analysis.collect(d, planned, lay).values.get(f"shift:{name}:{i}")
+        Y = analysis.collect(d, jobs, lay).values.get(f"shift:{name}:{i}")
         if Y is None:
             break
         tried.append((Y, start))

@@ -416,7 +416,7 @@ def common_chi2(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -
         return np.array([np.nan if v is None else v for v in f[key]], float)
 
     mb, me, sb, se = arr(base_fit, "tau_kpa"), arr(fit, "tau_kpa"), arr(base_fit, "se"), arr(fit, "se")
-    common = np.sqrt((sb ** 2 + se ** 2) / 2.0)
+    common = st.common_se(sb, se)
     ok = np.isfinite(mb) & np.isfinite(me) & np.isfinite(common) & (common > 0)
     if not ok.any():
         return None
@@ -424,9 +424,8 @@ def common_chi2(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -
     for rows in lay.blocks:
         rows = rows[ok[rows]]
         if rows.size:
-            w, _ = st.whitener(lay, rows, common)
-            xb += float(np.sum(w(mb[rows] - lay.lab[rows]) ** 2))
-            xe += float(np.sum(w(me[rows] - lay.lab[rows]) ** 2))
+            b, e = st.pair_chi2(mb - lay.lab, me - lay.lab, common, lay, rows)
+            xb, xe = xb + b, xe + e
     return xb, xe, int(ok.sum())
 
 

@@ -53,7 +53,7 @@ def separation(tau_a: np.ndarray, tau_b: np.ndarray, lab_var_kpa2: float = 0.0) 
     d_se = float(np.std(a - b, ddof=1) / math.sqrt(k))
     var_a, var_b = float(np.var(a, ddof=1)), float(np.var(b, ddof=1))
     v1 = 0.5 * (var_a + var_b)
-    pred = 0.5 * (var_a + var_b) / k
+    pred = v1 / k  # the two means' variances, (se_a^2 + se_b^2) / 2
     one = d * d / (v1 + lab_var_kpa2 + pred) if v1 + lab_var_kpa2 + pred > 0 else math.inf
     room = d * d / TELL_APART - lab_var_kpa2 - pred  # what is left for the lab tests' own variance
     tests = None if room <= 0 else (1 if v1 <= 0 else max(1, math.ceil(v1 / room)))
@@ -83,8 +83,9 @@ def table(pairs: Sequence[tuple[str, str]], tau: Mapping[tuple[str, float, float
                 ta, tb = tau.get((a, m, load)), tau.get((b, m, load))
                 if ta is None or tb is None:
                     continue
-                mean = np.nanmean(np.concatenate([ta, tb])) if np.isfinite(np.concatenate([ta, tb])).any() else 0.0
-                s = separation(ta, tb, (lab_cv_pct / 100.0 * float(mean)) ** 2)
+                both = np.concatenate([ta, tb])
+                mean = float(np.nanmean(both)) if np.isfinite(both).any() else 0.0
+                s = separation(ta, tb, (lab_cv_pct / 100.0 * mean) ** 2)
                 if s is not None:
                     rows.append({"moisture_pct": float(m), "normal_stress_kpa": float(load), **s})
         out.append({"models": [a, b], "tests": rows, "best": best(rows)})

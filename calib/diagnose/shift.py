@@ -40,8 +40,6 @@ from calib.optimizer import ACQ_POINTS, _random_state
 
 #: shifted starts per model, each from the runs at the one before
 SHIFT_STEPS = 2
-#: local candidates around the best random ones (the calibration's proposal's own number)
-LOCAL_POINTS = 300
 
 
 def calibration_rows(d, f: _Frame) -> list:
@@ -63,7 +61,7 @@ def calibration_rows(d, f: _Frame) -> list:
     return rows
 
 
-def corrections(model, f: _Frame, lay: st.Layout, Y: np.ndarray, at: Params, cases) -> list[np.ndarray | None]:
+def corrections(model, f: _Frame, Y: np.ndarray, at: Params, cases) -> list[np.ndarray | None]:
     """Per moisture content, ``log tau`` of the runs ``Y`` (points x K samples, their mean at each load) less the
     GP's ``log tau`` at the parameters ``at`` they ran at; None where a load has no positive mean."""
     from calib import tau_surrogate as ts
@@ -80,19 +78,19 @@ def corrections(model, f: _Frame, lay: st.Layout, Y: np.ndarray, at: Params, cas
     return out
 
 
-def shifted(space, cases, lay: st.Layout, objective: str, d, Y: np.ndarray, at: Params,
-            seed: int) -> dict[float, dict[str, float]] | None:
-    """Every moisture content's shifted start (see the module docstring) from the runs ``Y`` at ``at``; ``at``'s
-    own parameters where its correction is unknown. None where the calibration kept no trial's tau per load.
-    Deterministic in its inputs."""
+def shifted(d, lay: st.Layout, Y: np.ndarray, at: Params, seed: int) -> dict[float, dict[str, float]] | None:
+    """Every moisture content of diagnosis ``d``: its shifted start (see the module docstring) from the runs ``Y``
+    at ``at``; ``at``'s own parameters where its correction is unknown. None where the calibration kept no
+    trial's tau per load. Deterministic in its inputs."""
     from calib import tau_surrogate as ts
 
-    f = _Frame(space, cases, lay)
+    cases, objective = d.cases, d.study.objective
+    f = _Frame(d.study.parameters, cases, lay)
     rows = calibration_rows(d, f)
     if not rows:
         return None
     model = ts.TauModel(rows[:ts.MAX_ROWS], _random_state(seed, -3.0))
-    corr = corrections(model, f, lay, Y, at, cases)
+    corr = corrections(model, f, Y, at, cases)
     out = {}
     for b, case in enumerate(cases):
         if corr[b] is None:
@@ -111,8 +109,8 @@ def shifted(space, cases, lay: st.Layout, objective: str, d, Y: np.ndarray, at: 
         cand = np.vstack([cand, here])
         s = score(cand)
         centres = cand[np.argsort(s, kind="stable")[:5]]
-        local = np.clip(np.repeat(centres, LOCAL_POINTS // len(centres) + 1, axis=0)[:LOCAL_POINTS]
-                        + rng.normal(0.0, ts.LOCAL_SD, (LOCAL_POINTS, cand.shape[1])), 0.0, 1.0)
+        local = np.clip(np.repeat(centres, ts.LOCAL_POINTS // len(centres) + 1, axis=0)[:ts.LOCAL_POINTS]
+                        + rng.normal(0.0, ts.LOCAL_SD, (ts.LOCAL_POINTS, cand.shape[1])), 0.0, 1.0)
         cand = np.vstack([cand, local])
         s = np.concatenate([s, score(local)])
         out[case.moisture_pct] = f.params(at[case.moisture_pct], cand[int(np.argmin(s))])
@@ -120,18 +118,13 @@ def shifted(space, cases, lay: st.Layout, objective: str, d, Y: np.ndarray, at: 
 
 
 def _pair_x2(a: st.Residuals, b: st.Residuals, lay: st.Layout, rows: np.ndarray) -> tuple[float, float]:
-    """The X2 of two fits at one moisture content's ``rows`` on one yardstick: each residual whitened with the
-    root mean square of the two fits' standard errors (the refits' gains' own, analysis.common_chi2); NaN where
-    a point is missing from either."""
-    common = np.sqrt((a.se[rows] ** 2 + b.se[rows] ** 2) / 2.0)
-    ra, rb = a.residual[rows], b.residual[rows]
-    if not (np.all(np.isfinite(ra)) and np.all(np.isfinite(rb)) and np.all(np.isfinite(common))
-            and np.all(common > 0)):
+    """The X2 of two fits at one moisture content's ``rows`` on the refits' gains' own yardstick
+    (analysis.common_chi2: st.common_se, st.pair_chi2); NaN where a point is missing from either."""
+    common = st.common_se(a.se, b.se)
+    if not (np.all(np.isfinite(a.residual[rows])) and np.all(np.isfinite(b.residual[rows]))
+            and np.all(np.isfinite(common[rows])) and np.all(common[rows] > 0)):
         return float("nan"), float("nan")
-    se = np.full(lay.size, np.nan)
-    se[rows] = common
-    w, _ = st.whitener(lay, rows, se)
-    return float(np.sum(w(ra) ** 2)), float(np.sum(w(rb) ** 2))
+    return st.pair_chi2(a.residual, b.residual, common, lay, rows)
 
 
 def keep_lowest(cases, lay: st.Layout,

@@ -168,6 +168,18 @@ def whitener(lay: Layout, rows: np.ndarray, se: np.ndarray):
     return (lambda x: solve_triangular(L, x, lower=True)), float(2 * np.sum(np.log(np.diag(L))))
 
 
+def common_se(se_a: np.ndarray, se_b: np.ndarray) -> np.ndarray:
+    """One standard error per point for comparing two fits: the root mean square of the two fits' own."""
+    return np.sqrt((se_a ** 2 + se_b ** 2) / 2.0)
+
+
+def pair_chi2(res_a: np.ndarray, res_b: np.ndarray, se: np.ndarray, lay: Layout, rows: np.ndarray) -> tuple[float, float]:
+    """The X2 of two residuals (every point of the layout) at ``rows`` of one moisture content, both whitened
+    with the one standard error ``se`` (:func:`common_se`)."""
+    w, _ = whitener(lay, rows, se)
+    return float(np.sum(w(res_a[rows]) ** 2)), float(np.sum(w(res_b[rows]) ** 2))
+
+
 def _off_span(A: np.ndarray, *xs: np.ndarray) -> tuple[list[np.ndarray], int]:
     """Each vector of ``xs`` less its projection on the column span of ``A`` (whitened J of one moisture), and the
     rank of that span (columns whose QR pivot is below 1e-10 of the largest do not count)."""
@@ -561,11 +573,13 @@ __all__ = [
     "Residuals",
     "TAU",
     "chi2",
+    "common_se",
     "detectable_strength",
     "envelope_per_sample",
     "leave_one_load_out",
     "linear_step",
     "noise_correlation",
+    "pair_chi2",
     "pooled_variance",
     "profile",
     "residuals",
