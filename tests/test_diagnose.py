@@ -387,6 +387,14 @@ def test_the_shifted_starts_keep_per_moisture_the_set_nearer_the_lab_on_one_yard
     assert x_b == pytest.approx(float(np.sum((off2[:3] / se) ** 2)))
 
 
+def test_a_surrogate_told_at_most_some_rows_is_told_every_moistures_groups_in_turn():
+    from calib.diagnose import search
+
+    each = [[["a1", "a1'"], ["a2", "a2'"], ["a3", "a3'"]], [["b1", "b1'"]], []]
+    assert search.in_turn(each) == ["a1", "a1'", "b1", "b1'", "a2", "a2'", "a3", "a3'"]
+    assert search.in_turn([]) == []
+
+
 def test_the_search_shares_one_strength_across_moistures_and_profiles_it():
     """A strength effect's strength is one for every moisture: the search keeps the strength whose moistures'
     best points fit best together, even where one moisture alone would take another; a point's X2 relaxed along the

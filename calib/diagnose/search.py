@@ -214,6 +214,16 @@ def spread_strengths(low: float, high: float, seed: int, n: int = SPREAD) -> lis
     return [float(low + (high - low) * v) for v in u]
 
 
+def in_turn(each: Sequence[Sequence[Sequence]]) -> list:
+    """The rows of every moisture content's groups (``each``: per moisture, its points' or trials' rows) taken in
+    turn, one group of every moisture after the other, so that a model told at most MAX_ROWS of them
+    (calib.tau_surrogate) keeps some of every moisture's."""
+    rows: list = []
+    for i in range(max((len(e) for e in each), default=0)):
+        rows += [row for e in each if i < len(e) for row in e[i]]
+    return rows
+
+
 def _shared_frame(space, cases, points: list[list[Point]], lay: st.Layout, strength_range: tuple[float, float],
                   round_no: int, seed: int):
     """The frame, the surrogate over the parameters and the unit strength told every moisture's ``points``, its
@@ -224,9 +234,7 @@ def _shared_frame(space, cases, points: list[list[Point]], lay: st.Layout, stren
     width = hi_s - lo_s if hi_s > lo_s else 1.0
     f = _Frame(space, cases, lay)
     each = [[f.point_rows(b, q, [(q.strength - lo_s) / width]) for q in points[b]] for b in range(len(cases))]
-    rows = []  # the moistures' points taken in turn, so that MAX_ROWS keeps some of every moisture's
-    for i in range(max((len(e) for e in each), default=0)):
-        rows += [row for e in each if i < len(e) for row in e[i]]
+    rows = in_turn(each)
     rs = _random_state(seed + 7919 * round_no, -2.0)
     return f, ts.TauModel(rows[:ts.MAX_ROWS], rs), rs, lo_s, width
 
@@ -454,6 +462,6 @@ def best(cases, names: list[str], points: list[list[Point]], current: Params,
     return out
 
 
-__all__ = ["CHI2_95", "PROFILE_GRID", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "block_chi2", "profile_fit", "profile_grid", "profile_interval", "profile_probes", "relaxed",
+__all__ = ["CHI2_95", "PROFILE_GRID", "PROFILE_ROUNDS", "SPREAD", "Point", "best", "block_chi2", "in_turn", "profile_fit", "profile_grid", "profile_interval", "profile_probes", "relaxed",
            "propose", "propose_at", "propose_shared", "shared_strength", "spread", "spread_strengths", "strength_profile",
            "told"]

@@ -35,7 +35,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from calib.diagnose import stats as st
-from calib.diagnose.search import Params, _Frame
+from calib.diagnose.search import Params, _Frame, in_turn
 from calib.optimizer import ACQ_POINTS, _random_state
 
 #: shifted starts per model, each from the runs at the one before
@@ -44,12 +44,14 @@ SHIFT_STEPS = 2
 
 def calibration_rows(d, f: _Frame) -> list:
     """The tau surrogate's rows of every search trial of the calibration (all moisture contents the diagnosis
-    covers; refine trials, which ran another box, left out)."""
+    covers; refine trials, which ran another box, left out), the moistures' trials taken in turn (search.in_turn:
+    a model told at most MAX_ROWS of them keeps some of every moisture's)."""
     from calib import tau_surrogate as ts
     from calib.results import observations
 
-    rows = []
+    each = []
     for b, case in enumerate(d.cases):
+        trials = []
         for o in observations(d.store.trials(d.study_id, case.moisture_pct)):
             if o.tau_kpa is None or o.normal_stress_kpa is None:
                 continue
@@ -57,8 +59,9 @@ def calibration_rows(d, f: _Frame) -> list:
                 u = f.unit([float(o.values[dim.name]) for dim in f.dims])
             except (KeyError, ValueError):
                 continue
-            rows += ts.rows_of(u, f.u_m[b], o.normal_stress_kpa, o.tau_kpa, o.tau_se_kpa, f.load_range)
-    return rows
+            trials.append(ts.rows_of(u, f.u_m[b], o.normal_stress_kpa, o.tau_kpa, o.tau_se_kpa, f.load_range))
+        each.append(trials)
+    return in_turn(each)
 
 
 def corrections(model, f: _Frame, Y: np.ndarray, at: Params, cases) -> list[np.ndarray | None]:
