@@ -639,6 +639,38 @@ def test_a_separating_test_buys_the_x2_of_its_difference_against_the_scatter_it_
     assert separate.separation(a, b) is None
 
 
+def test_a_refit_predicts_a_new_load_with_the_variance_of_a_fitted_line():
+    """The parameters' share of a separating test's variance is least squares': a model tau = c + L t fitted to
+    three loads with one standard error s predicts a fourth load L with the textbook variance
+    s^2 (1/n + (L - mean L)^2 / Sxx); two models fitted to the same lab share its noise, so two with the same
+    sensitivities differ by nothing from it, and a direction the lab's points do not pin adds nothing."""
+    from calib.diagnose import separate
+
+    loads, s = np.array([11.96, 19.61, 29.42]), 1.7
+    A = np.column_stack([np.ones(3), loads]) / s  # whitened sensitivities to c and t
+    sxx = float(np.sum((loads - loads.mean()) ** 2))
+    for new in (5.98, 19.61, 58.84):
+        g = np.array([1.0, new])
+        want = s * s * (1 / 3 + (new - loads.mean()) ** 2 / sxx)
+        assert float(np.sum(separate.parameter_deviation(A, g) ** 2)) == pytest.approx(want)
+        assert separate.parameter_variance(A, g, A, np.zeros(2)) == pytest.approx(want)
+        assert separate.parameter_variance(A, g, A, g) == pytest.approx(0.0, abs=1e-12)
+    # a third parameter the loads cannot tell from c (its column is c's): the prediction's variance is c's alone
+    A3 = np.column_stack([A, np.zeros(3)])
+    assert separate.parameter_variance(A3, np.array([1.0, 40.0, 5.0]), A3, np.zeros(3)) == pytest.approx(
+        s * s * (1 / 3 + (40.0 - loads.mean()) ** 2 / sxx))
+    # and the variance lowers what one test buys and raises the tests needed
+    rng = np.random.default_rng(3)
+    a = 40.0 + 6.0 * rng.standard_normal(6)
+    b = a - 8.0
+    exact, shaky = separate.separation(a, b), separate.separation(a, b, parameter_var_kpa2=2.0)
+    assert shaky["chi2_one_test"] == pytest.approx(64.0 / (exact["sample_sd_kpa"] ** 2 * (1 + 1 / 6) + 2.0))
+    assert shaky["chi2_one_test_parameters_exact"] == pytest.approx(exact["chi2_one_test"])
+    assert shaky["parameter_sd_kpa"] == pytest.approx(2.0 ** 0.5)
+    assert exact["tests_needed"] < shaky["tests_needed"]
+    assert separate.separation(a, b, parameter_var_kpa2=64.0 / 3.84)["tests_needed"] is None
+
+
 @pytest.mark.usefixtures("analytic_backend")
 def test_two_effects_not_told_apart_get_the_lab_test_that_would_tell_them_apart(tmp_path):
     """In the double, wall friction bends the envelope like moments on unbonded contacts do (the test above): with
@@ -672,6 +704,15 @@ def test_two_effects_not_told_apart_get_the_lab_test_that_would_tell_them_apart(
         assert t["difference_kpa"] == pytest.approx(want, abs=1e-6) and t["difference_se_kpa"] < 1e-6
     top = sep["best"]
     assert top["chi2_one_test"] == max(t["chi2_one_test"] for t in sep["tests"]) > TELL_APART
+    # in the double both refits' parameters span the same intercept and slope per moisture (log sigma_coh,
+    # tan phi(eta)), the shapes each adds being fixed: the lab's noise moves both predictions alike, and their
+    # difference not at all
+    for t in sep["tests"]:
+        assert t["parameter_sd_kpa"] < 1e-6 * t["sample_sd_kpa"]
+        assert t["chi2_one_test"] == pytest.approx(t["chi2_one_test_parameters_exact"])
+    with TrialStore(study.storage_url, create=False) as store:
+        labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
+    assert {f"separate-d:{m}:{n}" for m in sep["models"] for n in ("cohesion_pa", "eta")} <= labels
     assert top["normal_stress_kpa"] == 58.84  # the bends differ most far from 20 kPa
     with TrialStore(study.storage_url, create=False) as store:
         labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}

@@ -152,13 +152,13 @@ def _shift(d, scr, name: str, strength: float, sets, params, label: str, planned
 
 def _separating(d, result, planned) -> list:
     """Where the answer's effect is not told apart from others: each of them at its refitted point at the
-    separating loads (:mod:`calib.diagnose.separate`) on the K samples ("separate:<model>"), and the table of what
-    a further lab test there would tell."""
+    separating loads (:mod:`calib.diagnose.separate`) on the K samples ("separate:<model>"), with every searched
+    parameter stepped there and at the lab's loads ("separate-d:<model>:<parameter>", for the parameters'
+    share of the difference's variance), and the table of what a further lab test there would tell."""
     import numpy as np
 
-    from calib.diagnose import separate
+    from calib.diagnose import analysis, separate
     from calib.diagnose import stats as st
-    from calib.diagnose.analysis import sim_features
 
     a = result["answer"]
     if not a.get("effect") or not a.get("not_told_apart_from"):
@@ -167,25 +167,62 @@ def _separating(d, result, planned) -> list:
     fits = {f["model"]: f for f in result["refits"]}
     loads = {c.moisture_pct: separate.candidate_loads([p.normal_stress_kpa for p in c.points]) for c in d.cases}
     seeds, _ = d.seeds()
-    jobs = []
-    for name in dict.fromkeys(m for p in pairs for m in p):
-        f = fits.get(name)
-        if f is None:
-            continue
+    models = [m for m in dict.fromkeys(m for p in pairs for m in p) if m in fits]
+    origins, jobs = {}, []
+    for name in models:
+        f = fits[name]
         cand = None if name == "base" else candidate(name)
-        for case in d.cases:
-            params = f["params"][str(case.moisture_pct)]
-            jobs += [d.job(f"separate:{name}", case, seed, load, params, cand, f["strength"])
-                     for seed in seeds for load in loads[case.moisture_pct]]
+        origins[name] = origin = {c.moisture_pct: f["params"][str(c.moisture_pct)] for c in d.cases}
+        for label, params in [(f"separate:{name}", origin)] + d.step_sets(f"separate-d:{name}", origin):
+            for case in d.cases:
+                every = [p.normal_stress_kpa for p in case.points] + loads[case.moisture_pct]
+                jobs += [d.job(label, case, seed, load, params[case.moisture_pct], cand, f["strength"])
+                         for seed in seeds for load in every]
     planned += jobs
     d.execute(jobs, f"separating tests ({', '.join(' or '.join(p) for p in pairs)})")
     done = d.results(jobs)
     tau: dict = {}
     for i, j in enumerate(jobs):
-        arr = tau.setdefault((j.label.split(":", 1)[1], j.case.moisture_pct, j.load_kpa), np.full(len(seeds), np.nan))
+        arr = tau.setdefault((j.label, j.case.moisture_pct, j.load_kpa), np.full(len(seeds), np.nan))
         if i in done:
-            arr[seeds.index(j.seed)] = sim_features(d.study, done[i])[st.TAU]
-    return separate.table(pairs, tau, loads, d.opts.lab_cv_pct)
+            arr[seeds.index(j.seed)] = analysis.sim_features(d.study, done[i])[st.TAU]
+    lay = analysis.layout(d, d.study.fidelity.shear_distance_mm)
+    data = analysis.collect(d, jobs, lay)  # the runs at the lab's loads
+    names = [dim.name for dim in d.study.parameters.dimensions]
+    J, g = {}, {}
+    for name in models:
+        Jm = analysis.stepped_jacobian(d, data, f"separate:{name}", f"separate-d:{name}", origins[name])
+        if Jm is None:
+            continue
+        J[name] = Jm
+        h = analysis._step_sizes(d, origins[name])
+        for b, case in enumerate(d.cases):
+            m = case.moisture_pct
+            for load in loads[m]:
+                centre = tau[(f"separate:{name}", m, load)]
+                g[(name, m, load)] = np.array([np.nanmean(tau[(f"separate-d:{name}:{n}", m, load)] - centre) / h[b, k]
+                                               if np.isfinite(tau[(f"separate-d:{name}:{n}", m, load)] - centre).any()
+                                               else np.nan for k, n in enumerate(names)])
+    par = {}
+    for x, y in pairs:
+        if x not in J or y not in J:
+            continue
+        se = st.common_se(*(np.array([np.nan if v is None else v for v in fits[n]["in_sample"]["se"]], float)
+                            for n in (x, y)))
+        for b, case in enumerate(d.cases):
+            rows = lay.blocks[b]
+            rows = rows[np.isfinite(se[rows]) & (se[rows] > 0) & np.all(np.isfinite(J[x][rows]), axis=1)
+                        & np.all(np.isfinite(J[y][rows]), axis=1)]
+            if rows.size == 0:
+                continue
+            w, _ = st.whitener(lay, rows, se)
+            for load in loads[case.moisture_pct]:
+                gx, gy = g.get((x, case.moisture_pct, load)), g.get((y, case.moisture_pct, load))
+                if gx is not None and gy is not None and np.all(np.isfinite(gx)) and np.all(np.isfinite(gy)):
+                    par[(x, y, case.moisture_pct, load)] = separate.parameter_variance(w(J[x][rows]), gx,
+                                                                                      w(J[y][rows]), gy)
+    sep_tau = {(lbl.split(":", 1)[1], m, load): v for (lbl, m, load), v in tau.items() if lbl.startswith("separate:")}
+    return separate.table(pairs, sep_tau, loads, d.opts.lab_cv_pct, par)
 
 
 def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):
@@ -240,7 +277,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
             f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs} (with each candidate's own sensitivities); "
             f"{per_set} runs a set (a finished run is never redone)"
             + (f"; where the answer's effect is not told apart from another, separating tests up to "
-               f"{top * len(FACTORS) * k * len(d.cases)}" if opts.separate and opts.budget else ""))
+               f"{top * (1 + ndim) * k * (len(FACTORS) * len(d.cases) + loads)}" if opts.separate and opts.budget else ""))
         if d.skipped:
             say(f"  left out (calibration not finished): {', '.join(f'{m:g} %' for m in d.skipped)}")
         if executor is None:
