@@ -62,10 +62,12 @@ def add_test(folder: Path, new: Path, m: float, load: float, params, effect, str
     (new / "curves.tmp").replace(new / "curves.csv")
 
 
-def run(row: dict, ex, work: Path, control: bool = False) -> dict | None:
+def run(row: dict, ex, work: Path, control: str | None = None) -> dict | None:
     """The draw of ``row`` with the proposed test added, or with ``control``, the least telling of the separating
     tests instead (the lowest X2 expected of the twin's lab tests there, benchmarks/twin_check_draws --truth):
-    as many lab tests more, where the proposal expects least of them."""
+    as many lab tests more, where the proposal expects least of them; ``control`` "least": the least telling of
+    all, "same": the least telling at the proposal's moisture (the proposal's moisture kept, only its load
+    changed)."""
     v, budget, steps, rounds, refit, samples, shift = design(row)
     effect, strength, params, candidates = VARIANTS[v]
     pair = next((p for p in row.get("separating_tests") or [] if effect in p["models"] and p.get("best")), None)
@@ -75,7 +77,8 @@ def run(row: dict, ex, work: Path, control: bool = False) -> dict | None:
     m, load = best["moisture_pct"], best["normal_stress_kpa"]
     if control:
         checked = (row.get("separating_check") or {}).get("pairs") or []
-        others = [t for p in checked for t in p["tests"] if not t["proposed"] and t["expected_chi2"] is not None]
+        others = [t for p in checked for t in p["tests"] if not t["proposed"] and t["expected_chi2"] is not None
+                  and (control == "least" or t["moisture_pct"] == m)]
         if not others:
             return None
         least = min(others, key=lambda t: t["expected_chi2"])
@@ -93,7 +96,7 @@ def run(row: dict, ex, work: Path, control: bool = False) -> dict | None:
     a = res["answer"]
     after = {"named": a["effect"], "not_told_apart_from": a.get("not_told_apart_from", []), "effect": effect}
     gains = {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}
-    return {"variant": v, "draw": row["draw"], "samples": list(samples), "shift": shift, "control": control,
+    return {"variant": v, "draw": row["draw"], "samples": list(samples), "shift": shift, "control": control or False,
             "added": [m, load], "proposed": [best["moisture_pct"], best["normal_stress_kpa"]],
             "expected_chi2_one_test": None if control else best["chi2_one_test"],
             "tests_needed": None if control else best["tests_needed"],
@@ -101,6 +104,12 @@ def run(row: dict, ex, work: Path, control: bool = False) -> dict | None:
                        "verdict": verdict(row), "gains": row.get("gains")},
             "after": {**after, "verdict": verdict(after), "gains": gains, "gap_p": res["gap"]["p"]},
             "wall_s": round(time.monotonic() - t0)}
+
+
+def control_kind(r: dict) -> str:
+    """"proposed", or the control's kind: "least" (rows from before the kinds say True), "same"."""
+    c = r.get("control")
+    return "proposed" if not c else ("least" if c is True else c)
 
 
 def report(rows: list[dict]) -> str:
@@ -111,13 +120,13 @@ def report(rows: list[dict]) -> str:
         x2 = "-" if r["expected_chi2_one_test"] is None else f"{r['expected_chi2_one_test']:.2f}"
         added = f"{r['added'][0]:g} % {r['added'][1]:g} kPa"
         lines.append(f"{r['variant']:8s} {'/'.join(map(str, r['samples'])):8s} {str(r['shift']):5s} "
-                     f"{'control' if r.get('control') else 'proposed':8s} {r['draw']:4d}  {added:18s} {x2:>9s} "
-                     f"{str(r['tests_needed'] if not r.get('control') else '-'):>6s}  {r['before']['verdict']:38s} {r['after']['verdict']} "
+                     f"{control_kind(r):8s} {r['draw']:4d}  {added:18s} {x2:>9s} "
+                     f"{str(r['tests_needed'] if control_kind(r) == 'proposed' else '-'):>6s}  {r['before']['verdict']:38s} {r['after']['verdict']} "
                      f"({', '.join(f'{k} {v:.1f}' for k, v in g.items() if v is not None)})")
-    for kind in ("proposed", "control"):
+    for kind in ("proposed", "least", "same"):
         moved: dict = {}
         for r in rows:
-            if ("control" if r.get("control") else "proposed") == kind:
+            if control_kind(r) == kind:
                 key = (r["before"]["verdict"], r["after"]["verdict"])
                 moved[key] = moved.get(key, 0) + 1
         if moved:
@@ -133,8 +142,9 @@ def main(argv=None) -> int:
     ap.add_argument("--shift", action="store_true")
     ap.add_argument("--draws", default="0-5")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--control", action="store_true",
-                    help="add the least telling separating test instead of the proposed one (as many lab tests)")
+    ap.add_argument("--control", nargs="?", const="least", choices=("least", "same"),
+                    help="add the least telling separating test instead of the proposed one (as many lab tests); "
+                         "'same': the least telling at the proposal's moisture")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args(argv)
     out = HERE / "separating_tests.json"
@@ -158,7 +168,7 @@ def main(argv=None) -> int:
         finally:
             ex.close()
         def key(r):
-            return r["variant"], tuple(r["samples"]), r["shift"], bool(r.get("control")), r["draw"]
+            return r["variant"], tuple(r["samples"]), r["shift"], control_kind(r), r["draw"]
 
         made = {key(r) for r in rows}
         kept = [r for r in (json.loads(out.read_text()) if out.exists() else []) if key(r) not in made]

@@ -32,6 +32,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
@@ -142,9 +144,14 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
     for i, j in enumerate(jobs):
         if i in done:
             lab.setdefault((j.case.moisture_pct, j.load_kpa), []).append(sim_features(study, done[i])[st.TAU])
+    from calib.diagnose import separate
+
     out = []
     for p in pairs:
         true_first = p["models"][0] == effect
+        # the test the proposal would make were the refits' parameters exact (before they carried their share)
+        exact = separate.best([{**t, "chi2_one_test": t.get("chi2_one_test_parameters_exact", t["chi2_one_test"])}
+                               for t in p["tests"]])
         rows = []
         for t in p["tests"]:
             y = lab.get((t["moisture_pct"], t["normal_stress_kpa"]))
@@ -158,8 +165,13 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
                          "expected_chi2": round((tau_true - tau_rival) ** 2 / var, 2) if var > 0 else None,
                          "favours_true_by": round(((y_mean - tau_rival) ** 2 - (y_mean - tau_true) ** 2) / var, 2)
                          if var > 0 else None,
+                         "chi2_one_test": t["chi2_one_test"],
+                         "chi2_one_test_parameters_exact": t.get("chi2_one_test_parameters_exact"),
+                         "parameter_sd_kpa": t.get("parameter_sd_kpa"),
                          "proposed": (t["moisture_pct"], t["normal_stress_kpa"]) == (
-                             p["best"]["moisture_pct"], p["best"]["normal_stress_kpa"]) if p.get("best") else False})
+                             p["best"]["moisture_pct"], p["best"]["normal_stress_kpa"]) if p.get("best") else False,
+                         "proposed_parameters_exact": exact is not None and (t["moisture_pct"], t["normal_stress_kpa"])
+                         == (exact["moisture_pct"], exact["normal_stress_kpa"])})
         out.append({"rival": p["models"][1] if true_first else p["models"][0], "tests": rows})
     return {"pairs": out}
 
@@ -293,7 +305,37 @@ def report(rows: list[dict]) -> str:
         chosen = [r for r in rows if pick(r)]
         if chosen:
             lines += ["", header] + [f"  {label(r):28s} draw {r['draw']}: {line(r)}" for r in chosen]
+    lines += criteria(rows)
     return "\n".join(lines) + "\n"
+
+
+def criteria(rows: list[dict]) -> list[str]:
+    """The separating tests' two criteria against the twin's own lab tests there (--truth, rows whose checks carry
+    both): the test each proposes and how much its lab tests favour the truth (mean +- se over the draws), and over
+    every separating test the rank correlation of each criterion with the X2 the lab tests favour the truth by
+    (Spearman)."""
+    from scipy.stats import spearmanr
+
+    checked = [(r, p) for r in rows for p in (r.get("separating_check") or {}).get("pairs", [])
+               if p["tests"] and all(t.get("chi2_one_test_parameters_exact") is not None for t in p["tests"])]
+    if not checked:
+        return []
+    out = ["", "the separating tests' criterion with the refits' parameters' share of the variance (now) and without "
+               "it (the parameters exact), against the twin's own lab tests there (--truth): the X2 by which the "
+               "lab tests at the test each proposes favour the truth over its rival (mean +- se over the draws), "
+               "and over every separating test of every draw Spearman's rank correlation of the criterion with it"]
+    for key, flag, name in (("chi2_one_test", "proposed", "with the parameters' share"),
+                            ("chi2_one_test_parameters_exact", "proposed_parameters_exact", "parameters exact")):
+        fav = np.array([t["favours_true_by"] for _, p in checked for t in p["tests"] if t[flag]], float)
+        every = [(t[key], t["favours_true_by"]) for _, p in checked for t in p["tests"] if t["favours_true_by"] is not None]
+        rho = spearmanr(*zip(*every)).statistic if len(every) > 2 else float("nan")
+        se = fav.std(ddof=1) / np.sqrt(fav.size) if fav.size > 1 else float("nan")
+        out.append(f"  {name:28s}: proposed test favours the truth by {fav.mean():+.1f} +- {se:.1f} (n = {fav.size}; "
+                   f"favours it at {int((fav > 0).sum())}); rank correlation over {len(every)} tests {rho:+.2f}")
+    same = sum(next(t for t in p["tests"] if t["proposed"]) is next(t for t in p["tests"] if t["proposed_parameters_exact"])
+               for _, p in checked)
+    out.append(f"  the two criteria propose the same test in {same} of {len(checked)} draws")
+    return out
 
 
 def draws(text: str) -> list[int]:
