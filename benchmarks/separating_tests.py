@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
@@ -112,6 +114,45 @@ def control_kind(r: dict) -> str:
     return "proposed" if not c else ("least" if c is True else c)
 
 
+def rival(r: dict) -> str | None:
+    """The true effect's rival in the answer before: the other one of "named or not told apart from"."""
+    b = r["before"]
+    return next((m for m in [b["named"], *b.get("not_told_apart_from", [])] if m and m != r["after"]["effect"]), None)
+
+
+def lead(gains: dict, true: str, other: str | None) -> float | None:
+    """The true effect's in-sample X2 gain (over the base model's refit) less its rival's."""
+    a, b = (gains or {}).get(true), (gains or {}).get(other)
+    return None if a is None or b is None else a - b
+
+
+def gain_changes(rows: list[dict]) -> list[str]:
+    """Per kind of test added: the change of the true effect's lead over its rival, after less before (mean +-
+    se over the draws), and paired against the proposed test's on the same draws."""
+    change: dict = {}
+    for r in rows:
+        true = r["after"]["effect"]
+        before, after = lead(r["before"]["gains"], true, rival(r)), lead(r["after"]["gains"], true, rival(r))
+        if before is not None and after is not None:
+            change.setdefault(control_kind(r), {})[(r["variant"], tuple(r["samples"]), r["shift"], r["draw"])] = after - before
+
+    def ms(v: list[float]) -> str:
+        a = np.array(v, float)
+        se = a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else float("nan")
+        return f"{a.mean():+.1f} +- {se:.1f} (n = {a.size})"
+
+    out = [""]
+    for kind, by in change.items():
+        out.append(f"{kind:8s}: the true effect's lead over its rival (in-sample X2 gains), after less before: "
+                   f"{ms(list(by.values()))}; by draw " + ", ".join(f"{k[3]}: {v:+.1f}" for k, v in sorted(by.items())))
+    prop = change.get("proposed", {})
+    for kind, by in change.items():
+        both = sorted(set(prop) & set(by))
+        if kind != "proposed" and both:
+            out.append(f"proposed less {kind} on the same draws: {ms([prop[k] - by[k] for k in both])}")
+    return out
+
+
 def report(rows: list[dict]) -> str:
     lines = [f"{'variant':8s} {'samples':8s} {'shift':5s} {'test':8s} {'draw':>4s}  {'test added':18s} {'X2 1 test':>9s} "
              f"{'needed':>6s}  {'before':38s} after"]
@@ -123,6 +164,7 @@ def report(rows: list[dict]) -> str:
                      f"{control_kind(r):8s} {r['draw']:4d}  {added:18s} {x2:>9s} "
                      f"{str(r['tests_needed'] if control_kind(r) == 'proposed' else '-'):>6s}  {r['before']['verdict']:38s} {r['after']['verdict']} "
                      f"({', '.join(f'{k} {v:.1f}' for k, v in g.items() if v is not None)})")
+    lines += gain_changes(rows)
     for kind in ("proposed", "least", "same"):
         moved: dict = {}
         for r in rows:
