@@ -99,6 +99,8 @@ def run(row: dict, ex, work: Path, control: str | None = None) -> dict | None:
     after = {"named": a["effect"], "not_told_apart_from": a.get("not_told_apart_from", []), "effect": effect}
     gains = {f["model"]: f.get("chi2_gain") for f in res["refits"] if f["model"] != "base"}
     return {"variant": v, "draw": row["draw"], "samples": list(samples), "shift": shift, "control": control or False,
+            # which criterion proposed the test: the parameters' share counted, or (rows from before it) exact
+            "criterion": "parameters" if "parameter_sd_kpa" in best else "exact",
             "added": [m, load], "proposed": [best["moisture_pct"], best["normal_stress_kpa"]],
             "expected_chi2_one_test": None if control else best["chi2_one_test"],
             "tests_needed": None if control else best["tests_needed"],
@@ -109,9 +111,13 @@ def run(row: dict, ex, work: Path, control: str | None = None) -> dict | None:
 
 
 def control_kind(r: dict) -> str:
-    """"proposed", or the control's kind: "least" (rows from before the kinds say True), "same"."""
+    """"proposed" (the test proposed with the refits' parameters' share counted), "proposed-exact" (by the
+    criterion before it, the parameters exact), or the control's kind: "least" (rows from before the kinds say
+    True), "same"."""
     c = r.get("control")
-    return "proposed" if not c else ("least" if c is True else c)
+    if not c:
+        return "proposed" if r.get("criterion") == "parameters" else "proposed-exact"
+    return "least" if c is True else c
 
 
 def rival(r: dict) -> str | None:
@@ -145,27 +151,28 @@ def gain_changes(rows: list[dict]) -> list[str]:
     for kind, by in change.items():
         out.append(f"{kind:8s}: the true effect's lead over its rival (in-sample X2 gains), after less before: "
                    f"{ms(list(by.values()))}; by draw " + ", ".join(f"{k[3]}: {v:+.1f}" for k, v in sorted(by.items())))
-    prop = change.get("proposed", {})
-    for kind, by in change.items():
-        both = sorted(set(prop) & set(by))
-        if kind != "proposed" and both:
-            out.append(f"proposed less {kind} on the same draws: {ms([prop[k] - by[k] for k in both])}")
+    for first in ("proposed", "proposed-exact"):
+        prop = change.get(first, {})
+        for kind, by in change.items():
+            both = sorted(set(prop) & set(by))
+            if not kind.startswith("proposed") and both:
+                out.append(f"{first} less {kind} on the same draws: {ms([prop[k] - by[k] for k in both])}")
     return out
 
 
 def report(rows: list[dict]) -> str:
-    lines = [f"{'variant':8s} {'samples':8s} {'shift':5s} {'test':8s} {'draw':>4s}  {'test added':18s} {'X2 1 test':>9s} "
+    lines = [f"{'variant':8s} {'samples':8s} {'shift':5s} {'test':14s} {'draw':>4s}  {'test added':18s} {'X2 1 test':>9s} "
              f"{'needed':>6s}  {'before':38s} after"]
     for r in rows:
         g = r["after"]["gains"]
         x2 = "-" if r["expected_chi2_one_test"] is None else f"{r['expected_chi2_one_test']:.2f}"
         added = f"{r['added'][0]:g} % {r['added'][1]:g} kPa"
         lines.append(f"{r['variant']:8s} {'/'.join(map(str, r['samples'])):8s} {str(r['shift']):5s} "
-                     f"{control_kind(r):8s} {r['draw']:4d}  {added:18s} {x2:>9s} "
-                     f"{str(r['tests_needed'] if control_kind(r) == 'proposed' else '-'):>6s}  {r['before']['verdict']:38s} {r['after']['verdict']} "
+                     f"{control_kind(r):14s} {r['draw']:4d}  {added:18s} {x2:>9s} "
+                     f"{str(r['tests_needed'] if not r.get('control') else '-'):>6s}  {r['before']['verdict']:38s} {r['after']['verdict']} "
                      f"({', '.join(f'{k} {v:.1f}' for k, v in g.items() if v is not None)})")
     lines += gain_changes(rows)
-    for kind in ("proposed", "least", "same"):
+    for kind in ("proposed", "proposed-exact", "least", "same"):
         moved: dict = {}
         for r in rows:
             if control_kind(r) == kind:
