@@ -150,7 +150,8 @@ def gain_changes(rows: list[dict]) -> list[str]:
     out = [""]
     for kind, by in change.items():
         out.append(f"{kind:8s}: the true effect's lead over its rival (in-sample X2 gains), after less before: "
-                   f"{ms(list(by.values()))}; by draw " + ", ".join(f"{k[3]}: {v:+.1f}" for k, v in sorted(by.items())))
+                   f"{ms(list(by.values()))}; by draw (s: --shift) "
+                   + ", ".join(f"{k[3]}{'s' if k[2] else ''}: {v:+.1f}" for k, v in sorted(by.items())))
     for first in ("proposed", "proposed-exact"):
         prop = change.get(first, {})
         for kind, by in change.items():
