@@ -148,7 +148,7 @@ def lines(result: Mapping[str, Any]) -> list[str]:
             f"{a} gives tau {t['tau_a_kpa']:.2f} kPa and {b} {t['tau_b_kpa']:.2f} (difference "
             f"{t['difference_kpa']:+.2f} +- {t['difference_se_kpa']:.2f} on the same samples"
             + ("" if t["difference_beyond_noise"] else ", within noise")
-            + (f"; +- {t['parameter_sd_kpa']:.2f} from the two refits' parameters" if t.get("parameter_sd_kpa") else "")
+            + (f"; +- {t['parameter_sd_kpa']:.2f} from the two refits' parameters" if t.get("parameter_sd_kpa") is not None else "")
             + f"); one lab test there buys X2 {t['chi2_one_test']:.1f}; {need}")
     return out
 
