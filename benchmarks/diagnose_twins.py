@@ -50,6 +50,7 @@ import yaml
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
 
 from calib.calibrator import run_study  # noqa: E402
 from calib.diagnose import Options, diagnose_study  # noqa: E402
@@ -157,19 +158,20 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     t0 = time.monotonic()
     run_study(study, executor=ex)
     t1 = time.monotonic()
-    # with the repeats' curves the diagnosis counts the lab's samples itself (one per repeat)
-    res = diagnose_study(study, Options(replicates=args.replicates, fresh=args.fresh, budget=args.budget, refit=args.refit,
-                                        search=args.search, lab_samples=args.lab_samples if args.mean_curve else 0.0),
+    res = diagnose_study(study, options(args),
                          folder / (("diagnosis" if args.refit == "significant" else f"diagnosis-{args.refit}")
                                    + ("" if args.search == 0 else f"-search{args.search}")),
                          executor=ex, say=lambda m: None)
     t2 = time.monotonic()
+    asked = ask(twin, res, args, ex, work, folder, name, storage, seed) if args.ask else None
     fits = {f["model"]: f for f in res["refits"]}
     named = res["answer"]["effect"]
     row = {"index": twin["index"], "effect": twin["effect"], "true_strength": twin["strength"], "engine": twin["engine"],
            "named": named, "screened": res["answer"].get("screened"),
            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
            "gap_p": res["gap"]["p"], "calibrate_s": t1 - t0, "diagnose_s": t2 - t1,
+           "separating_test": next((p["best"] for p in res.get("separating_tests") or [] if p.get("best")), None),
+           **({"asked": asked} if args.ask else {}),
            "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]],
            # every refitted model: its X2 gain over the base model's refit and its tau error in sample / fresh [%]
            "refits": [(f["model"], f.get("chi2_gain"), (f["in_sample"] or {}).get("mean_error_pct"),
@@ -209,6 +211,68 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     return row
 
 
+def options(args) -> Options:
+    """The diagnosis's options of every twin (with the repeats' curves the diagnosis counts the lab's samples
+    itself, one per repeat)."""
+    return Options(replicates=args.replicates, fresh=args.fresh, budget=args.budget, refit=args.refit,
+                   search=args.search, lab_samples=args.lab_samples if args.mean_curve else 0.0)
+
+
+def ask(twin: dict, res: dict, args, ex, work: Path, folder: Path, name: str, storage: str, seed: int) -> dict | None:
+    """--ask: what a user told "A or B" would do next. Where the answer proposes a separating test, the twin's lab
+    makes it (its own model at its own parameters, on its own lab seeds: as many tests as at every other load,
+    by the twin's engine), the test joins the twin's curves, and the twin is calibrated and diagnosed again with
+    the same options (a study of its own, "<twin>-plus-<moisture>-<load>", in the same store). None where no
+    test was proposed."""
+    from separating_tests import add_test
+
+    best = next((p["best"] for p in res.get("separating_tests") or [] if p.get("best")), None)
+    if best is None:
+        return None
+    m, load = best["moisture_pct"], best["normal_stress_kpa"]
+    plus = f"-plus-{m:g}-{load:g}"
+    new = folder.parent / (folder.name + plus)
+    t0 = time.monotonic()
+    add_test(folder, new, m, load, twin["params"], twin["effect"], twin["strength"],
+             lab_seeds(twin["index"], args.lab_samples, args.own_samples), ex, seed, moistures=MOISTURES,
+             engine=twin["engine"], cache=work, fidelity=args.fidelity, budget=8, replicates=2)
+    (new / "twin.yaml").write_text(yaml.safe_dump(study_doc(name + plus, MOISTURES, {"curves": "curves.csv"}, storage,
+                                                            fidelity=args.fidelity, budget=8, replicates=2, seed=seed)))
+    study = load_study(new / "twin.yaml")
+    run_study(study, executor=ex)
+    again = diagnose_study(study, options(args), new / "diagnosis", executor=ex, say=lambda s: None)
+    a = again["answer"]
+    return {"test": [m, load], "chi2_one_test": best["chi2_one_test"], "tests_needed": best["tests_needed"],
+            "named": a["effect"], "not_told_apart_from": a.get("not_told_apart_from") or [],
+            "gap_p": again["gap"]["p"], "wall_s": round(time.monotonic() - t0)}
+
+
+def asked_lines(rows: list[dict]) -> list[str]:
+    """--ask's figures: each twin whose answer proposed a separating test, named before and after the test was
+    made, and top-1 over every twin with the asked twins' second answer."""
+    have = [r for r in rows if "asked" in r]
+    if not have:
+        return []
+    done = [r for r in have if r["asked"]]
+
+    def answer(named, alike) -> str:
+        return str(named) + (f" or {' or '.join(alike)}" if alike else "")
+
+    out = ["", "--ask: where the answer proposed a separating test, the twin's lab made it, and the twin was calibrated "
+               "and diagnosed again (true effect: before -> after)"]
+    for r in done:
+        a = r["asked"]
+        out.append(f"  twin {r['index']:2d} {str(r['effect']):28s} {a['test'][0]:g} % at {a['test'][1]:g} kPa "
+                   f"(X2 {a['chi2_one_test']:.2f} a test, {a['tests_needed'] or 'no number of'} tests for 1.96 sd): "
+                   f"{answer(r['named'], r.get('not_told_apart_from') or [])} -> {answer(a['named'], a['not_told_apart_from'])}"
+                   f" ({a['wall_s']} s)")
+    final = [(r["asked"] or {}).get("named", r["named"]) if r.get("asked") else r["named"] for r in have]
+    right = sum(f == r["effect"] for f, r in zip(final, have))
+    out.append(f"top-1 correct with the asked twins' second answer: {right} of {len(have)} "
+               f"(before: {sum(r['named'] == r['effect'] for r in have)}); a test proposed for {len(done)}")
+    return out
+
+
 def report(rows: list[dict], args, load: tuple[float, float]) -> str:
     labels = [str(e) for e in ORDER]
     named_labels = labels + sorted({str(r["named"]) for r in rows} - set(labels))
@@ -216,7 +280,8 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
              f"--replicates {args.replicates} --fresh {args.fresh} --lab-samples {args.lab_samples} --workers {args.workers}"
              + f" --budget {args.budget} --search {args.search} --refit {args.refit}" + (f" --only {' '.join(map(str, args.only))}" if args.only else "")
              + (" --stored-only" if args.stored_only else "")
-             + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else ""),
+             + (" --mean-curve" if args.mean_curve else "") + (" --own-samples" if args.own_samples else "")
+             + (" --ask" if getattr(args, "ask", False) else ""),
              f"load average before/after: {load[0]:.2f} / {load[1]:.2f} on {os.cpu_count()} cores", ""]
     lines.append(f"{'twin':>4s} {'engine':6s} {'true effect':28s} {'named':28s} {'top of ranking':28s} {'p(top)':>8s} "
                  f"{'strength (true)':>18s} {'shrink in/fresh':>16s} {'time':>6s}")
@@ -257,6 +322,7 @@ def report(rows: list[dict], args, load: tuple[float, float]) -> str:
               not_told_apart(rows),
               "by engine: " + ", ".join(f"{e}: {sum(r['named'] == r['effect'] for r in rows if r['engine'] == e)} of "
                                         f"{sum(r['engine'] == e for r in rows)} correct" for e in ("dem", "yade"))]
+    lines += asked_lines(rows)
     lines += expected_against_seen(rows)
     lines += calibration_against_truth(rows)
     return "\n".join(lines) + "\n"
@@ -358,6 +424,9 @@ def main() -> None:
     ap.add_argument("--search", type=int, default=Options().search,
                     help="search rounds per refitted model (calib diagnose --search)")
     ap.add_argument("--refit", default=Options().refit, help="calib diagnose --refit: significant or all")
+    ap.add_argument("--ask", action="store_true",
+                    help="where the answer proposes a separating test, make it in the twin's lab and calibrate and "
+                         "diagnose the twin again (what a user told 'A or B' would do next)")
     ap.add_argument("--only", type=int, nargs="*", help="run only these twin indices, in this order")
     ap.add_argument("--out", default=str(HERE / "diagnose_twins"))
     ap.add_argument("--report-only", action="store_true", help="print the report of the twins in OUT.json, run nothing")

@@ -36,14 +36,17 @@ from calib.executors import make_executor  # noqa: E402
 from calib.study import study_from_dict  # noqa: E402
 
 
-def add_test(folder: Path, new: Path, m: float, load: float, params, effect, strength, labs, ex, seed: int) -> None:
+def add_test(folder: Path, new: Path, m: float, load: float, params, effect, strength, labs, ex, seed: int,
+             moistures=MOISTURES, engine: str = "dem", cache: Path | None = None, **study) -> None:
     """``new``: ``folder``'s curves with one more test at moisture ``m`` and ``load``, one curve per lab seed (the
-    twin's own model at its own parameters), as the replicates of the other tests."""
+    twin's own model at its own parameters, made by ``engine``), as the replicates of the other tests; ``study``:
+    the twin study's other settings (twins.study_doc: fidelity, ...; the twin check's budget by default)."""
     new.mkdir(parents=True, exist_ok=True)
     if (new / "curves.csv").exists():
         return
-    base = study_from_dict(study_doc("twin", MOISTURES, {"points": [{"normal_stress_kpa": v, "tau_kpa": 10.0} for v in (load, PAPER_LOADS_KPA[0])]},
-                                     f"sqlite:///{new / 'lab.db'}", budget=BUDGET, seed=seed),
+    study.setdefault("budget", BUDGET)
+    base = study_from_dict(study_doc("twin", moistures, {"points": [{"normal_stress_kpa": v, "tau_kpa": 10.0} for v in (load, PAPER_LOADS_KPA[0])]},
+                                     f"sqlite:///{new / 'lab.db'}", seed=seed, **study),
                            base_dir=new, source="base.yaml")  # every moisture, as the twin's lab (an effect may
     # depend on the mean moisture) and a second load (a study needs two); the test at ``m`` and ``load`` kept
     rows = (folder / "curves.csv").read_text().splitlines()
@@ -52,7 +55,7 @@ def add_test(folder: Path, new: Path, m: float, load: float, params, effect, str
         fh.write("\n".join(rows) + "\n")
         w = csv.writer(fh)
         for k, s in enumerate(labs, start=1):
-            (c,) = [c for c in lab_curves(base, params, effect, strength, s, ex)
+            (c,) = [c for c in lab_curves(base, params, effect, strength, s, ex, engine=engine, cache=cache)
                     if c["moisture_pct"] == m and c["normal_stress_kpa"] == load]
             last = -1.0
             for h, tau, z in zip(c["h"], c["tau"], c["z"]):
