@@ -724,6 +724,34 @@ def test_two_effects_not_told_apart_get_the_lab_test_that_would_tell_them_apart(
 
 
 @pytest.mark.usefixtures("analytic_backend")
+def test_a_named_effects_near_twin_is_refitted_too(tmp_path, monkeypatch):
+    """With one refit asked for (Options.top = 1), the screening's top candidate alone would be refitted and named,
+    and the answer would not say that wall friction bends the envelope as it does (their signatures beyond
+    re-tuning have a cosine of -1 in the double). A significant candidate's near twin (|cosine| >= ALIKE_COSINE)
+    is refitted beside it, and the answer says "or"; with the rule off, the same diagnosis names one alone."""
+    import calib.diagnose.analysis as analysis
+
+    opts = Options(effects=("rolling_resistance_unbonded", "wall_friction", "bond_reformation"), replicates=4,
+                   budget=3, lab_samples=LAB_SAMPLES, top=1, separate=False)
+    study = calibrated_twin(tmp_path, 0.0, moments_unbonded=True)
+    res = diagnose_study(study, opts, tmp_path / "d", executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    cos = res["detectability"]["cosine"]
+    names = [r["effect"] for r in res["ranking"]]
+    i, j = names.index("rolling_resistance_unbonded"), names.index("wall_friction")
+    assert abs(cos[i][j]) >= analysis.ALIKE_COSINE
+    assert {f["model"] for f in res["refits"]} == {"base", "rolling_resistance_unbonded", "wall_friction"}
+    a = res["answer"]
+    assert {a["effect"], *a["not_told_apart_from"]} == {"rolling_resistance_unbonded", "wall_friction"}
+    # bond re-formation's constant 1 kPa is absorbed by re-tuning: no signature, no twin, no refit
+    assert not next(r for r in res["ranking"] if r["effect"] == "bond_reformation")["near_twin"]
+
+    monkeypatch.setattr(analysis, "ALIKE_COSINE", 1.5)  # no cosine reaches it: the rule off
+    alone = diagnose_study(study, opts, tmp_path / "d2", executor=fakes.InlineExecutor(slots=2), say=lambda m: None)
+    assert {f["model"] for f in alone["refits"]} == {"base", names[0]}
+    assert alone["answer"]["effect"] == names[0] and alone["answer"]["not_told_apart_from"] == []
+
+
+@pytest.mark.usefixtures("analytic_backend")
 def test_the_search_finds_a_strength_the_screening_missed(tmp_path, monkeypatch):
     """A strength effect's strength is searched, one for every moisture: the refit started at -5 deg where the
     twin has -25 (a screening estimate that is off, as it is for an effect that is not linear in its strength:

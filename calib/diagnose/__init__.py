@@ -274,7 +274,10 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
-            f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs} (with each candidate's own sensitivities); "
+            f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs} (with each candidate's own sensitivities"
+            + ("" if every or not opts.budget else
+               f"; {refit_runs // (1 + top) + ndim * per_set} more for each near twin of a significant candidate")
+            + "); "
             f"{per_set} runs a set (a finished run is never redone)"
             + (f"; where the answer's effect is not told apart from another, separating tests up to "
                f"{top * (1 + ndim) * k * (len(FACTORS) * len(d.cases) + loads)}" if opts.separate and opts.budget else ""))
@@ -315,10 +318,16 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         scr = analysis.screen(d, planned, center, center_params)
         models = ["base"]
         ranks = scr.rankings
+        twins: list[str] = []
         if ranks and opts.budget > 0:
-            # every candidate in the screening's order, or the top one and the next significant ones up to opts.top
+            # every candidate in the screening's order, or the top one and the next significant ones up to opts.top,
+            # and the significant ones' near twins (analysis.near_twins: the screening cannot tell them apart)
             models += [r.name for r in ranks] if every else (
                 [ranks[0].name] + [r.name for r in ranks[1:opts.top] if r.profile.p_value < scr.threshold_p])
+            if not every:
+                twins = analysis.near_twins(scr, [r.name for r in ranks if r.name in models
+                                                  and r.profile.p_value < scr.threshold_p])
+                models += twins
         refits = []
         if opts.budget > 0:
             for name in models:
@@ -334,7 +343,7 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
                 else:
                     sets = [(f"probe:{name}", center_params, probe)]
                 # the candidate's own sensitivities where its refit can name it (a significant candidate)
-                if rank is not None and (every or rank.profile.p_value < scr.threshold_p):
+                if rank is not None and (every or rank.profile.p_value < scr.threshold_p or name in twins):
                     jobs = d.candidate_sensitivity_jobs(name, center_params)
                     planned += jobs
                     d.execute(jobs, f"sensitivities with {name}")

@@ -231,6 +231,9 @@ def screen(d, planned, center: str, center_params) -> Screening:
 
 #: the power at which :func:`detectability` states the smallest detectable strength
 DETECT_POWER = 0.8
+#: a candidate whose signature beyond re-tuning is this close to a significant one's (|cosine|) is its near twin:
+#: the screening cannot tell the two apart, so the significant one's test speaks for both, and both are refitted
+ALIKE_COSINE = 0.8
 
 
 def detectability(scr: Screening) -> dict[str, Any]:
@@ -259,6 +262,17 @@ def detectability(scr: Screening) -> dict[str, Any]:
         }
     return {"power": DETECT_POWER, "alpha": scr.threshold_p, "effects": names,
             "cosine": [[float(v) for v in row] for row in cos], "by_effect": by_effect}
+
+
+def near_twins(scr: Screening, names: list[str], cosine: list[list[float]] | None = None) -> list[str]:
+    """The candidates not in ``names`` whose signature beyond re-tuning has |cosine| >= ALIKE_COSINE with one of
+    ``names`` (significant candidates), in the screening's order (``cosine``: detectability's matrix, computed
+    when not given)."""
+    order = [r.name for r in scr.rankings]
+    cos = np.array(detectability(scr)["cosine"] if cosine is None else cosine, float)
+    mine = [order.index(n) for n in names if n in order]
+    return [order[j] for j in range(len(order)) if order[j] not in names
+            and any(abs(cos[i, j]) >= ALIKE_COSINE for i in mine)]
 
 
 def refit_strength(rank: st.Ranking) -> float:
@@ -490,11 +504,15 @@ def summarise(d, scr: Screening, refits: list[dict[str, Any]], planned) -> dict[
 
     ranking = []
     sensitivity = detectability(scr)
+    twins = set(near_twins(scr, [r.name for r in scr.rankings if r.profile.p_value < scr.threshold_p],
+                           sensitivity["cosine"]))
     for r in scr.rankings:
         lo, hi, lo_edge, hi_edge = r.profile.interval()
         ranking.append({
             "effect": r.name, "kind": r.kind, "unit": r.unit,
             "score_stat": r.profile.delta, "p": r.profile.p_value, "significant": r.profile.p_value < scr.threshold_p,
+            # not significant, but a significant candidate's near twin (ALIKE_COSINE): refitted and eligible as it is
+            "near_twin": r.name in twins,
             "strength": r.profile.best, "interval": [lo, hi], "interval_at_range_edge": [lo_edge, hi_edge],
             "chi2_after": r.profile.chi2_min,
             "explained_share": max(scr.chi2 - r.profile.chi2_min, 0.0) / scr.chi2 if scr.chi2 > 0 else None,
@@ -622,7 +640,11 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
     common_chi2) against the re-tuned base model's refit by more than its strength costs (CONFIRM_GAIN) on the K
     samples, and does not raise it on the H fresh ones (held out: the screening chose the candidate on the K
     samples' residual, so their gain is biased upwards, the fresh samples' is not; it is also far noisier, so it
-    vetoes, it does not rank); of those, the one whose refit lowers X2 most is named. The screening's linear
+    vetoes, it does not rank); of those, the one whose refit lowers X2 most is named. A significant candidate's
+    near twin (its signature beyond re-tuning within ALIKE_COSINE of the other's: the screening cannot tell them
+    apart, and its test speaks for both) is refitted and eligible as a significant one: otherwise the answer
+    would name one of two effects that the screening sees alike and not say so, because the other was never
+    refitted. The screening's linear
     model only ranks them. The other confirmed candidates that the named one is not told apart from are listed
     beside it (and in ``why``): the answer is then "this one or those", not a coin toss between near twins.
 
@@ -648,7 +670,7 @@ def answer(ranking: list[dict[str, Any]], refits: list[dict[str, Any]], lay: st.
                     + ", ".join(f"{r['effect']} from |strength| {r['detectable_strength']:.3g} {r['unit']}"
                                 for r in seen))
         return None, None, [], why
-    eligible = tried if every else {r["effect"] for r in ranking if r["significant"]}
+    eligible = tried if every else {r["effect"] for r in ranking if r["significant"] or r.get("near_twin")}
     gains = {f["model"]: f["chi2_gain"] for f in refits if f["model"] in eligible and f.get("chi2_gain") is not None}
     held = {f["model"]: f.get("fresh_chi2_gain") for f in refits if f["model"] in gains}
     passed = {k: v for k, v in gains.items() if v > price and (held[k] is None or held[k] > 0)}
@@ -731,5 +753,5 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     }
 
 
-__all__ = ["Screening", "answer", "rival_difference", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "next_point", "refit_point", "refit_strength", "secant_update",
+__all__ = ["ALIKE_COSINE", "Screening", "answer", "rival_difference", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "near_twins", "next_point", "refit_point", "refit_strength", "secant_update",
            "refit_gains", "refit_summary", "screen", "sensitivities", "sim_features", "stepped_jacobian", "summarise"]
