@@ -135,6 +135,15 @@ def twin_folder(work: Path, index: int, engine: str, mean_curve: bool = False, o
     return work / f"twin-{index:02d}-{engine}" / (("mean-curve" if mean_curve else "repeats") + own)
 
 
+#: every twin's calibration: its trials and samples per moisture (calib run)
+TWIN_STUDY = {"budget": 8, "replicates": 2}
+
+
+def twin_doc(name: str, lab: dict, storage: str, args, seed: int) -> dict:
+    """A twin's study file (twins.study_doc) at --fidelity with the twins' calibration (TWIN_STUDY)."""
+    return study_doc(name, MOISTURES, lab, storage, fidelity=args.fidelity, seed=seed, **TWIN_STUDY)
+
+
 def run_twin(twin: dict, args, ex, work: Path) -> dict:
     own = "-own" if args.own_samples else ""
     folder = twin_folder(work, twin["index"], twin["engine"], args.mean_curve, args.own_samples)
@@ -143,10 +152,8 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
     lab = f"lab{args.lab_samples}" + ("" if args.mean_curve else "x")  # x: the repeats' curves one by one
     name = f"twin-{twin['index']:02d}-{twin['engine']}-{lab}{own}"
     seed = study_seed(twin["index"], args.own_samples)
-    doc = study_doc(name, MOISTURES, {"curves": "curves.csv"}, storage, fidelity=args.fidelity, budget=8, replicates=2,
-                    seed=seed)
-    base_doc = study_doc(name, MOISTURES, {"points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]},
-                         storage, fidelity=args.fidelity, budget=8, replicates=2, seed=seed)
+    doc = twin_doc(name, {"curves": "curves.csv"}, storage, args, seed)
+    base_doc = twin_doc(name, {"points": [{"normal_stress_kpa": s, "tau_kpa": 10.0} for s in LOADS]}, storage, args, seed)
     (folder / "base.yaml").write_text(yaml.safe_dump(base_doc))
     base = load_study(folder / "base.yaml")
     if not (folder / "curves.csv").exists():
@@ -163,14 +170,15 @@ def run_twin(twin: dict, args, ex, work: Path) -> dict:
                                    + ("" if args.search == 0 else f"-search{args.search}")),
                          executor=ex, say=lambda m: None)
     t2 = time.monotonic()
-    asked = ask(twin, res, args, ex, work, folder, name, storage, seed) if args.ask else None
+    proposed = next((p["best"] for p in res.get("separating_tests") or [] if p.get("best")), None)
+    asked = ask(twin, proposed, args, ex, work, folder, name, storage, seed) if args.ask else None
     fits = {f["model"]: f for f in res["refits"]}
     named = res["answer"]["effect"]
     row = {"index": twin["index"], "effect": twin["effect"], "true_strength": twin["strength"], "engine": twin["engine"],
            "named": named, "screened": res["answer"].get("screened"),
            "top": res["ranking"][0]["effect"], "top_p": res["ranking"][0]["p"],
            "gap_p": res["gap"]["p"], "calibrate_s": t1 - t0, "diagnose_s": t2 - t1,
-           "separating_test": next((p["best"] for p in res.get("separating_tests") or [] if p.get("best")), None),
+           "separating_test": proposed,
            **({"asked": asked} if args.ask else {}),
            "ranking": [(r["effect"], r["score_stat"], r["p"], r["strength"], r["interval"]) for r in res["ranking"]],
            # every refitted model: its X2 gain over the base model's refit and its tau error in sample / fresh [%]
@@ -218,15 +226,15 @@ def options(args) -> Options:
                    search=args.search, lab_samples=args.lab_samples if args.mean_curve else 0.0)
 
 
-def ask(twin: dict, res: dict, args, ex, work: Path, folder: Path, name: str, storage: str, seed: int) -> dict | None:
-    """--ask: what a user told "A or B" would do next. Where the answer proposes a separating test, the twin's lab
+def ask(twin: dict, best: dict | None, args, ex, work: Path, folder: Path, name: str, storage: str,
+        seed: int) -> dict | None:
+    """--ask: what a user told "A or B" would do next. Where the answer proposes a separating test (``best``), the twin's lab
     makes it (its own model at its own parameters, on its own lab seeds: as many tests as at every other load,
     by the twin's engine), the test joins the twin's curves, and the twin is calibrated and diagnosed again with
     the same options (a study of its own, "<twin>-plus-<moisture>-<load>", in the same store). None where no
     test was proposed."""
     from separating_tests import add_test
 
-    best = next((p["best"] for p in res.get("separating_tests") or [] if p.get("best")), None)
     if best is None:
         return None
     m, load = best["moisture_pct"], best["normal_stress_kpa"]
@@ -235,9 +243,8 @@ def ask(twin: dict, res: dict, args, ex, work: Path, folder: Path, name: str, st
     t0 = time.monotonic()
     add_test(folder, new, m, load, twin["params"], twin["effect"], twin["strength"],
              lab_seeds(twin["index"], args.lab_samples, args.own_samples), ex, seed, moistures=MOISTURES,
-             engine=twin["engine"], cache=work, fidelity=args.fidelity, budget=8, replicates=2)
-    (new / "twin.yaml").write_text(yaml.safe_dump(study_doc(name + plus, MOISTURES, {"curves": "curves.csv"}, storage,
-                                                            fidelity=args.fidelity, budget=8, replicates=2, seed=seed)))
+             engine=twin["engine"], cache=work, fidelity=args.fidelity, **TWIN_STUDY)
+    (new / "twin.yaml").write_text(yaml.safe_dump(twin_doc(name + plus, {"curves": "curves.csv"}, storage, args, seed)))
     study = load_study(new / "twin.yaml")
     run_study(study, executor=ex)
     again = diagnose_study(study, options(args), new / "diagnosis", executor=ex, say=lambda s: None)
@@ -266,7 +273,7 @@ def asked_lines(rows: list[dict]) -> list[str]:
                    f"(X2 {a['chi2_one_test']:.2f} a test, {a['tests_needed'] or 'no number of'} tests for 1.96 sd): "
                    f"{answer(r['named'], r.get('not_told_apart_from') or [])} -> {answer(a['named'], a['not_told_apart_from'])}"
                    f" ({a['wall_s']} s)")
-    final = [(r["asked"] or {}).get("named", r["named"]) if r.get("asked") else r["named"] for r in have]
+    final = [r["asked"]["named"] if r["asked"] else r["named"] for r in have]
     right = sum(f == r["effect"] for f, r in zip(final, have))
     out.append(f"top-1 correct with the asked twins' second answer: {right} of {len(have)} "
                f"(before: {sum(r['named'] == r['effect'] for r in have)}); a test proposed for {len(done)}")

@@ -22,12 +22,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
+from benchstats import mean_se  # noqa: E402
 from twin_check_draws import BUDGET, MOISTURES, VARIANTS, design, draw_folder, draws, verdict  # noqa: E402
 
 from calib.diagnose import Options, diagnose_study  # noqa: E402
@@ -146,9 +145,8 @@ def gain_changes(rows: list[dict]) -> list[str]:
             change.setdefault(control_kind(r), {})[(r["variant"], tuple(r["samples"]), r["shift"], r["draw"])] = after - before
 
     def ms(v: list[float]) -> str:
-        a = np.array(v, float)
-        se = a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else float("nan")
-        return f"{a.mean():+.1f} +- {se:.1f} (n = {a.size})"
+        m, se = mean_se(v)
+        return f"{m:+.1f} +- {se:.1f} (n = {len(v)})"
 
     out = [""]
     for kind, by in change.items():

@@ -316,6 +316,8 @@ def criteria(rows: list[dict]) -> list[str]:
     (Spearman)."""
     from scipy.stats import spearmanr
 
+    from benchstats import mean_se
+
     checked = [(r, p) for r in rows for p in (r.get("separating_check") or {}).get("pairs", [])
                if p["tests"] and all(t.get("chi2_one_test_parameters_exact") is not None for t in p["tests"])]
     if not checked:
@@ -329,8 +331,8 @@ def criteria(rows: list[dict]) -> list[str]:
         fav = np.array([t["favours_true_by"] for _, p in checked for t in p["tests"] if t[flag]], float)
         every = [(t[key], t["favours_true_by"]) for _, p in checked for t in p["tests"] if t["favours_true_by"] is not None]
         rho = spearmanr(*zip(*every)).statistic if len(every) > 2 else float("nan")
-        se = fav.std(ddof=1) / np.sqrt(fav.size) if fav.size > 1 else float("nan")
-        out.append(f"  {name:28s}: proposed test favours the truth by {fav.mean():+.1f} +- {se:.1f} (n = {fav.size}; "
+        m, se = mean_se(fav)
+        out.append(f"  {name:28s}: proposed test favours the truth by {m:+.1f} +- {se:.1f} (n = {fav.size}; "
                    f"favours it at {int((fav > 0).sum())}); rank correlation over {len(every)} tests {rho:+.2f}")
     same = sum(next(t for t in p["tests"] if t["proposed"]) is next(t for t in p["tests"] if t["proposed_parameters_exact"])
                for _, p in checked)

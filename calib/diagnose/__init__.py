@@ -189,6 +189,11 @@ def _separating(d, result, planned) -> list:
     lay = analysis.layout(d, d.study.fidelity.shear_distance_mm)
     data = analysis.collect(d, jobs, lay)  # the runs at the lab's loads
     names = [dim.name for dim in d.study.parameters.dimensions]
+
+    def at_new(label: str, m: float) -> np.ndarray:
+        """tau of set ``label`` at moisture ``m``'s separating loads (loads x K samples)."""
+        return np.array([tau[(label, m, load)] for load in loads[m]])
+
     J, g = {}, {}
     for name in models:
         Jm = analysis.stepped_jacobian(d, data, f"separate:{name}", f"separate-d:{name}", origins[name])
@@ -198,17 +203,14 @@ def _separating(d, result, planned) -> list:
         h = analysis._step_sizes(d, origins[name])
         for b, case in enumerate(d.cases):
             m = case.moisture_pct
-            for load in loads[m]:
-                centre = tau[(f"separate:{name}", m, load)]
-                g[(name, m, load)] = np.array([np.nanmean(tau[(f"separate-d:{name}:{n}", m, load)] - centre) / h[b, k]
-                                               if np.isfinite(tau[(f"separate-d:{name}:{n}", m, load)] - centre).any()
-                                               else np.nan for k, n in enumerate(names)])
+            gm = st.sensitivities(at_new(f"separate:{name}", m), [at_new(f"separate-d:{name}:{n}", m) for n in names],
+                                  list(h[b]))
+            g.update({(name, m, load): gm[i] for i, load in enumerate(loads[m])})
     par = {}
     for x, y in pairs:
         if x not in J or y not in J:
             continue
-        se = st.common_se(*(np.array([np.nan if v is None else v for v in fits[n]["in_sample"]["se"]], float)
-                            for n in (x, y)))
+        se = st.common_se(*(analysis.fit_values(fits[n]["in_sample"], "se") for n in (x, y)))
         for b, case in enumerate(d.cases):
             rows = lay.blocks[b]
             rows = rows[np.isfinite(se[rows]) & (se[rows] > 0) & np.all(np.isfinite(J[x][rows]), axis=1)
@@ -270,13 +272,14 @@ def diagnose_study(study, opts: Options, out_dir: Path | None = None, *, executo
         top = len(d.candidates) if every else min(opts.top, len(d.candidates))
         searched = ((opts.search + SPREAD + ndim + PROFILE_GRID + 2 * PROFILE_ROUNDS) * per_set + (k + h) * loads) if opts.search else 0  # per model, at most
         shifted = (SHIFT_STEPS * k + h) * loads if opts.shift else 0  # per model, at most
-        refit_runs = ((1 + top) * (opts.budget * (k + h) * loads + shifted + searched) + top * ndim * per_set) if opts.budget else 0  # at most
+        per_model = opts.budget * (k + h) * loads + shifted + searched  # a refitted model's runs, at most
+        refit_runs = ((1 + top) * per_model + top * ndim * per_set) if opts.budget else 0  # at most
         say(f"diagnosis of '{study.name}': {len(d.cases)} moisture contents, {k} samples (+{h} fresh for the refits), "
             f"{len(d.candidates)} effects ({', '.join(c.name for c in d.candidates)})")
         say(f"  runs: sensitivities {len(plan)} ({len(plan) - len(todo)} stored; {deposits} depositions), re-tuning up to "
             f"{MAX_CENTER_STEPS * per_set}, screening {len(d.candidates) * per_set}, refits up to {refit_runs} (with each candidate's own sensitivities"
             + ("" if every or not opts.budget else
-               f"; {refit_runs // (1 + top) + ndim * per_set} more for each near twin of a significant candidate")
+               f"; {per_model + ndim * per_set} more for each near twin of a significant candidate")
             + "); "
             f"{per_set} runs a set (a finished run is never redone)"
             + (f"; where the answer's effect is not told apart from another, separating tests up to "

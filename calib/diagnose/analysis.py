@@ -420,16 +420,18 @@ def _fit_stats(Y: np.ndarray | None, lay: st.Layout, scatter_of: np.ndarray | No
     }
 
 
+def fit_values(fit: dict[str, Any], key: str) -> np.ndarray:
+    """A per-point list of :func:`_fit_stats` (``tau_kpa``, ``se``, ``error_pct``) as an array, NaN for None."""
+    return np.array([np.nan if v is None else v for v in fit[key]], float)
+
+
 def common_chi2(base_fit: dict[str, Any], fit: dict[str, Any], lay: st.Layout) -> tuple[float, float, int] | None:
     """X2 of ``base_fit``'s and of ``fit``'s means (two :func:`_fit_stats` on the same samples) and the points they
     share, both residuals whitened with one standard error per point, the root mean square of the two fits'.
 
     One yardstick for both: a deviance with each fit's own variance rewards a model whose runs merely scatter less
     (K samples estimate a variance within about +-25 %, which moves the log-variance sum by several units)."""
-    def arr(f, key):
-        return np.array([np.nan if v is None else v for v in f[key]], float)
-
-    mb, me, sb, se = arr(base_fit, "tau_kpa"), arr(fit, "tau_kpa"), arr(base_fit, "se"), arr(fit, "se")
+    mb, me, sb, se = (fit_values(f, key) for f, key in ((base_fit, "tau_kpa"), (fit, "tau_kpa"), (base_fit, "se"), (fit, "se")))
     common = st.common_se(sb, se)
     ok = np.isfinite(mb) & np.isfinite(me) & np.isfinite(common) & (common > 0)
     if not ok.any():
@@ -587,11 +589,8 @@ def rival_difference(fa: dict[str, Any], fb: dict[str, Any], lay: st.Layout) -> 
     if both is None:
         return None
 
-    def arr(f, key):
-        return np.array([np.nan if v is None else v for v in f[key]], float)
-
-    ma, mb = arr(fa, "tau_kpa"), arr(fb, "tau_kpa")
-    common = np.sqrt((arr(fa, "se") ** 2 + arr(fb, "se") ** 2) / 2.0)
+    ma, mb = fit_values(fa, "tau_kpa"), fit_values(fb, "tau_kpa")
+    common = st.common_se(fit_values(fa, "se"), fit_values(fb, "se"))
     ok = np.isfinite(ma) & np.isfinite(mb) & np.isfinite(common) & (common > 0)
     dist2 = 0.0
     for rows in lay.blocks:
@@ -753,5 +752,5 @@ def refit_summary(d, scr: Screening, name: str, strength: float, params, step_no
     }
 
 
-__all__ = ["ALIKE_COSINE", "Screening", "answer", "rival_difference", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "layout", "near_twins", "next_point", "refit_point", "refit_strength", "secant_update",
+__all__ = ["ALIKE_COSINE", "Screening", "answer", "rival_difference", "candidate_jacobian", "center_step", "collect", "detectability", "deviance_of", "fit_values", "layout", "near_twins", "next_point", "refit_point", "refit_strength", "secant_update",
            "refit_gains", "refit_summary", "screen", "sensitivities", "sim_features", "stepped_jacobian", "summarise"]
