@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from contextlib import contextmanager
@@ -152,6 +153,9 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
         # the test the proposal would make were the refits' parameters exact (before they carried their share)
         exact = separate.best([{**t, "chi2_one_test": t.get("chi2_one_test_parameters_exact", t["chi2_one_test"])}
                                for t in p["tests"]])
+        # and the test it would make on the two models' predictions after a step to their best fits
+        stepped = separate.best([{**t, "chi2_one_test": t["chi2_one_test_best"]} for t in p["tests"]
+                                 if t.get("chi2_one_test_best") is not None])
         rows = []
         for t in p["tests"]:
             y = lab.get((t["moisture_pct"], t["normal_stress_kpa"]))
@@ -159,7 +163,10 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
                 continue
             var = t["sample_sd_kpa"] ** 2 * (1.0 / len(y) + 1.0 / t["samples"])
             tau_true, tau_rival = (t["tau_a_kpa"], t["tau_b_kpa"]) if true_first else (t["tau_b_kpa"], t["tau_a_kpa"])
+            best_true, best_rival = ((t.get("tau_a_best_kpa"), t.get("tau_b_best_kpa")) if true_first
+                                     else (t.get("tau_b_best_kpa"), t.get("tau_a_best_kpa")))
             y_mean = float(np.mean(y))
+            at = (t["moisture_pct"], t["normal_stress_kpa"])
             rows.append({"moisture_pct": t["moisture_pct"], "normal_stress_kpa": t["normal_stress_kpa"],
                          "lab_tau_kpa": round(y_mean, 3), "lab_tests": len(y),
                          "expected_chi2": round((tau_true - tau_rival) ** 2 / var, 2) if var > 0 else None,
@@ -171,7 +178,15 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
                          "proposed": (t["moisture_pct"], t["normal_stress_kpa"]) == (
                              p["best"]["moisture_pct"], p["best"]["normal_stress_kpa"]) if p.get("best") else False,
                          "proposed_parameters_exact": exact is not None and (t["moisture_pct"], t["normal_stress_kpa"])
-                         == (exact["moisture_pct"], exact["normal_stress_kpa"])})
+                         == (exact["moisture_pct"], exact["normal_stress_kpa"]),
+                         # the two refits' predictions after one more linear step to their best fits
+                         "sd_kpa": round(math.sqrt(var), 3) if var > 0 else None,
+                         "tau_true_kpa": tau_true, "tau_rival_kpa": tau_rival,
+                         "tau_true_best_kpa": best_true, "tau_rival_best_kpa": best_rival,
+                         "chi2_one_test_best": t.get("chi2_one_test_best"),
+                         "favours_true_by_best": round(((y_mean - best_rival) ** 2 - (y_mean - best_true) ** 2) / var, 2)
+                         if var > 0 and best_true is not None else None,
+                         "proposed_best": stepped is not None and at == (stepped["moisture_pct"], stepped["normal_stress_kpa"])})
         out.append({"rival": p["models"][1] if true_first else p["models"][0], "tests": rows})
     return {"pairs": out}
 
@@ -326,9 +341,13 @@ def criteria(rows: list[dict]) -> list[str]:
                "it (the parameters exact), against the twin's own lab tests there (--truth): the X2 by which the "
                "lab tests at the test each proposes favour the truth over its rival (mean +- se over the draws), "
                "and over every separating test of every draw Spearman's rank correlation of the criterion with it"]
-    for key, flag, name in (("chi2_one_test", "proposed", "with the parameters' share"),
-                            ("chi2_one_test_parameters_exact", "proposed_parameters_exact", "parameters exact")):
-        fav = np.array([t["favours_true_by"] for _, p in checked for t in p["tests"] if t[flag]], float)
+    stepped = all(t.get("chi2_one_test_best") is not None for _, p in checked for t in p["tests"])
+    kinds = [("chi2_one_test", "proposed", "with the parameters' share"),
+             ("chi2_one_test_parameters_exact", "proposed_parameters_exact", "parameters exact")]
+    if stepped:
+        kinds.append(("chi2_one_test_best", "proposed_best", "after a step to best fits"))
+    for key, flag, name in kinds:
+        fav = np.array([t["favours_true_by"] for _, p in checked for t in p["tests"] if t.get(flag)], float)
         every = [(t[key], t["favours_true_by"]) for _, p in checked for t in p["tests"] if t["favours_true_by"] is not None]
         rho = spearmanr(*zip(*every)).statistic if len(every) > 2 else float("nan")
         m, se = mean_se(fav)
@@ -336,8 +355,41 @@ def criteria(rows: list[dict]) -> list[str]:
                    f"favours it at {int((fav > 0).sum())}); rank correlation over {len(every)} tests {rho:+.2f}")
     same = sum(next(t for t in p["tests"] if t["proposed"]) is next(t for t in p["tests"] if t["proposed_parameters_exact"])
                for _, p in checked)
-    out.append(f"  the two criteria propose the same test in {same} of {len(checked)} draws")
+    out.append(f"  the first two criteria propose the same test in {same} of {len(checked)} draws")
+    if stepped:
+        out += prediction_errors([p["tests"] for _, p in checked])
     return out
+
+
+def prediction_errors(pairs: list[list[dict]]) -> list[str]:
+    """How near the twin's own lab tests (their mean) the true effect's refit predicts tau at the separating
+    tests (``pairs``: each draw's tests), as it is and after one more linear step to its best fit
+    (calib.diagnose.separate), in sd of the difference (a lab mean's and the K samples' mean's variance, the
+    proposal's): root mean square of each over the tests; per draw the mean of |before| - |after| (> 0: the step
+    brings it nearer), as mean +- se over the draws (a draw's tests share its refits: they are not independent),
+    and on how many draws it is nearer; and the lab's verdict on the two models both so stepped (per draw too)."""
+    from benchstats import mean_se
+
+    draws = [[t for t in tests if t.get("sd_kpa") and t.get("tau_true_best_kpa") is not None] for tests in pairs]
+    draws = [ts for ts in draws if ts]
+    if not draws:
+        return []
+
+    def err(t: dict, key: str) -> float:
+        return (t["lab_tau_kpa"] - t[key]) / t["sd_kpa"]
+
+    before = np.array([err(t, "tau_true_kpa") for ts in draws for t in ts])
+    after = np.array([err(t, "tau_true_best_kpa") for ts in draws for t in ts])
+    gain = np.array([np.mean([abs(err(t, "tau_true_kpa")) - abs(err(t, "tau_true_best_kpa")) for t in ts]) for ts in draws])
+    m, se = mean_se(gain)
+    (fm, fse), (bm, bse) = (mean_se(np.array([np.mean([t[k] for t in ts]) for ts in draws], float))
+                            for k in ("favours_true_by", "favours_true_by_best"))
+    return ["", f"the true effect's refit against the twin's lab at the {before.size} separating tests of {len(draws)} "
+                f"draws, in sd of the difference: rms error {np.sqrt(np.mean(before ** 2)):.2f} as refitted, "
+                f"{np.sqrt(np.mean(after ** 2)):.2f} after a step to its best fit (mean error {before.mean():+.2f} -> "
+                f"{after.mean():+.2f}); per draw |error| smaller by {m:+.2f} +- {se:.2f} (n = {len(draws)}; nearer on "
+                f"{int((gain > 0).sum())}); the lab favours the truth over its rival by {fm:+.1f} +- {fse:.1f} as "
+                f"refitted, {bm:+.1f} +- {bse:.1f} with both stepped (a draw's mean over its tests; mean +- se over draws)"]
 
 
 def draws(text: str) -> list[int]:

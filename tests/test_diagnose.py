@@ -671,6 +671,38 @@ def test_a_refit_predicts_a_new_load_with_the_variance_of_a_fitted_line():
     assert separate.separation(a, b, parameter_var_kpa2=64.0 / 3.84)["tests_needed"] is None
 
 
+def test_a_misplaced_refit_predicts_a_new_load_from_its_best_fit():
+    """A refit short of its model's best fit extrapolates from the wrong place: for a model linear in its
+    parameters, tau = c + L t at three loads, one more linear step from a misplaced start (st.linear_step on its
+    residual) and the sensitivities at a new load predict there what the least-squares line through the lab's
+    three points does, from any start; a step the searched range cuts short predicts from where the bound stops."""
+    from calib.diagnose import separate
+
+    loads = np.array([11.96, 19.61, 29.42])
+    lab = np.array([14.2, 19.9, 25.1])
+    lay = st.Layout(np.zeros(3, int), np.full(3, 11.2), loads, (st.TAU,) * 3, lab, np.zeros(3))
+    J = np.column_stack([np.ones(3), loads])
+    fit = np.polyfit(loads, lab, 1)
+    for start in ((0.0, 0.0), (30.0, -0.4), (8.0, 0.6)):
+        r = start[0] + loads * start[1] - lab
+        step = st.linear_step(r, np.full(3, 1.3), J, lay)[0]
+        for new in (5.98, 44.13, 58.84):
+            tau = start[0] + new * start[1]
+            assert tau + separate.best_fit_shift([1.0, new], step) == pytest.approx(np.polyval(fit, new))
+    r = 30.0 - 0.4 * loads - lab
+    step = st.linear_step(r, np.full(3, 1.3), J, lay, np.array([[-1.0, -1.0]]), np.array([[1.0, 1.0]]))[0]
+    assert np.all(np.abs(step) <= 1.0 + 1e-9)
+    assert 30.0 - 0.4 * 58.84 + separate.best_fit_shift([1.0, 58.84], step) == pytest.approx(
+        30.0 + step[0] + 58.84 * (-0.4 + step[1]))
+    # the separation of the two stepped predictions: the difference moves by the two shifts, on the same variance
+    rng = np.random.default_rng(5)
+    a = 40.0 + 6.0 * rng.standard_normal(6)
+    s = separate.separation(a, a - 8.0, parameter_var_kpa2=2.0, best_shift_kpa=(-3.0, 1.0))
+    assert s["difference_best_kpa"] == pytest.approx(8.0 - 4.0)
+    assert s["tau_a_best_kpa"] == pytest.approx(s["tau_a_kpa"] - 3.0)
+    assert s["chi2_one_test_best"] == pytest.approx(s["chi2_one_test"] * (4.0 / 8.0) ** 2)
+
+
 @pytest.mark.usefixtures("analytic_backend")
 def test_two_effects_not_told_apart_get_the_lab_test_that_would_tell_them_apart(tmp_path):
     """In the double, wall friction bends the envelope like moments on unbonded contacts do (the test above): with
@@ -710,6 +742,9 @@ def test_two_effects_not_told_apart_get_the_lab_test_that_would_tell_them_apart(
     for t in sep["tests"]:
         assert t["parameter_sd_kpa"] < 1e-6 * t["sample_sd_kpa"]
         assert t["chi2_one_test"] == pytest.approx(t["chi2_one_test_parameters_exact"])
+        # each refit's prediction after one more step to its best fit is reported beside its own
+        assert np.isfinite(t["difference_best_kpa"]) and t["difference_best_kpa"] == pytest.approx(
+            t["tau_a_best_kpa"] - t["tau_b_best_kpa"])
     with TrialStore(study.storage_url, create=False) as store:
         labels = {r.label for r in store.diagnosis_runs(store.find_study("twin").id)}
     assert {f"separate-d:{m}:{n}" for m in sep["models"] for n in ("cohesion_pa", "eta")} <= labels

@@ -206,11 +206,14 @@ def _separating(d, result, planned) -> list:
             gm = st.sensitivities(at_new(f"separate:{name}", m), [at_new(f"separate-d:{name}:{n}", m) for n in names],
                                   list(h[b]))
             g.update({(name, m, load): gm[i] for i, load in enumerate(loads[m])})
-    par = {}
+    par, shift = {}, {}
     for x, y in pairs:
         if x not in J or y not in J:
             continue
         se = st.common_se(*(analysis.fit_values(fits[n]["in_sample"], "se") for n in (x, y)))
+        # each model's step towards its best fit to the lab, on the pair's one yardstick (separate's docstring)
+        step = {n: st.linear_step(analysis.fit_values(fits[n]["in_sample"], "tau_kpa") - lay.lab, se, J[n], lay,
+                                  *analysis._room(d, origins[n])) for n in (x, y)}
         for b, case in enumerate(d.cases):
             rows = lay.blocks[b]
             rows = rows[np.isfinite(se[rows]) & (se[rows] > 0) & np.all(np.isfinite(J[x][rows]), axis=1)
@@ -221,10 +224,11 @@ def _separating(d, result, planned) -> list:
             for load in loads[case.moisture_pct]:
                 gx, gy = g.get((x, case.moisture_pct, load)), g.get((y, case.moisture_pct, load))
                 if gx is not None and gy is not None and np.all(np.isfinite(gx)) and np.all(np.isfinite(gy)):
-                    par[(x, y, case.moisture_pct, load)] = separate.parameter_variance(w(J[x][rows]), gx,
-                                                                                      w(J[y][rows]), gy)
+                    key = (x, y, case.moisture_pct, load)
+                    par[key] = separate.parameter_variance(w(J[x][rows]), gx, w(J[y][rows]), gy)
+                    shift[key] = (separate.best_fit_shift(gx, step[x][b]), separate.best_fit_shift(gy, step[y][b]))
     sep_tau = {(lbl.split(":", 1)[1], m, load): v for (lbl, m, load), v in tau.items() if lbl.startswith("separate:")}
-    return separate.table(pairs, sep_tau, loads, d.opts.lab_cv_pct, par)
+    return separate.table(pairs, sep_tau, loads, d.opts.lab_cv_pct, par, shift)
 
 
 def _sensitivities_at(d, name: str, cand, origin, strength: float, sets, planned, lay):

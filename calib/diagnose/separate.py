@@ -28,6 +28,14 @@ evaluated at a fourth has the textbook variance ``s^2 (1/n + (L - mean L)^2 / Sx
 were fitted to the same lab on the same samples, the difference by ``(u_a - u_b) . e``:
 ``var_par = |u_a - u_b|^2`` (:func:`parameter_variance`). A shared strength is taken as known.
 
+A refit may also sit off its model's best fit to the lab (one Gauss-Newton step from the re-tuned base model
+need not reach it), and then it extrapolates from the wrong place, not only uncertainly. The same J and g
+give each model's prediction after one more linear step towards its best fit, bounded to the searched range
+(:func:`calib.diagnose.stats.linear_step` on the refit's residual at the lab's points, the pair's one
+yardstick): ``tau + g . step`` (``tau_a_best_kpa``, ``tau_b_best_kpa``, ``difference_best_kpa``, and the X2 one
+test buys with that difference, ``chi2_one_test_best``). They are reported beside the refits' own; the
+proposal is made on the refits' own predictions.
+
 The loads are a proposal, not a finding: a test outside the lab's range runs the model where it was not
 calibrated. The answer's pair of effects is what the lab's tests cannot decide; which one a new test favours is
 for the user to measure.
@@ -70,11 +78,12 @@ def parameter_variance(A_a: np.ndarray, g_a: np.ndarray, A_b: np.ndarray, g_b: n
 
 
 def separation(tau_a: np.ndarray, tau_b: np.ndarray, lab_var_kpa2: float = 0.0,
-               parameter_var_kpa2: float = 0.0) -> dict[str, Any] | None:
+               parameter_var_kpa2: float = 0.0, best_shift_kpa: tuple[float, float] | None = None) -> dict[str, Any] | None:
     """The separation of two models at one moisture content and load from their tau on the same K samples
-    (``tau_a``, ``tau_b``: one value per sample, NaN for a failed run) and the variance of their difference from
-    their parameters (``parameter_var_kpa2``; see the module docstring). None with fewer than 2 samples where
-    both ran."""
+    (``tau_a``, ``tau_b``: one value per sample, NaN for a failed run), the variance of their difference from
+    their parameters (``parameter_var_kpa2``) and how far one more linear step towards each model's best fit
+    moves its prediction (``best_shift_kpa``: a's, b's; see the module docstring). None with fewer than 2 samples
+    where both ran."""
     a, b = np.asarray(tau_a, float), np.asarray(tau_b, float)
     both = np.isfinite(a) & np.isfinite(b)
     k = int(both.sum())
@@ -93,11 +102,25 @@ def separation(tau_a: np.ndarray, tau_b: np.ndarray, lab_var_kpa2: float = 0.0,
 
     room = d * d / TELL_APART - lab_var_kpa2 - pred - par  # what is left for the lab tests' own variance
     tests = None if room <= 0 else (1 if v1 <= 0 else max(1, math.ceil(v1 / room)))
-    return {"tau_a_kpa": float(np.mean(a)), "tau_b_kpa": float(np.mean(b)), "difference_kpa": d,
-            "difference_se_kpa": d_se, "difference_beyond_noise": bool(abs(d) > 1.96 * d_se),
-            "sample_sd_kpa": math.sqrt(v1), "parameter_sd_kpa": math.sqrt(par),
-            "chi2_one_test": one_test(lab_var_kpa2 + pred + par),
-            "chi2_one_test_parameters_exact": one_test(lab_var_kpa2 + pred), "tests_needed": tests, "samples": k}
+    out = {"tau_a_kpa": float(np.mean(a)), "tau_b_kpa": float(np.mean(b)), "difference_kpa": d,
+           "difference_se_kpa": d_se, "difference_beyond_noise": bool(abs(d) > 1.96 * d_se),
+           "sample_sd_kpa": math.sqrt(v1), "parameter_sd_kpa": math.sqrt(par),
+           "chi2_one_test": one_test(lab_var_kpa2 + pred + par),
+           "chi2_one_test_parameters_exact": one_test(lab_var_kpa2 + pred), "tests_needed": tests, "samples": k}
+    if best_shift_kpa is not None and all(math.isfinite(x) for x in best_shift_kpa):
+        sa, sb = (float(x) for x in best_shift_kpa)
+        db = d + sa - sb
+        out.update({"tau_a_best_kpa": out["tau_a_kpa"] + sa, "tau_b_best_kpa": out["tau_b_kpa"] + sb,
+                    "difference_best_kpa": db,
+                    "chi2_one_test_best": db * db / (v1 + lab_var_kpa2 + pred + par) if v1 + lab_var_kpa2 + pred + par > 0
+                    else math.inf})
+    return out
+
+
+def best_fit_shift(g: np.ndarray, step: np.ndarray) -> float:
+    """How far a model's prediction at a new test moves (``g``: its sensitivities there) with the step ``step`` of
+    its parameters towards its best fit to the lab (:func:`calib.diagnose.stats.linear_step`)."""
+    return float(np.dot(np.asarray(g, float), np.asarray(step, float)))
 
 
 def best(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
@@ -111,10 +134,12 @@ def best(rows: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
 
 def table(pairs: Sequence[tuple[str, str]], tau: Mapping[tuple[str, float, float], np.ndarray],
           loads: Mapping[float, Sequence[float]], lab_cv_pct: float = 0.0,
-          parameter_var: Mapping[tuple[str, str, float, float], float] | None = None) -> list[dict[str, Any]]:
+          parameter_var: Mapping[tuple[str, str, float, float], float] | None = None,
+          best_shift: Mapping[tuple[str, str, float, float], tuple[float, float]] | None = None) -> list[dict[str, Any]]:
     """Per pair (named effect, its rival): every moisture content and separating load's :func:`separation`
     (``tau``: (model, moisture, load) -> tau on the K samples; ``parameter_var``: (model a, model b, moisture,
-    load) -> :func:`parameter_variance`, 0 where absent), and the most telling of them."""
+    load) -> :func:`parameter_variance`, 0 where absent; ``best_shift``: the same keys -> the two models'
+    :func:`best_fit_shift`, none where absent), and the most telling of them."""
     out = []
     for a, b in pairs:
         rows = []
@@ -125,7 +150,9 @@ def table(pairs: Sequence[tuple[str, str]], tau: Mapping[tuple[str, float, float
                     continue
                 both = np.concatenate([ta, tb])
                 mean = float(np.nanmean(both)) if np.isfinite(both).any() else 0.0
-                s = separation(ta, tb, (lab_cv_pct / 100.0 * mean) ** 2, (parameter_var or {}).get((a, b, m, load), 0.0))
+                key = (a, b, m, load)
+                s = separation(ta, tb, (lab_cv_pct / 100.0 * mean) ** 2, (parameter_var or {}).get(key, 0.0),
+                               (best_shift or {}).get(key))
                 if s is not None:
                     rows.append({"moisture_pct": float(m), "normal_stress_kpa": float(load), **s})
         out.append({"models": [a, b], "tests": rows, "best": best(rows)})
@@ -149,9 +176,11 @@ def lines(result: Mapping[str, Any]) -> list[str]:
             f"{t['difference_kpa']:+.2f} +- {t['difference_se_kpa']:.2f} on the same samples"
             + ("" if t["difference_beyond_noise"] else ", within noise")
             + (f"; +- {t['parameter_sd_kpa']:.2f} from the two refits' parameters" if t.get("parameter_sd_kpa") is not None else "")
+            + (f"; {t['difference_best_kpa']:+.2f} after one more step to each one's best fit"
+               if t.get("difference_best_kpa") is not None else "")
             + f"); one lab test there buys X2 {t['chi2_one_test']:.1f}; {need}")
     return out
 
 
-__all__ = ["FACTORS", "TELL_APART", "best", "candidate_loads", "lines", "parameter_deviation", "parameter_variance",
+__all__ = ["FACTORS", "TELL_APART", "best", "best_fit_shift", "candidate_loads", "lines", "parameter_deviation", "parameter_variance",
            "separation", "table"]
