@@ -277,6 +277,10 @@ def asked_lines(rows: list[dict]) -> list[str]:
     right = sum(f == r["effect"] for f, r in zip(final, have))
     out.append(f"top-1 correct with the asked twins' second answer: {right} of {len(have)} "
                f"(before: {sum(r['named'] == r['effect'] for r in have)}); a test proposed for {len(done)}")
+    won = sum(r["named"] != r["effect"] and r["asked"]["named"] == r["effect"] for r in done)
+    lost = sum(r["named"] == r["effect"] and r["asked"]["named"] != r["effect"] for r in done)
+    out.append(f"  of the {len(done)} asked: the truth named first after the test where it was not before {won}, "
+               f"no longer first {lost}, the same {len(done) - won - lost}")
     return out
 
 
