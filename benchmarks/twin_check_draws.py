@@ -175,10 +175,8 @@ def separating_check(study, res: dict, effect: str | None, strength: float, para
                          "chi2_one_test": t["chi2_one_test"],
                          "chi2_one_test_parameters_exact": t.get("chi2_one_test_parameters_exact"),
                          "parameter_sd_kpa": t.get("parameter_sd_kpa"),
-                         "proposed": (t["moisture_pct"], t["normal_stress_kpa"]) == (
-                             p["best"]["moisture_pct"], p["best"]["normal_stress_kpa"]) if p.get("best") else False,
-                         "proposed_parameters_exact": exact is not None and (t["moisture_pct"], t["normal_stress_kpa"])
-                         == (exact["moisture_pct"], exact["normal_stress_kpa"]),
+                         "proposed": at == (p["best"]["moisture_pct"], p["best"]["normal_stress_kpa"]) if p.get("best") else False,
+                         "proposed_parameters_exact": exact is not None and at == (exact["moisture_pct"], exact["normal_stress_kpa"]),
                          # the two refits' predictions after one more linear step to their best fits
                          "sd_kpa": round(math.sqrt(var), 3) if var > 0 else None,
                          "tau_true_kpa": tau_true, "tau_rival_kpa": tau_rival,

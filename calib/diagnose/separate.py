@@ -97,8 +97,8 @@ def separation(tau_a: np.ndarray, tau_b: np.ndarray, lab_var_kpa2: float = 0.0,
     pred = v1 / k  # the two means' variances, (se_a^2 + se_b^2) / 2
     par = max(float(parameter_var_kpa2), 0.0)
 
-    def one_test(floor: float) -> float:
-        return d * d / (v1 + floor) if v1 + floor > 0 else math.inf
+    def one_test(floor: float, diff: float = d) -> float:
+        return diff * diff / (v1 + floor) if v1 + floor > 0 else math.inf
 
     room = d * d / TELL_APART - lab_var_kpa2 - pred - par  # what is left for the lab tests' own variance
     tests = None if room <= 0 else (1 if v1 <= 0 else max(1, math.ceil(v1 / room)))
@@ -111,9 +111,7 @@ def separation(tau_a: np.ndarray, tau_b: np.ndarray, lab_var_kpa2: float = 0.0,
         sa, sb = (float(x) for x in best_shift_kpa)
         db = d + sa - sb
         out.update({"tau_a_best_kpa": out["tau_a_kpa"] + sa, "tau_b_best_kpa": out["tau_b_kpa"] + sb,
-                    "difference_best_kpa": db,
-                    "chi2_one_test_best": db * db / (v1 + lab_var_kpa2 + pred + par) if v1 + lab_var_kpa2 + pred + par > 0
-                    else math.inf})
+                    "difference_best_kpa": db, "chi2_one_test_best": one_test(lab_var_kpa2 + pred + par, db)})
     return out
 
 
